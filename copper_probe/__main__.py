@@ -1,0 +1,3 @@
+from copper_probe.cli import entry
+
+entry()

@@ -1,0 +1,71 @@
+"""The ``copper-probe`` command line.
+
+Each subcommand lives in its own module of this package, which exposes
+``register(subparsers)``; the module adds its parser and sets ``func`` to a function
+``(args) -> int``. Subcommands parse, call one library function and write results:
+the work itself is importable from the library.
+
+Exit codes (PROTOCOL.md section 8): 0 success, 2 a user's input or arguments are
+wrong (one line on stderr, nothing written), 1 an internal failure.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+from collections.abc import Sequence
+
+from copper_probe import __version__
+from copper_probe.errors import UserInputError
+
+# One module per group of subcommands; each adds its parsers in ``register``.
+COMMAND_MODULES: tuple[str, ...] = (
+    "copper_probe.cli.diagnostics",
+    "copper_probe.cli.demo",
+)
+
+
+class _OneLineParser(argparse.ArgumentParser):
+    """An ArgumentParser whose errors are one line, exit code 2."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        raise UserInputError(f"{self.prog}: {message} (see '{self.prog} --help')")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The full parser with every registered subcommand."""
+    parser = _OneLineParser(
+        prog="copper-probe",
+        description="Measure what a frozen robot policy's representations have learned.",
+    )
+    parser.add_argument("--version", action="version", version=f"copper-probe {__version__}")
+    parser.add_argument("-v", "--verbose", action="count", default=0, help="more logging (-vv for debug)")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_OneLineParser)
+    for name in COMMAND_MODULES:
+        importlib.import_module(name).register(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the CLI; returns the process exit code."""
+    try:
+        parser = build_parser()
+        args = parser.parse_args(argv)
+        if not getattr(args, "func", None):
+            parser.print_help(sys.stderr)
+            return 2
+        level = logging.WARNING - 10 * min(args.verbose, 2)
+        logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
+        return int(args.func(args) or 0)
+    except UserInputError as exc:
+        print(f"copper-probe: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("copper-probe: interrupted", file=sys.stderr)
+        return 130
+
+
+def entry() -> None:
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""``copper-probe demo``: placeholder registration, filled in by the demo module."""

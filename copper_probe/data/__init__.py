@@ -1,0 +1,1 @@
+"""Episodes in: robot datasets (LeRobot format), perturbations, the simulated world."""

@@ -1,0 +1,1 @@
+"""Representation files: the flat feature file and the toolkit's export directory."""

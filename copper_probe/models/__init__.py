@@ -1,0 +1,1 @@
+"""Bundled Copper-Policy model code (configs, modules, checkpoint I/O)."""

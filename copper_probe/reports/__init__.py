@@ -1,0 +1,1 @@
+"""Reports: tables and plots built from the JSON results."""

@@ -1,0 +1,1 @@
+"""Attention-map rendering, Rerun recordings and the 3D explorer."""
