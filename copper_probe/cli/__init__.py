@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import importlib.util
 import logging
 import sys
 from collections.abc import Sequence
@@ -24,6 +25,9 @@ from copper_probe.errors import UserInputError
 COMMAND_MODULES: tuple[str, ...] = (
     "copper_probe.cli.diagnostics",
     "copper_probe.cli.demo",
+    "copper_probe.cli.dataset",
+    "copper_probe.cli.simulate",
+    "copper_probe.cli.models",
 )
 
 
@@ -44,6 +48,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more logging (-vv for debug)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_OneLineParser)
     for name in COMMAND_MODULES:
+        if importlib.util.find_spec(name) is None:  # TEMPORARY during parallel development
+            continue
         importlib.import_module(name).register(sub)
     return parser
 

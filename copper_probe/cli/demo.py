@@ -1,1 +1,0 @@
-"""``copper-probe demo``: placeholder registration, filled in by the demo module."""
