@@ -1,0 +1,240 @@
+"""The toolkit's export directory: sharded safetensors plus a manifest.
+
+Layout::
+
+    EXPORT/
+      manifest.json                 written last; its presence marks the export complete
+      shards/shard-00000.safetensors
+      shards/shard-00001.safetensors
+      ...
+
+Each shard is itself a valid feature file (same keys as
+:mod:`copper_probe.io.features`, ``perturbed.row`` local to the shard) holding whole
+episodes, so shards can be written by independent processes (one per rank or per
+episode batch) and read with ``safetensors.safe_open``, which memory-maps the file.
+Every shard is written to a temporary name and renamed, and its SHA-256 is recorded
+in the manifest, so a half-written or altered shard is never read as complete.
+
+``manifest.json`` keys: ``format`` ("copper-probe-export"), ``format_version`` (1),
+``variant``, ``perturbation_names``, ``reps`` (name -> per-row shape), ``rows``,
+``perturbed_rows``, ``shards`` (list of ``file``, ``rows``, ``perturbed_rows``,
+``episodes``, ``sha256``) and ``provenance`` (free-form, JSON).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from copper_probe._atomic import atomic_write_text
+from copper_probe.errors import UserInputError
+from copper_probe.io.features import _read_safetensors, file_sha256, table_from_arrays, table_to_arrays
+from copper_probe.io.safetensors_io import save_safetensors
+from copper_probe.io.table import RepresentationTable
+
+EXPORT_FORMAT = "copper-probe-export"
+EXPORT_FORMAT_VERSION = 1
+MANIFEST = "manifest.json"
+
+
+def is_export_dir(path: str | os.PathLike[str]) -> bool:
+    """Whether ``path`` is a directory that looks like an export (complete or not)."""
+    p = Path(path)
+    return p.is_dir() and ((p / MANIFEST).exists() or (p / "shards").is_dir())
+
+
+class ExportWriter:
+    """Writes an export directory shard by shard; ``finalize`` writes the manifest.
+
+    Args:
+        root: the export directory (created if missing).
+        overwrite: allow writing into a directory that already holds a manifest.
+    """
+
+    def __init__(self, root: str | os.PathLike[str], *, overwrite: bool = False) -> None:
+        self.root = Path(root)
+        if (self.root / MANIFEST).exists() and not overwrite:
+            raise UserInputError(
+                f"{self.root} already holds a complete export; choose another --out or pass --overwrite"
+            )
+        try:
+            (self.root / "shards").mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise UserInputError(f"cannot create export directory {self.root}: {exc.strerror}; choose a writable --out") from exc
+        if overwrite:
+            (self.root / MANIFEST).unlink(missing_ok=True)
+
+    def shard_path(self, index: int) -> Path:
+        return self.root / "shards" / f"shard-{index:05d}.safetensors"
+
+    def write_shard(self, index: int, table: RepresentationTable) -> dict[str, Any]:
+        """Write ``table`` (whole episodes) as shard ``index``; returns its manifest entry."""
+        arrays, meta = table_to_arrays(table)
+        episodes = sorted(set(table.episode.tolist()))
+        meta = {**meta, "episodes": json.dumps(episodes)}
+        path = self.shard_path(index)
+        save_safetensors(arrays, path, meta)
+        return self._entry(path, table.num_rows, 0 if table.perturbed is None else table.perturbed.count, episodes)
+
+    def _entry(self, path: Path, rows: int, perturbed: int, episodes: Sequence[int]) -> dict[str, Any]:
+        return {
+            "file": path.relative_to(self.root).as_posix(),
+            "rows": rows,
+            "perturbed_rows": perturbed,
+            "episodes": list(episodes),
+            "sha256": file_sha256(path),
+        }
+
+    def completed_shards(self) -> dict[int, dict[str, Any]]:
+        """Shards already on disk (from an interrupted run), by index, with their entries.
+
+        Temporary files of an interrupted write are removed; only renamed (complete)
+        shards count.
+        """
+        done: dict[int, dict[str, Any]] = {}
+        for tmp in (self.root / "shards").glob(".*.tmp"):
+            tmp.unlink(missing_ok=True)
+        for path in sorted((self.root / "shards").glob("shard-*.safetensors")):
+            arrays, meta = _read_safetensors(path)
+            index = int(path.stem.split("-")[1])
+            p_rows = int(arrays["perturbed.row"].shape[0]) if "perturbed.row" in arrays else 0
+            done[index] = self._entry(path, int(arrays["episode"].shape[0]), p_rows, json.loads(meta["episodes"]))
+        return done
+
+    def finalize(
+        self,
+        entries: Sequence[Mapping[str, Any]],
+        *,
+        variant: str | None,
+        perturbation_names: Sequence[str],
+        reps: Mapping[str, Sequence[int]],
+        provenance: Mapping[str, Any],
+    ) -> Path:
+        """Write ``manifest.json`` (atomically) listing ``entries`` in order."""
+        entries = sorted(entries, key=lambda e: e["file"])
+        manifest = {
+            "format": EXPORT_FORMAT,
+            "format_version": EXPORT_FORMAT_VERSION,
+            "variant": variant,
+            "perturbation_names": list(perturbation_names),
+            "reps": {k: list(v) for k, v in reps.items()},
+            "rows": sum(int(e["rows"]) for e in entries),
+            "perturbed_rows": sum(int(e["perturbed_rows"]) for e in entries),
+            "shards": [dict(e) for e in entries],
+            "provenance": dict(provenance),
+        }
+        path = self.root / MANIFEST
+        atomic_write_text(path, json.dumps(manifest, indent=2, sort_keys=False) + "\n")
+        return path
+
+
+def write_export(
+    root: str | os.PathLike[str],
+    tables: Sequence[RepresentationTable],
+    *,
+    provenance: Mapping[str, Any] | None = None,
+    overwrite: bool = False,
+) -> Path:
+    """Write one shard per table and the manifest; returns the export directory."""
+    if not tables:
+        raise UserInputError("an export needs at least one shard")
+    writer = ExportWriter(root, overwrite=overwrite)
+    first = tables[0]
+    names = first.perturbed.names if first.perturbed is not None else ()
+    entries = [writer.write_shard(i, t) for i, t in enumerate(tables)]
+    writer.finalize(
+        entries,
+        variant=first.variant,
+        perturbation_names=names,
+        reps={k: list(v.shape[1:]) for k, v in first.reps.items()},
+        provenance=provenance or {},
+    )
+    return writer.root
+
+
+def _manifest(root: Path) -> dict[str, Any]:
+    path = root / MANIFEST
+    if not path.exists():
+        raise UserInputError(
+            f"{root} is not a complete export (no {MANIFEST}): the extraction that writes it did not "
+            "finish; rerun it with the same arguments to resume"
+        )
+    try:
+        manifest = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise UserInputError(f"{path} is not valid JSON ({exc}); rerun the extraction") from exc
+    if manifest.get("format") != EXPORT_FORMAT or manifest.get("format_version") != EXPORT_FORMAT_VERSION:
+        raise UserInputError(
+            f"{path}: expected format {EXPORT_FORMAT} version {EXPORT_FORMAT_VERSION}, got "
+            f"{manifest.get('format')!r} version {manifest.get('format_version')!r}"
+        )
+    return manifest
+
+
+def export_sha256(root: str | os.PathLike[str]) -> str:
+    """Content hash of an export: the SHA-256 of its manifest (which holds every shard's hash)."""
+    return hashlib.sha256((Path(root) / MANIFEST).read_bytes()).hexdigest()
+
+
+def load_export(root: str | os.PathLike[str], *, verify: bool = True) -> RepresentationTable:
+    """Read a complete export directory into one validated table.
+
+    Args:
+        root: the export directory.
+        verify: check each shard's SHA-256 against the manifest.
+
+    Raises:
+        UserInputError: incomplete export, missing or altered shard, bad values.
+    """
+    root = Path(root)
+    manifest = _manifest(root)
+    parts: list[dict[str, np.ndarray]] = []
+    names: str | None = None
+    variant = manifest.get("variant")
+    for entry in manifest["shards"]:
+        path = root / entry["file"]
+        if not path.is_file():
+            raise UserInputError(f"{root}: shard {entry['file']} listed in {MANIFEST} is missing; rerun the extraction")
+        if verify and file_sha256(path) != entry["sha256"]:
+            raise UserInputError(
+                f"{root}: shard {entry['file']} does not match the hash in {MANIFEST} (altered or "
+                "truncated); rerun the extraction"
+            )
+        arrays, meta = _read_safetensors(path)
+        if "perturbed.names" in meta:
+            names = meta["perturbed.names"] if names is None else names
+        parts.append(arrays)
+    if not parts:
+        raise UserInputError(f"{root}: the export lists no shards; rerun the extraction")
+    keys = set(parts[0])
+    for i, arrays in enumerate(parts[1:], start=1):
+        if set(arrays) != keys:
+            raise UserInputError(f"{root}: shard {i} has keys {sorted(arrays)}, shard 0 has {sorted(keys)}")
+    merged: dict[str, np.ndarray] = {}
+    offset = 0
+    rows = []
+    for arrays in parts:
+        if "perturbed.row" in arrays:
+            rows.append(arrays["perturbed.row"].astype(np.int64) + offset)
+        offset += int(arrays["episode"].shape[0])
+    for key in keys:
+        merged[key] = np.concatenate([a[key] for a in parts], axis=0)
+    if rows:
+        merged["perturbed.row"] = np.concatenate(rows)
+    meta = {"perturbed.names": names or ",".join(manifest.get("perturbation_names", []))} if "perturbed.row" in keys else {}
+    if variant:
+        meta["variant"] = variant
+    source = {
+        "path": str(root),
+        "format": f"{EXPORT_FORMAT}/{EXPORT_FORMAT_VERSION}",
+        "sha256": export_sha256(root),
+        "provenance": manifest.get("provenance", {}),
+    }
+    return table_from_arrays(merged, meta, source)
+

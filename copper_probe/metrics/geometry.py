@@ -1,0 +1,316 @@
+"""Perturbation–temporal geometry at rank k (PROTOCOL.md section 5).
+
+    δ_T(t)    = z_{t+1} − z_t            adjacent-frame temporal change
+    δ_N(t, p) = z(p(o_t)) − z(o_t)        perturbation-induced change
+
+U_T and U_N are the leading k left singular vectors (uncentred) of the stacked δ_T
+and δ_N of a split's training episodes;
+
+    overlap = ||U_Nᵀ U_T||_F² / k
+    energy  = mean over held-out δ_N of ||U_T U_Tᵀ δ_N||² / ||δ_N||²
+
+beside ``overlap_heldout`` (U_N fitted on held-out episodes), ``energy_pooled``,
+the same per perturbation kind, and a Haar-random rank-k baseline U_R in place of
+U_T (expectation k/D).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from collections.abc import Sequence
+from typing import Any
+
+import torch
+
+from copper_probe.errors import UserInputError
+from copper_probe.io.table import RepresentationTable, flatten_rep, rep_tokens
+from copper_probe.metrics.splits import Split, episode_splits, episode_tasks
+from copper_probe.metrics.stats import summarize
+from copper_probe.metrics.subspace import energy_sweep, haar_subspaces, overlap_sweep, top_singular_subspace
+
+logger = logging.getLogger(__name__)
+
+DEFAULT_RANKS: tuple[int, ...] = (1, 2, 4, 8, 16, 32, 64)
+SPACES = ("channel", "flat")
+TEMPORAL_PAIRS = ("sampled", "all")
+STAT_KEYS = ("overlap", "energy", "overlap_heldout", "energy_pooled", "random_overlap", "random_energy")
+
+
+@dataclasses.dataclass(frozen=True)
+class GeometryConfig:
+    """Settings of the geometry analysis; defaults are PROTOCOL.md's."""
+
+    rank: int = 8  # the main rank reported at the top level
+    ranks: tuple[int, ...] | None = None  # explicit sweep; None = DEFAULT_RANKS, infeasible ones dropped
+    space: str = "channel"  # "channel": each token's d-vector; "flat": one K·d vector per state
+    unit: bool = False  # normalise each vector (token or state) before differencing
+    n_splits: int = 5  # episode-level splits
+    test_fraction: float = 0.2  # share of each task's episodes held out
+    seed: int = 0  # split j uses seed + j; the random baseline uses seed too
+    random_draws: int = 16  # Haar-random subspaces, shared by all splits
+    temporal_pairs: str = "sampled"  # "sampled": δ_T at the sampled frames; "all": every adjacent pair
+
+    def __post_init__(self) -> None:
+        if self.rank < 1:
+            raise UserInputError(f"--rank must be >= 1, got {self.rank}")
+        if self.ranks is not None and (not self.ranks or any(k < 1 for k in self.ranks)):
+            raise UserInputError(f"--ranks must be positive integers, got {list(self.ranks)}")
+        if self.space not in SPACES:
+            raise UserInputError(f"--space must be one of {', '.join(SPACES)}, got '{self.space}'")
+        if self.temporal_pairs not in TEMPORAL_PAIRS:
+            raise UserInputError(f"--temporal-pairs must be one of {', '.join(TEMPORAL_PAIRS)}, got '{self.temporal_pairs}'")
+        if self.random_draws < 1:
+            raise UserInputError(f"random draws must be >= 1, got {self.random_draws}")
+
+
+@dataclasses.dataclass(frozen=True)
+class ChangeVectors:
+    """Stacked change vectors with the episode (and kind) each came from."""
+
+    temporal: torch.Tensor  # float [nT, D]
+    temporal_episode: torch.Tensor  # int64 [nT]
+    nuisance: torch.Tensor  # float [nN, D]
+    nuisance_episode: torch.Tensor  # int64 [nN]
+    nuisance_kind: torch.Tensor  # int64 [nN]
+    dim: int
+    temporal_spacing: dict[str, int]  # frame-id distance of the δ_T pairs
+
+
+def _next_rows(table: RepresentationTable) -> torch.Tensor:
+    """For each row, the row of the next recorded frame of its episode (-1 at the end)."""
+    nxt = torch.full((table.num_rows,), -1, dtype=torch.int64)
+    for ep in table.episodes():
+        idx = (table.episode == ep).nonzero()[:, 0]
+        idx = idx[torch.argsort(table.frame[idx])]
+        nxt[idx[:-1]] = idx[1:]
+    return nxt
+
+
+def _vectors(table: RepresentationTable, rep: str, x: torch.Tensor, rows: torch.Tensor, cfg: GeometryConfig) -> torch.Tensor:
+    """Per-row vectors in the chosen space: [n, T, d] (channel) or [n, 1, D] (flat)."""
+    v = rep_tokens(rep, x) if cfg.space == "channel" else flatten_rep(rep, x).unsqueeze(1)
+    if cfg.unit:
+        norms = v.norm(dim=-1, keepdim=True)
+        if bool((norms == 0).any()):
+            i = int((norms == 0).reshape(norms.shape[0], -1).any(dim=1).nonzero()[0, 0])
+            r = int(rows[i])
+            raise UserInputError(
+                f"--unit: episode {int(table.episode[r])} frame {int(table.frame[r])} has a zero "
+                f"'{rep}' vector that cannot be normalised; drop --unit or fix the export"
+            )
+        v = v / norms
+    return v
+
+
+def change_vectors(table: RepresentationTable, rep: str, cfg: GeometryConfig) -> ChangeVectors:
+    """δ_T and δ_N of representation ``rep`` in the configured space.
+
+    The sampled frames are the clean rows with perturbed views; δ_T is taken there
+    to the next recorded frame of the episode (``temporal_pairs="all"``: at every
+    row with a next frame).
+    """
+    clean = table.require_rep(rep)
+    pert = table.require_perturbed(rep)
+    nxt = _next_rows(table)
+    base = torch.unique(pert.row) if cfg.temporal_pairs == "sampled" else torch.arange(table.num_rows)
+    base = base[nxt[base] >= 0]
+    if base.numel() == 0:
+        raise UserInputError(f"no sampled frame of '{rep}' has a next recorded frame, so there is no temporal change")
+    a = _vectors(table, rep, clean[base], base, cfg)
+    b = _vectors(table, rep, clean[nxt[base]], nxt[base], cfg)
+    tokens = a.shape[1]
+    d_t = (b - a).reshape(-1, a.shape[-1])  # (nT·T, D)
+    ep_t = table.episode[base].repeat_interleave(tokens)
+    spacing = table.frame[nxt[base]] - table.frame[base]
+    pc = _vectors(table, rep, clean[pert.row], pert.row, cfg)
+    pp = _vectors(table, rep, pert.reps[rep], pert.row, cfg)
+    d_n = (pp - pc).reshape(-1, pc.shape[-1])  # (M·T, D)
+    ep_n = table.episode[pert.row].repeat_interleave(tokens)
+    kind_n = pert.kind.repeat_interleave(tokens)
+    return ChangeVectors(
+        temporal=d_t,
+        temporal_episode=ep_t,
+        nuisance=d_n,
+        nuisance_episode=ep_n,
+        nuisance_kind=kind_n,
+        dim=int(a.shape[-1]),
+        temporal_spacing={"min": int(spacing.min()), "max": int(spacing.max()), "median": int(spacing.median())},
+    )
+
+
+def _feasible_rank(cv: ChangeVectors, splits: Sequence[Split], kinds: int) -> tuple[int, str]:
+    """Largest rank every fit allows, and what limits it."""
+    bound, why = cv.dim, f"dimension D = {cv.dim}"
+    for s in splits:
+        tr_t = torch.isin(cv.temporal_episode, torch.tensor(s.train))
+        tr_n = torch.isin(cv.nuisance_episode, torch.tensor(s.train))
+        te_n = torch.isin(cv.nuisance_episode, torch.tensor(s.test))
+        counts = {
+            "training temporal changes": int(tr_t.sum()),
+            "training perturbation changes": int(tr_n.sum()),
+            "held-out perturbation changes": int(te_n.sum()),
+        }
+        for k in range(kinds):
+            kind = cv.nuisance_kind == k
+            if bool(kind.any()):
+                counts[f"training changes of kind {k}"] = int((tr_n & kind).sum())
+                counts[f"held-out changes of kind {k}"] = int((te_n & kind).sum())
+        for what, c in counts.items():
+            if c < bound:
+                bound, why = c, f"{c} {what} in split {s.index}"
+    return bound, why
+
+
+def _resolve_ranks(cfg: GeometryConfig, feasible: int, why: str) -> tuple[list[int], list[int]]:
+    explicit = cfg.ranks is not None
+    wanted = sorted(set(cfg.ranks if explicit else DEFAULT_RANKS) | {cfg.rank})
+    too_big = [k for k in wanted if k > feasible]
+    if cfg.rank > feasible:
+        raise UserInputError(
+            f"--rank {cfg.rank} is larger than the data allows ({feasible}, limited by {why}); pass --rank <= {feasible}"
+        )
+    if explicit and too_big:
+        raise UserInputError(
+            f"--ranks {','.join(map(str, too_big))} larger than the data allows ({feasible}, limited by {why}); "
+            "drop them or use more episodes"
+        )
+    return [k for k in wanted if k <= feasible], too_big
+
+
+def _stats(values: dict[str, list[float]]) -> dict[str, dict]:
+    # An overlap has no value where its U_N was fitted on all-zero changes.
+    return {k: summarize(v) if v else {"mean": None, "sd": None, "n": 0} for k, v in values.items()}
+
+
+def _fit(x: torch.Tensor, k: int) -> torch.Tensor:
+    return top_singular_subspace(x, k)[0]
+
+
+def _evaluate(
+    u_t: torch.Tensor,
+    d_n_train: torch.Tensor,
+    d_n_test: torch.Tensor,
+    randoms: torch.Tensor,
+    ranks: list[int],
+) -> tuple[dict[str, dict[int, list[float]]], int]:
+    """All statistics of one split (or one kind within it), per rank, given U_T."""
+    r_max = max(ranks)
+    energy, pooled, skipped = energy_sweep(d_n_test, u_t, ranks)
+    out: dict[str, dict[int, list[float]]] = {key: {k: [] for k in ranks} for key in STAT_KEYS}
+    # All-zero changes have no leading directions: the overlaps they would define are left out.
+    u_n = _fit(d_n_train, r_max) if bool(d_n_train.any()) else None
+    if u_n is not None:
+        for k, v in overlap_sweep(u_n, u_t, ranks).items():
+            out["overlap"][k].append(v)
+    if bool(d_n_test.any()):
+        for k, v in overlap_sweep(_fit(d_n_test, r_max), u_t, ranks).items():
+            out["overlap_heldout"][k].append(v)
+    for k in ranks:
+        out["energy"][k].append(energy[k])
+        out["energy_pooled"][k].append(pooled[k])
+    for u_r in randoms:
+        if u_n is not None:
+            for k, v in overlap_sweep(u_n, u_r, ranks).items():
+                out["random_overlap"][k].append(v)
+        e_r, _, _ = energy_sweep(d_n_test, u_r, ranks)
+        for k in ranks:
+            out["random_energy"][k].append(e_r[k])
+    return out, skipped
+
+
+def _merge(acc: dict[str, dict[int, list[float]]], new: dict[str, dict[int, list[float]]]) -> None:
+    for key, per_rank in new.items():
+        for k, vals in per_rank.items():
+            acc.setdefault(key, {}).setdefault(k, []).extend(vals)
+
+
+def _block(acc: dict[str, dict[int, list[float]]], k: int, dim: int) -> dict[str, Any]:
+    out: dict[str, Any] = {"rank": k}
+    out.update(_stats({key: acc[key][k] for key in STAT_KEYS}))
+    out["random_expectation"] = k / dim
+    return out
+
+
+def geometry(table: RepresentationTable, rep: str = "z", cfg: GeometryConfig = GeometryConfig()) -> dict[str, Any]:
+    """The geometry result of one representation (``results.<rep>`` of the JSON).
+
+    Returns:
+        A JSON-able dict: the main rank's statistics at the top level (each
+        ``{"mean", "sd", "n"}``), ``per_perturbation``, ``sweep``, ``dropped_ranks``,
+        ``energy_skipped``, vector counts and the frame spacing of δ_T.
+    """
+    cv = change_vectors(table, rep, cfg)
+    pert = table.require_perturbed(rep)
+    splits = episode_splits(
+        episode_tasks(table.episode, table.task), cfg.n_splits, cfg.test_fraction, cfg.seed
+    )
+    feasible, why = _feasible_rank(cv, splits, len(pert.names))
+    ranks, dropped = _resolve_ranks(cfg, feasible, why)
+    r_max = max(ranks)
+    randoms = haar_subspaces(cv.dim, r_max, cfg.random_draws, cfg.seed)
+    logger.info("geometry of %s: %d temporal / %d perturbation vectors of D=%d, ranks %s",
+                rep, cv.temporal.shape[0], cv.nuisance.shape[0], cv.dim, ranks)
+    overall: dict[str, dict[int, list[float]]] = {}
+    per_kind: dict[int, dict[str, dict[int, list[float]]]] = {}
+    skipped_total = 0
+    per_split = []
+    for s in splits:
+        tr_t = torch.isin(cv.temporal_episode, torch.tensor(s.train))
+        tr_n = torch.isin(cv.nuisance_episode, torch.tensor(s.train))
+        te_n = torch.isin(cv.nuisance_episode, torch.tensor(s.test))
+        u_t = _fit(cv.temporal[tr_t], r_max)
+        res, skipped = _evaluate(u_t, cv.nuisance[tr_n], cv.nuisance[te_n], randoms, ranks)
+        skipped_total += skipped
+        _merge(overall, res)
+        per_split.append({"split": s.index, "seed": s.seed, "test_episodes": list(s.test),
+                          "overlap": res["overlap"][cfg.rank][0], "energy": res["energy"][cfg.rank][0]})
+        for k in range(len(pert.names)):
+            kind = cv.nuisance_kind == k
+            if not bool(kind.any()):
+                continue
+            kres, _ = _evaluate(u_t, cv.nuisance[tr_n & kind], cv.nuisance[te_n & kind], randoms, ranks)
+            _merge(per_kind.setdefault(k, {}), kres)
+    result = _block(overall, cfg.rank, cv.dim)
+    result.update(
+        {
+            "space": cfg.space,
+            "unit": cfg.unit,
+            "dim": cv.dim,
+            "energy_skipped": skipped_total,
+            "vectors": {"temporal": int(cv.temporal.shape[0]), "perturbation": int(cv.nuisance.shape[0])},
+            "temporal_spacing": cv.temporal_spacing,
+            "per_perturbation": {pert.names[k]: _block(acc, cfg.rank, cv.dim) for k, acc in sorted(per_kind.items())},
+            "sweep": [_block(overall, k, cv.dim) for k in ranks],
+            "dropped_ranks": dropped,
+            "feasible_rank": feasible,
+            "splits": per_split,
+        }
+    )
+    return result
+
+
+def surgery_bases(table: RepresentationTable, rep: str = "z", cfg: GeometryConfig = GeometryConfig()) -> dict[str, torch.Tensor]:
+    """Bases for surgery, fitted on every episode of the input (channel space only).
+
+    Returns:
+        ``mean`` [d] (mean clean vector over tokens and sampled states) and
+        ``nuisance_basis``, ``temporal_basis``, ``random_basis`` (the first seeded
+        draw), each float32 [d, R] with orthonormal columns, R the largest swept rank.
+    """
+    if cfg.space != "channel":
+        raise UserInputError("--export-bases works in the channel space only (the layout surgery applies); drop --space flat")
+    cv = change_vectors(table, rep, cfg)
+    ranks = sorted(set(cfg.ranks if cfg.ranks is not None else DEFAULT_RANKS) | {cfg.rank})
+    feasible = min(cv.dim, cv.temporal.shape[0], cv.nuisance.shape[0])
+    if cfg.rank > feasible or (cfg.ranks is not None and max(ranks) > feasible):
+        raise UserInputError(f"bases of rank {max(ranks)} need more data (at most {feasible}); pass smaller --ranks")
+    r_max = max(k for k in ranks if k <= feasible)
+    sampled = torch.unique(table.require_perturbed(rep).row)
+    mean = rep_tokens(rep, table.reps[rep][sampled]).to(torch.float64).mean(dim=(0, 1))  # (d,)
+    return {
+        "mean": mean.to(torch.float32),
+        "nuisance_basis": _fit(cv.nuisance, r_max).to(torch.float32),
+        "temporal_basis": _fit(cv.temporal, r_max).to(torch.float32),
+        "random_basis": haar_subspaces(cv.dim, r_max, 1, cfg.seed)[0].to(torch.float32),
+    }

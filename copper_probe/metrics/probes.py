@@ -1,0 +1,296 @@
+"""Linear probes on episode-level splits (PROTOCOL.md sections 6 and 8).
+
+* Action probe: ridge regression from a representation at the sampled clean
+  frames to the flattened action chunk. Features are standardised with training
+  statistics; the strength comes from ``logspace(-3, 6, 19)`` by 5-fold
+  cross-validation grouped by episode inside the training episodes (total
+  squared error); R² on held-out episodes per output dimension (uniform mean)
+  and variance-weighted.
+* Nuisance probe: multinomial logistic regression (L2) from the representation of
+  a clean or perturbed view to its perturbation identity (clean + each kind); the
+  strength is chosen the same way on log-loss; balanced accuracy on held-out
+  episodes.
+
+Both work in the eigenbasis of the standardised training features: with
+D <= n that is the primal eigenbasis of XᵀX, with D > n the dual (kernel) form,
+whose n-dimensional coordinates span the training rows. An L2-regularised linear
+model's solution lies in that row span, so the reduction is exact, and in it the
+ridge path for all strengths costs one eigendecomposition.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from collections.abc import Sequence
+from typing import Any
+
+import torch
+
+from copper_probe.errors import UserInputError
+from copper_probe.io.table import RepresentationTable, flatten_rep
+from copper_probe.metrics.splits import episode_splits, episode_tasks, grouped_folds
+from copper_probe.metrics.stats import summarize
+
+logger = logging.getLogger(__name__)
+
+DEFAULT_ALPHAS: tuple[float, ...] = tuple(float(a) for a in torch.logspace(-3, 6, 19, dtype=torch.float64))
+
+
+@dataclasses.dataclass(frozen=True)
+class ProbeConfig:
+    """Probe settings; defaults are PROTOCOL.md's."""
+
+    n_splits: int = 5  # episode-level splits (shared with geometry)
+    test_fraction: float = 0.2  # share of each task's episodes held out
+    seed: int = 0  # split j uses seed + j; its CV folds use the same seed
+    alphas: tuple[float, ...] = DEFAULT_ALPHAS  # L2 strengths searched
+    cv_folds: int = 5  # grouped folds inside the training episodes
+    max_iter: int = 100  # L-BFGS iterations per logistic fit
+
+    def __post_init__(self) -> None:
+        if not self.alphas or any(not a > 0 for a in self.alphas):
+            raise UserInputError(f"probe strengths must be positive, got {list(self.alphas)}")
+        if self.cv_folds < 2:
+            raise UserInputError(f"cross-validation needs >= 2 folds, got {self.cv_folds}")
+        if self.max_iter < 1:
+            raise UserInputError(f"max_iter must be >= 1, got {self.max_iter}")
+
+
+def parse_rep(rep: str) -> list[str]:
+    """``"z+v"`` -> ``["z", "v"]``."""
+    parts = [p.strip() for p in rep.split("+")]
+    if not all(parts) or len(set(parts)) != len(parts):
+        raise UserInputError(f"--rep '{rep}' is not a representation or a '+'-joined list of distinct ones (e.g. z+v)")
+    return parts
+
+
+def probe_features(table: RepresentationTable, rep: str, perturbed: bool) -> torch.Tensor:
+    """Flattened (and, for ``a+b``, concatenated) features: clean [N, D] or perturbed [M, D]."""
+    parts = parse_rep(rep)
+    if perturbed:
+        p = None
+        for r in parts:
+            p = table.require_perturbed(r)
+        assert p is not None
+        return torch.cat([flatten_rep(r, p.reps[r]) for r in parts], dim=1)
+    return torch.cat([flatten_rep(r, table.require_rep(r)) for r in parts], dim=1)
+
+
+def standardize(x_train: torch.Tensor, *others: torch.Tensor) -> list[torch.Tensor]:
+    """(x − mean) / sd with training statistics (sd with ddof 0), in float64.
+
+    A feature constant on the training rows has sd 0; it is centred only (its sd set
+    to 1), since it carries nothing a linear model could use.
+    """
+    x64 = x_train.to(torch.float64)
+    mu = x64.mean(dim=0)
+    sd = x64.std(dim=0, correction=0)
+    sd = torch.where(sd > 0, sd, torch.ones_like(sd))
+    return [(x.to(torch.float64) - mu) / sd for x in (x_train, *others)]
+
+
+def eigen_coordinates(x_train: torch.Tensor, *others: torch.Tensor) -> tuple[torch.Tensor, list[torch.Tensor]]:
+    """Coordinates in the eigenbasis of XᵀX restricted to its non-null part.
+
+    Args:
+        x_train: float64 [n, D] standardised training features.
+        others: float64 [m, D] features to map the same way.
+
+    Returns:
+        (eigenvalues λ [r], [x_train coords [n, r], *other coords]); the training
+        coordinates satisfy Zᵀ Z = diag(λ).
+    """
+    n, d = x_train.shape
+    if d <= n:
+        lam, q = torch.linalg.eigh(x_train.T @ x_train)  # (D,), (D, D)
+        keep = lam > lam.max().clamp_min(0) * 1e-12
+        q, lam = q[:, keep], lam[keep]
+        return lam, [x @ q for x in (x_train, *others)]
+    lam, v = torch.linalg.eigh(x_train @ x_train.T)  # dual: (n,), (n, n)
+    keep = lam > lam.max().clamp_min(0) * 1e-12
+    v, lam = v[:, keep], lam[keep]
+    scale = v / lam.sqrt()  # (n, r)
+    # Z = X Xᵀ V / sqrt(λ): the kernel against the training rows, never a D × r basis.
+    return lam, [(x @ x_train.T) @ scale for x in (x_train, *others)]
+
+
+def ridge_path(x_train: torch.Tensor, y_train: torch.Tensor, x_test: torch.Tensor, alphas: Sequence[float]) -> torch.Tensor:
+    """Ridge predictions for every strength.
+
+    Args:
+        x_train: float [n, D]; y_train: float [n, O]; x_test: float [m, D].
+        alphas: strengths α of the penalty α·||W||² on standardised features.
+
+    Returns:
+        float64 [len(alphas), m, O] predictions (intercept = training mean of y).
+    """
+    xs_tr, xs_te = standardize(x_train, x_test)
+    lam, (z_tr, z_te) = eigen_coordinates(xs_tr, xs_te)
+    y64 = y_train.to(torch.float64)
+    ym = y64.mean(dim=0)
+    zy = z_tr.T @ (y64 - ym)  # (r, O)
+    a = torch.tensor(list(alphas), dtype=torch.float64)
+    coef = zy.unsqueeze(0) / (lam.unsqueeze(0) + a.unsqueeze(1)).unsqueeze(2)  # (A, r, O)
+    return z_te.unsqueeze(0) @ coef + ym  # (A, m, O)
+
+
+def r2_scores(y: torch.Tensor, pred: torch.Tensor) -> tuple[float, float, int]:
+    """(uniform R², variance-weighted R², number of constant output dims excluded).
+
+    R² per output dimension is 1 − SS_res/SS_tot against the held-out mean; a
+    dimension that is constant on the held-out rows has no R² and is excluded.
+    """
+    y64 = y.to(torch.float64)
+    ss_res = ((y64 - pred) ** 2).sum(dim=0)
+    ss_tot = ((y64 - y64.mean(dim=0)) ** 2).sum(dim=0)
+    ok = ss_tot > 0
+    if not bool(ok.any()):
+        raise UserInputError("every action dimension is constant on the held-out episodes; R² is undefined")
+    uniform = float((1 - ss_res[ok] / ss_tot[ok]).mean())
+    weighted = float(1 - ss_res[ok].sum() / ss_tot[ok].sum())
+    return uniform, weighted, int((~ok).sum())
+
+
+def _rows_of(episode: torch.Tensor, eps: Sequence[int]) -> torch.Tensor:
+    return torch.isin(episode, torch.tensor(list(eps), dtype=torch.int64))
+
+
+def action_probe(table: RepresentationTable, rep: str = "z", cfg: ProbeConfig = ProbeConfig()) -> dict[str, Any]:
+    """``results.<rep>`` of ``probe --target action``: ``r2``, ``r2_variance_weighted`` and per-split detail.
+
+    Rows are the sampled clean frames (those with perturbed views) when the input
+    has perturbed views, else every clean row.
+    """
+    if table.action is None:
+        raise UserInputError(
+            f"{table.source.get('path', 'the input')} has no 'action' [N, H, A]; the action probe needs the action chunk of each row"
+        )
+    x_all = probe_features(table, rep, perturbed=False)
+    if table.perturbed is not None and table.perturbed.count:
+        rows = torch.unique(table.perturbed.row)
+        which = "sampled"
+    else:
+        rows = torch.arange(table.num_rows)
+        which = "all"
+    x = x_all[rows]
+    y = table.action[rows].reshape(rows.numel(), -1)
+    episode = table.episode[rows]
+    tasks = episode_tasks(episode, None if table.task is None else table.task[rows])
+    splits = episode_splits(tasks, cfg.n_splits, cfg.test_fraction, cfg.seed)
+    r2u, r2w, detail = [], [], []
+    for s in splits:
+        tr = _rows_of(episode, s.train)
+        te = _rows_of(episode, s.test)
+        sse = torch.zeros(len(cfg.alphas), dtype=torch.float64)
+        for fold in grouped_folds(s.train, cfg.cv_folds, s.seed):
+            val = tr & _rows_of(episode, fold)
+            fit = tr & ~val
+            pred = ridge_path(x[fit], y[fit], x[val], cfg.alphas)
+            sse += ((pred - y[val].to(torch.float64)) ** 2).sum(dim=(1, 2))
+        best = int(torch.argmin(sse))
+        pred = ridge_path(x[tr], y[tr], x[te], [cfg.alphas[best]])[0]
+        u, w, excluded = r2_scores(y[te], pred)
+        r2u.append(u)
+        r2w.append(w)
+        detail.append({"split": s.index, "alpha": cfg.alphas[best], "r2": u, "r2_variance_weighted": w,
+                       "train_rows": int(tr.sum()), "test_rows": int(te.sum()), "constant_dims_excluded": excluded})
+    return {
+        "r2": summarize(r2u),
+        "r2_variance_weighted": summarize(r2w),
+        "rows": which,
+        "features": int(x.shape[1]),
+        "outputs": int(y.shape[1]),
+        "form": "dual" if x.shape[1] > int(min(d["train_rows"] for d in detail)) else "primal",
+        "splits": detail,
+    }
+
+
+def _logistic_fit(
+    z: torch.Tensor, y: torch.Tensor, n_classes: int, alpha: float, max_iter: int,
+    init: tuple[torch.Tensor, torch.Tensor] | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Minimise Σ_i CE(z_i W + b, y_i) + α/2 ||W||² (intercept unpenalised) by L-BFGS in float64.
+
+    The gradient is written out (softmax minus one-hot) rather than taken by autograd,
+    which costs several times more on these small problems.
+    """
+    n, r = z.shape
+    w = torch.zeros(r, n_classes, dtype=torch.float64) if init is None else init[0].clone()
+    b = torch.zeros(n_classes, dtype=torch.float64) if init is None else init[1].clone()
+    onehot = torch.nn.functional.one_hot(y, n_classes).to(torch.float64)
+    opt = torch.optim.LBFGS([w, b], lr=1.0, max_iter=max_iter, history_size=20,
+                            tolerance_grad=1e-6, tolerance_change=1e-9, line_search_fn="strong_wolfe")
+
+    def closure() -> torch.Tensor:
+        logp = torch.log_softmax(z @ w + b, dim=1)  # (n, C)
+        # Dividing by n keeps the scale of the objective independent of the row count.
+        loss = (-(onehot * logp).sum() + 0.5 * alpha * (w * w).sum()) / n
+        resid = (logp.exp() - onehot) / n  # (n, C)
+        w.grad = z.T @ resid + (alpha / n) * w
+        b.grad = resid.sum(dim=0)
+        return loss
+
+    opt.step(closure)
+    return w, b
+
+
+def _logistic_path(
+    x_tr: torch.Tensor, y_tr: torch.Tensor, x_te: torch.Tensor, n_classes: int, alphas: Sequence[float], max_iter: int
+) -> list[torch.Tensor]:
+    """Log-probabilities [m, C] on x_te for each strength (fitted strongest first, warm-started)."""
+    xs_tr, xs_te = standardize(x_tr, x_te)
+    _, (z_tr, z_te) = eigen_coordinates(xs_tr, xs_te)
+    out: dict[int, torch.Tensor] = {}
+    init = None
+    for i in sorted(range(len(alphas)), key=lambda i: -alphas[i]):
+        init = _logistic_fit(z_tr, y_tr, n_classes, alphas[i], max_iter, init)
+        out[i] = torch.log_softmax(z_te @ init[0] + init[1], dim=1)
+    return [out[i] for i in range(len(alphas))]
+
+
+def balanced_accuracy(y: torch.Tensor, pred: torch.Tensor) -> float:
+    """Mean per-class recall over the classes present in ``y``."""
+    recalls = [float((pred[y == c] == c).to(torch.float64).mean()) for c in torch.unique(y).tolist()]
+    return sum(recalls) / len(recalls)
+
+
+def nuisance_probe(table: RepresentationTable, rep: str = "z", cfg: ProbeConfig = ProbeConfig()) -> dict[str, Any]:
+    """``results.<rep>`` of ``probe --target perturbation``: ``balanced_accuracy`` and per-split detail.
+
+    Classes: 0 = clean (the sampled clean rows), 1 + k = perturbation kind k.
+    """
+    pert = None
+    for r in parse_rep(rep):
+        pert = table.require_perturbed(r)
+    assert pert is not None
+    clean_rows = torch.unique(pert.row)
+    x = torch.cat([probe_features(table, rep, perturbed=False)[clean_rows], probe_features(table, rep, perturbed=True)])
+    y = torch.cat([torch.zeros(clean_rows.numel(), dtype=torch.int64), pert.kind + 1])
+    episode = torch.cat([table.episode[clean_rows], table.episode[pert.row]])
+    n_classes = len(pert.names) + 1
+    task = None if table.task is None else torch.cat([table.task[clean_rows], table.task[pert.row]])
+    splits = episode_splits(episode_tasks(episode, task), cfg.n_splits, cfg.test_fraction, cfg.seed)
+    accs, detail = [], []
+    for s in splits:
+        tr = _rows_of(episode, s.train)
+        te = _rows_of(episode, s.test)
+        loss = torch.zeros(len(cfg.alphas), dtype=torch.float64)
+        for fold in grouped_folds(s.train, cfg.cv_folds, s.seed):
+            val = tr & _rows_of(episode, fold)
+            fit = tr & ~val
+            for i, logp in enumerate(_logistic_path(x[fit], y[fit], x[val], n_classes, cfg.alphas, cfg.max_iter)):
+                loss[i] += -logp[torch.arange(int(val.sum())), y[val]].sum()
+        best = int(torch.argmin(loss))
+        logp = _logistic_path(x[tr], y[tr], x[te], n_classes, [cfg.alphas[best]], cfg.max_iter)[0]
+        acc = balanced_accuracy(y[te], logp.argmax(dim=1))
+        accs.append(acc)
+        detail.append({"split": s.index, "alpha": cfg.alphas[best], "balanced_accuracy": acc,
+                       "train_rows": int(tr.sum()), "test_rows": int(te.sum())})
+    return {
+        "balanced_accuracy": summarize(accs),
+        "classes": ["clean", *pert.names],
+        "chance": 1.0 / n_classes,
+        "features": int(x.shape[1]),
+        "splits": detail,
+    }

@@ -1,0 +1,130 @@
+import numpy as np
+import pytest
+import torch
+
+from copper_probe.errors import UserInputError
+from copper_probe.io.table import PerturbedViews, RepresentationTable, validate_table
+from copper_probe.metrics.probes import (
+    ProbeConfig,
+    action_probe,
+    balanced_accuracy,
+    nuisance_probe,
+    parse_rep,
+    r2_scores,
+    ridge_path,
+)
+
+FAST = ProbeConfig(n_splits=2, alphas=(1e-3, 1e-1, 10.0, 1e3), max_iter=50)
+
+
+def test_ridge_path_equals_direct_solve_in_primal_and_dual_forms():
+    g = torch.Generator().manual_seed(0)
+    for n, d in ((40, 6), (8, 30)):  # D <= n and D > n (kernel form)
+        x = torch.randn(n, d, generator=g, dtype=torch.float64)
+        y = torch.randn(n, 2, generator=g, dtype=torch.float64)
+        xt = torch.randn(5, d, generator=g, dtype=torch.float64)
+        pred = ridge_path(x, y, xt, [0.5, 7.0])
+        xn, yn, xtn = x.numpy(), y.numpy(), xt.numpy()
+        mu, sd = xn.mean(0), xn.std(0)
+        xs, xts = (xn - mu) / sd, (xtn - mu) / sd
+        for i, a in enumerate((0.5, 7.0)):
+            w = np.linalg.solve(xs.T @ xs + a * np.eye(d), xs.T @ (yn - yn.mean(0)))
+            ref = xts @ w + yn.mean(0)
+            assert np.abs(pred[i].numpy() - ref).max() < 1e-9
+
+
+def test_r2_scores_closed_form():
+    y = torch.tensor([[0.0, 1.0, 5.0], [2.0, 3.0, 5.0]])
+    pred = torch.tensor([[0.0, 2.0, 5.0], [2.0, 2.0, 5.0]])
+    u, w, excluded = r2_scores(y, pred)
+    # dim 0 perfect (R² 1); dim 1: SS_res 2, SS_tot 2 (R² 0); dim 2 constant (excluded).
+    assert (u, w, excluded) == (pytest.approx(0.5), pytest.approx(1 - 2 / 4), 1)
+    with pytest.raises(UserInputError, match="every action dimension is constant"):
+        r2_scores(torch.ones(3, 2), torch.ones(3, 2))
+
+
+def _linear_table(noise: float, n_eps: int = 12, frames: int = 40, d: int = 5) -> RepresentationTable:
+    g = torch.Generator().manual_seed(1)
+    n = n_eps * frames
+    z = torch.randn(n, 1, d, generator=g, dtype=torch.float64)
+    b = torch.randn(d, 2 * 2, generator=g, dtype=torch.float64)
+    signal = z.reshape(n, d) @ b
+    y = signal + noise * torch.randn(n, 4, generator=g, dtype=torch.float64)
+    return validate_table(RepresentationTable(
+        reps={"z": z}, episode=torch.arange(n_eps).repeat_interleave(frames), frame=torch.arange(frames).repeat(n_eps),
+        action=y.reshape(n, 2, 2),
+    )), signal
+
+
+def test_ridge_probe_recovers_known_r2_on_linear_data():
+    noise = 1.0
+    t, signal = _linear_table(noise)
+    r = action_probe(t, "z", FAST)
+    expected = 1 - noise**2 / (signal.var(dim=0) + noise**2)  # per-dimension R² of the true model
+    assert r["rows"] == "all" and r["form"] == "primal"
+    assert r["r2"]["mean"] == pytest.approx(expected.mean().item(), abs=0.05)
+    clean, _ = _linear_table(0.0)
+    assert action_probe(clean, "z", FAST)["r2"]["mean"] > 0.9999
+
+
+def test_ridge_probe_dual_form_when_features_exceed_rows():
+    t, _ = _linear_table(0.1, n_eps=6, frames=5, d=50)
+    r = action_probe(t, "z", FAST)
+    assert r["form"] == "dual"
+    assert -1 < r["r2"]["mean"] <= 1
+
+
+def test_balanced_accuracy_closed_form():
+    y = torch.tensor([0, 0, 0, 0, 1, 1, 2])
+    pred = torch.tensor([0, 0, 0, 1, 1, 1, 0])
+    assert balanced_accuracy(y, pred) == pytest.approx((3 / 4 + 1 + 0) / 3)
+
+
+def _nuisance_table(separable: bool, n_eps: int = 8) -> RepresentationTable:
+    g = torch.Generator().manual_seed(2)
+    rows, ep, fr = [], [], []
+    for e in range(n_eps):
+        for f in range(6):
+            rows.append(torch.randn(1, 4, generator=g, dtype=torch.float64))
+            ep.append(e)
+            fr.append(f)
+    z = torch.stack(rows)
+    p_z, p_row, p_kind = [], [], []
+    for r in range(len(rows)):
+        for k in range(2):
+            shift = torch.zeros(1, 4, dtype=torch.float64)
+            if separable:
+                shift[0, k] = 6.0
+            p_z.append(z[r] + shift + (0 if separable else torch.randn(1, 4, generator=g, dtype=torch.float64)))
+            p_row.append(r)
+            p_kind.append(k)
+    return validate_table(RepresentationTable(
+        reps={"z": z}, episode=torch.tensor(ep), frame=torch.tensor(fr),
+        perturbed=PerturbedViews(reps={"z": torch.stack(p_z)}, row=torch.tensor(p_row), kind=torch.tensor(p_kind), names=("a", "b")),
+    ))
+
+
+def test_nuisance_probe_separable_and_random():
+    sep = nuisance_probe(_nuisance_table(True), "z", FAST)
+    assert sep["balanced_accuracy"]["mean"] == 1.0
+    assert sep["classes"] == ["clean", "a", "b"] and sep["chance"] == pytest.approx(1 / 3)
+    rnd = nuisance_probe(_nuisance_table(False, n_eps=10), "z", FAST)
+    # Labels independent of the features: accuracy near chance (1/3).
+    assert abs(rnd["balanced_accuracy"]["mean"] - 1 / 3) < 0.15
+
+
+def test_probe_errors():
+    t, _ = _linear_table(0.1)
+    no_action = RepresentationTable(reps=t.reps, episode=t.episode, frame=t.frame)
+    with pytest.raises(UserInputError, match="has no 'action'"):
+        action_probe(no_action, "z", FAST)
+    with pytest.raises(UserInputError, match="has no perturbed rows"):
+        nuisance_probe(t, "z", FAST)
+    with pytest.raises(UserInputError, match="'v' is not in"):
+        action_probe(t, "z+v", FAST)
+    with pytest.raises(UserInputError, match="not a representation or a"):
+        parse_rep("z+")
+    with pytest.raises(UserInputError, match="strengths must be positive"):
+        ProbeConfig(alphas=(0.0,))
+    with pytest.raises(UserInputError, match="needs >= 2 folds"):
+        ProbeConfig(cv_folds=1)
