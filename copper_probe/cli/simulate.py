@@ -1,0 +1,86 @@
+"""``copper-probe simulate``: make a LeRobot v3.0 dataset in the MuJoCo tabletop world."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import sys
+
+from copper_probe.errors import UserInputError
+
+# Kept in step with copper_probe.data.sim.scene; repeated here so --help needs no import of it.
+_LAYOUTS = ("robotwin", "libero")
+
+
+def _image_size(text: str) -> tuple[str, int, int]:
+    match = re.fullmatch(r"([A-Za-z_][A-Za-z0-9_]*)=(\d+)x(\d+)", text)
+    if not match:
+        raise UserInputError(f"--image-size: expected CAMERA=HEIGHTxWIDTH such as cam_high=64x80, got {text!r}")
+    return match.group(1), int(match.group(2)), int(match.group(3))
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add the ``simulate`` subcommand."""
+    p = subparsers.add_parser(
+        "simulate",
+        help="make a LeRobot v3.0 dataset of scripted episodes in the MuJoCo tabletop world",
+        description=(
+            "Roll out scripted experts in a small MuJoCo tabletop world (one Cartesian arm with a "
+            "two-finger gripper) and write the episodes as a LeRobot v3.0 dataset. Tasks: "
+            "push_red_left, lift_cube, stack_red_on_blue, touch_green. Deterministic for a seed."
+        ),
+    )
+    p.add_argument("out", metavar="OUT", help="output folder (new or empty, or an old dataset with --overwrite)")
+    p.add_argument("--tasks", nargs="+", required=True, metavar="TASK", help="task names, in episode order")
+    p.add_argument("--episodes-per-task", type=int, required=True, metavar="N", help="episodes of each task (>= 1)")
+    p.add_argument(
+        "--layout",
+        default="robotwin",
+        help=f"camera layout, one of {', '.join(_LAYOUTS)} (default robotwin: cam_high, cam_left_wrist, cam_right_wrist)",
+    )
+    p.add_argument("--seed", type=int, default=0, help="base seed (default 0); recorded in OUT/simulation.json")
+    p.add_argument("--frames", type=int, default=64, metavar="T", help="frames per episode (default 64)")
+    p.add_argument("--fps", type=int, default=10, help="frames per second (default 10)")
+    p.add_argument(
+        "--image-size",
+        action="append",
+        default=[],
+        metavar="CAM=HxW",
+        help="override one camera's image size, e.g. cam_high=128x160 (repeatable)",
+    )
+    p.add_argument("--masks", action="store_true", help="also write segmentation masks to OUT/masks/")
+    storage = p.add_mutually_exclusive_group()
+    storage.add_argument("--video", dest="video", action="store_true", default=True, help="store cameras as mp4 (default)")
+    storage.add_argument("--image", dest="video", action="store_false", help="store cameras as PNG images in the parquet")
+    p.add_argument("--codec", default="h264", choices=("h264", "av1"), help="video codec for --video (default h264)")
+    p.add_argument("--overwrite", action="store_true", help="replace OUT if it already holds a dataset")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Build the configuration, simulate, write, print a one-line summary."""
+    from copper_probe.data.sim.generate import SimulateConfig, write_simulated_dataset
+
+    if args.layout not in _LAYOUTS:
+        raise UserInputError(f"unknown layout {args.layout!r}: expected one of {', '.join(_LAYOUTS)}")
+    config = SimulateConfig(
+        tasks=tuple(args.tasks),
+        episodes_per_task=args.episodes_per_task,
+        layout=args.layout,
+        seed=args.seed,
+        frames=args.frames,
+        fps=args.fps,
+        image_sizes=tuple(_image_size(text) for text in args.image_size),
+        masks=args.masks,
+    )
+    summary = write_simulated_dataset(
+        args.out, config, video=args.video, codec=args.codec, overwrite=args.overwrite, progress=sys.stderr.isatty()
+    )
+    done = sum(ep["expert_success"] for ep in summary["episodes"])
+    print(
+        json.dumps(
+            {"out": str(args.out), "episodes": len(summary["episodes"]), "expert_successes": done, "seed": args.seed}
+        )
+    )
+    return 0

@@ -1,0 +1,269 @@
+"""Roll the scripted experts out and write the episodes as a LeRobot v3.0 dataset.
+
+Episode order is task-major (the tasks as given, then episode 0..N-1 of each). An
+episode's seed is a hash (numpy ``SeedSequence``) of (base seed, the task's index in
+:data:`~copper_probe.data.sim.scene.TASKS`, episode number), so asking for fewer
+tasks or episodes never changes the episodes that remain.
+
+At frame t an episode records the images and state, then the expert's action a_t
+(the targets commanded for frame t+1) and steps the simulator.
+
+Files beside the dataset (inside ``OUT``):
+
+- ``OUT/simulation.json``: the configuration, the toolkit version and, per episode,
+  its index, task, seed and whether the expert succeeded.
+- with masks: ``OUT/masks/info.json`` (class names and cameras) and
+  ``OUT/masks/episode_XXXXXX/<camera>.npz``, one array ``mask`` uint8 [T, H, W] per
+  camera, frame t aligned with frame t of the dataset's video/images.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import shutil
+import tempfile
+import zipfile
+from collections.abc import Iterator
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from copper_probe import __version__
+from copper_probe._atomic import atomic_path, atomic_write_text
+from copper_probe.data.sim.scene import LAYOUT_CAMERAS, TASKS, check_task, make_layout
+from copper_probe.errors import UserInputError
+
+logger = logging.getLogger(__name__)
+
+ROBOT_TYPE = "copper_sim_cartesian_arm"
+
+
+@dataclass(frozen=True)
+class SimulateConfig:
+    """What ``copper-probe simulate`` makes."""
+
+    tasks: tuple[str, ...]  # task names from TASKS, in episode order
+    episodes_per_task: int  # episodes of each task, >= 1
+    layout: str = "robotwin"  # camera layout: "robotwin" (3 views) or "libero" (2 views)
+    seed: int = 0  # base seed; every episode's seed derives from it
+    frames: int = 64  # frames per episode
+    fps: int = 10  # frames per second of the dataset and the control loop
+    image_sizes: tuple[tuple[str, int, int], ...] = field(default=())  # (camera, height, width) overrides
+    masks: bool = False  # also render segmentation masks
+
+    def __post_init__(self) -> None:
+        if not self.tasks:
+            raise UserInputError(f"tasks: expected at least one of {', '.join(TASKS)}, got none")
+        for task in self.tasks:
+            check_task(task)
+        if len(set(self.tasks)) != len(self.tasks):
+            raise UserInputError(f"tasks: expected each task once, got {list(self.tasks)}; remove the repeats")
+        if not isinstance(self.episodes_per_task, int) or self.episodes_per_task < 1:
+            raise UserInputError(
+                f"episodes per task: expected an integer >= 1, got {self.episodes_per_task!r}; pass e.g. --episodes-per-task 10"
+            )
+        if self.layout not in LAYOUT_CAMERAS:
+            raise UserInputError(f"unknown layout {self.layout!r}: expected one of {', '.join(LAYOUT_CAMERAS)}")
+        if not isinstance(self.seed, int) or not 0 <= self.seed < 2**32:
+            raise UserInputError(f"seed: expected an integer from 0 to 2**32-1, got {self.seed!r}")
+        if not isinstance(self.frames, int) or not 2 <= self.frames <= 10_000:
+            raise UserInputError(f"frames: expected an integer from 2 to 10000, got {self.frames!r}")
+        if not isinstance(self.fps, int) or not 1 <= self.fps <= 50:
+            raise UserInputError(f"fps: expected an integer from 1 to 50, got {self.fps!r}")
+        make_layout(self.layout, self.sizes())
+
+    def sizes(self) -> dict[str, tuple[int, int]]:
+        """The image-size overrides as camera -> (height, width)."""
+        return {cam: (h, w) for cam, h, w in self.image_sizes}
+
+
+@dataclass
+class SimulatedEpisode:
+    """One rolled-out episode."""
+
+    episode: dict[str, Any]  # the writer's episode dict: task, observation.images.<cam>, state, action
+    masks: dict[str, np.ndarray] | None  # camera -> uint8 [T, H, W], or None without masks
+    seed: int  # the episode's seed
+    success: bool  # whether the task's goal held at the last frame
+
+
+def episode_seed(seed: int, task: str, episode: int) -> int:
+    """The seed of episode ``episode`` of ``task`` under base seed ``seed`` (a 32-bit hash)."""
+    check_task(task)
+    task_index = list(TASKS).index(task)
+    return int(np.random.SeedSequence([seed, task_index, episode]).generate_state(1)[0])
+
+
+def simulate_episode(
+    task: str,
+    layout: str,
+    seed: int,
+    *,
+    frames: int = 64,
+    fps: int = 10,
+    image_sizes: dict[str, tuple[int, int]] | None = None,
+    masks: bool = False,
+) -> SimulatedEpisode:
+    """Roll out the scripted expert for ``frames`` frames.
+
+    The episode dict holds ``observation.images.<cam>`` uint8 [T, H, W, 3],
+    ``observation.state`` float32 [T, 5], ``action`` float32 [T, 5] and ``task``.
+    """
+    from copper_probe.data.sim.env import make_env
+    from copper_probe.data.sim.expert import expert
+
+    with make_env(task, layout, seed, image_sizes=image_sizes, fps=fps) as env:
+        policy = expert(env)
+        images: dict[str, list[np.ndarray]] = {cam: [] for cam in env.cameras}
+        seg: dict[str, list[np.ndarray]] = {cam: [] for cam in env.cameras}
+        states, actions = [], []
+        for _ in range(frames):
+            for cam, img in env.render().items():
+                images[cam].append(img)
+            if masks:
+                for cam, mask in env.render_masks().items():
+                    seg[cam].append(mask)
+            states.append(env.state())
+            action = policy.act()
+            actions.append(action)
+            env.step(action)
+        episode: dict[str, Any] = {"task": env.instruction}
+        for cam in env.cameras:
+            episode[f"observation.images.{cam}"] = np.stack(images[cam])  # [T, H, W, 3]
+        episode["observation.state"] = np.stack(states)  # [T, 5]
+        episode["action"] = np.stack(actions)  # [T, 5]
+        return SimulatedEpisode(
+            episode=episode,
+            masks={cam: np.stack(seg[cam]) for cam in env.cameras} if masks else None,
+            seed=seed,
+            success=env.success(),
+        )
+
+
+def simulate_episodes(config: SimulateConfig, *, progress: bool = True) -> Iterator[SimulatedEpisode]:
+    """Yield every episode of ``config`` in task-major order, with a progress bar on stderr."""
+    from tqdm import tqdm
+
+    jobs = [(task, i) for task in config.tasks for i in range(config.episodes_per_task)]
+    bar = tqdm(jobs, desc="simulate", unit="episode", disable=not progress)
+    for task, i in bar:
+        bar.set_postfix_str(task)
+        yield simulate_episode(
+            task,
+            config.layout,
+            episode_seed(config.seed, task, i),
+            frames=config.frames,
+            fps=config.fps,
+            image_sizes=config.sizes(),
+            masks=config.masks,
+        )
+
+
+def _check_output(out: Path, overwrite: bool) -> None:
+    if out.exists() and not out.is_dir():
+        raise UserInputError(f"output folder {out}: expected a folder, got a file; pass another path")
+    if out.is_dir() and any(out.iterdir()):
+        if not overwrite:
+            raise UserInputError(
+                f"output folder {out} exists and is not empty: expected a new or empty folder; "
+                "pass --overwrite to replace it or choose another folder"
+            )
+        if not (out / "meta" / "info.json").is_file():
+            raise UserInputError(
+                f"output folder {out} is not a LeRobot dataset (no meta/info.json): --overwrite only replaces "
+                "a dataset; empty it yourself or choose another folder"
+            )
+
+
+def _save_npz(path: Path, **arrays: np.ndarray) -> None:
+    """A compressed .npz that numpy reads, with fixed zip timestamps so reruns give identical bytes."""
+    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED) as archive:
+        for name, array in arrays.items():
+            entry = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
+            entry.compress_type = zipfile.ZIP_DEFLATED
+            with archive.open(entry, "w") as fh:
+                np.lib.format.write_array(fh, np.ascontiguousarray(array), allow_pickle=False)
+
+
+def _write_masks(root: Path, config: SimulateConfig, episodes: list[SimulatedEpisode]) -> None:
+    from copper_probe.data.sim.env import MASK_CLASSES
+
+    info = {
+        "classes": list(MASK_CLASSES),
+        "cameras": list(LAYOUT_CAMERAS[config.layout]),
+        "layout": "masks/episode_{episode_index:06d}/{camera}.npz, array 'mask' uint8 [frames, height, width]",
+    }
+    atomic_write_text(root / "masks" / "info.json", json.dumps(info, indent=2) + "\n")
+    for index, ep in enumerate(episodes):
+        if ep.masks is None:
+            raise RuntimeError(f"episode {index} was simulated without masks")
+        for cam, mask in ep.masks.items():
+            target = root / "masks" / f"episode_{index:06d}" / f"{cam}.npz"
+            with atomic_path(target) as tmp:
+                _save_npz(tmp, mask=mask)
+
+
+def write_simulated_dataset(
+    out: str | Path,
+    config: SimulateConfig,
+    *,
+    video: bool = True,
+    codec: str = "h264",
+    overwrite: bool = False,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Simulate ``config`` and write it to ``out`` as a LeRobot v3.0 dataset.
+
+    Everything is written into a temporary folder beside ``out`` and renamed onto it
+    at the end, so ``out`` never holds a half-written dataset. Returns the summary
+    that is also written to ``out/simulation.json``.
+    """
+    from copper_probe.data.lerobot_write import write_dataset
+
+    out = Path(out)
+    _check_output(out, overwrite)
+    if video:
+        layout = make_layout(config.layout, config.sizes())
+        odd = [f"{cam}={h}x{w}" for cam, (h, w) in zip(layout.cameras, layout.sizes, strict=True) if h % 2 or w % 2]
+        if odd:
+            raise UserInputError(
+                f"video storage needs even image sizes (yuv420p), got {', '.join(odd)}; pass even sizes or --image"
+            )
+    episodes = list(simulate_episodes(config, progress=progress))
+    out.parent.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent))
+    try:
+        root = staging / "dataset"
+        write_dataset(
+            root,
+            [ep.episode for ep in episodes],
+            fps=config.fps,
+            video=video,
+            codec=codec,
+            robot_type=ROBOT_TYPE,
+        )
+        if config.masks:
+            _write_masks(root, config, episodes)
+        summary = {
+            "toolkit_version": __version__,
+            "config": asdict(config),
+            "storage": {"video": video, "codec": codec if video else None},
+            "state_names": ["arm_x", "arm_y", "arm_z", "arm_yaw", "gripper"],
+            "action_names": ["target_x", "target_y", "target_z", "target_yaw", "target_gripper"],
+            "episodes": [
+                {"episode_index": i, "task": ep.episode["task"], "seed": ep.seed, "expert_success": ep.success}
+                for i, ep in enumerate(episodes)
+            ],
+        }
+        atomic_write_text(root / "simulation.json", json.dumps(summary, indent=2) + "\n")
+        if out.exists():
+            shutil.rmtree(out)
+        root.rename(out)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+    successes = sum(ep.success for ep in episodes)
+    logger.info("wrote %d episodes to %s (%d expert successes)", len(episodes), out, successes)
+    return summary
