@@ -22,6 +22,7 @@ from collections.abc import Sequence
 from typing import Any
 
 import torch
+from tqdm import tqdm
 
 from copper_probe.errors import UserInputError
 from copper_probe.io.table import RepresentationTable, flatten_rep, rep_tokens
@@ -255,7 +256,7 @@ def geometry(table: RepresentationTable, rep: str = "z", cfg: GeometryConfig = G
     per_kind: dict[int, dict[str, dict[int, list[float]]]] = {}
     skipped_total = 0
     per_split = []
-    for s in splits:
+    for s in tqdm(splits, desc=f"geometry {rep}", unit="split", disable=None, leave=False):
         tr_t = torch.isin(cv.temporal_episode, torch.tensor(s.train))
         tr_n = torch.isin(cv.nuisance_episode, torch.tensor(s.train))
         te_n = torch.isin(cv.nuisance_episode, torch.tensor(s.test))
