@@ -28,6 +28,9 @@ COMMAND_MODULES: tuple[str, ...] = (
     "copper_probe.cli.dataset",
     "copper_probe.cli.simulate",
     "copper_probe.cli.models",
+    "copper_probe.cli.extract",
+    "copper_probe.cli.viz",
+    "copper_probe.cli.report",
 )
 
 

@@ -43,8 +43,20 @@ PREFACE = (
 )
 
 
-def run_demo(out: str | os.PathLike[str], seed: int = 0, show_progress: bool = True) -> dict[str, Any]:
+def run_demo(
+    out: str | os.PathLike[str],
+    seed: int = 0,
+    episodes_per_task: int = 5,
+    frames: int = 48,
+    show_progress: bool = True,
+) -> dict[str, Any]:
     """Write feature files, result documents and ``report.md`` under ``out``.
+
+    Args:
+        out: output folder.
+        seed: seed of the synthetic data, the splits and the random baseline.
+        episodes_per_task: episodes in each of the four tasks.
+        frames: frames per episode.
 
     Returns:
         ``{"report": path, "documents": {variant: {command: path}}, "features": {variant: path}}``.
@@ -54,11 +66,13 @@ def run_demo(out: str | os.PathLike[str], seed: int = 0, show_progress: bool = T
     docs: dict[str, dict[str, dict]] = {}
     paths: dict[str, dict[str, str]] = {}
     features: dict[str, str] = {}
+    specs: dict[str, SyntheticSpec] = {}
     bar = tqdm(steps, desc="demo", unit="step", disable=not show_progress)
     for variant, command in bar:
         bar.set_postfix_str(f"{variant}/{command}")
         if variant not in features:
-            spec = SyntheticSpec(variant=variant, seed=seed)
+            spec = specs[variant] = SyntheticSpec(
+                variant=variant, seed=seed, episodes_per_task=episodes_per_task, frames=frames)
             path = save_feature_file(synthetic_table(spec), root / "features" / f"{variant}.npz")
             features[variant] = str(path)
             logger.info("wrote %s (%s)", path, dataclasses.asdict(spec))
@@ -73,7 +87,7 @@ def run_demo(out: str | os.PathLike[str], seed: int = 0, show_progress: bool = T
             doc = probe_document(table, "action", ProbeConfig(seed=seed))
         else:
             doc = probe_document(table, "perturbation", ProbeConfig(seed=seed), reps=["z", "v"])
-        doc["synthetic"] = dataclasses.asdict(SyntheticSpec(variant=variant, seed=seed))
+        doc["synthetic"] = dataclasses.asdict(specs[variant])
         dest = root / variant / f"{command}.json"
         write_json(doc, dest)
         docs.setdefault(variant, {})[command] = doc

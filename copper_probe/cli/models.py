@@ -1,0 +1,105 @@
+"""``copper-probe inspect | init | convert | verify``: the bundled model's checkpoints."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from typing import Any
+
+_DTYPES = ("float32", "bfloat16", "float16")
+
+
+def register(subparsers: Any) -> None:
+    """Add the model subcommands."""
+    p = subparsers.add_parser("inspect", help="show what a policy checkpoint (or a preset) holds")
+    p.add_argument("checkpoint", nargs="?", help="policy.pt or a toolkit checkpoint folder")
+    p.add_argument("--preset", help="preset name (alone: the preset built on the meta device)")
+    p.add_argument("--variant", help="override the variant (full, no_future, no_vision, ...)")
+    p.add_argument("--json", action="store_true", help="print JSON instead of text")
+    p.set_defaults(func=_inspect)
+
+    p = subparsers.add_parser("init", help="write a randomly initialised (untrained) toolkit checkpoint")
+    p.add_argument("out", help="output folder")
+    p.add_argument("--preset", required=True, help="libero, robotwin, realrobot, tiny-libero or tiny-robotwin")
+    p.add_argument("--seed", type=int, default=0, help="seed of the random init (recorded in config.json)")
+    p.add_argument("--dataset", help="LeRobot dataset root: take cameras and sizes from it (tiny presets)")
+    p.add_argument("--variant", help="ablation variant")
+    p.add_argument("--dtype", choices=_DTYPES, default="float32", help="stored dtype")
+    p.set_defaults(func=_init)
+
+    p = subparsers.add_parser("convert", help="policy.pt -> toolkit folder, or toolkit folder -> policy.pt")
+    p.add_argument("src", help="policy.pt file or toolkit folder")
+    p.add_argument("dst", help="toolkit folder or .pt file to write")
+    p.add_argument("--preset", help="preset of a released checkpoint (default: from its config)")
+    p.set_defaults(func=_convert)
+
+    p = subparsers.add_parser("verify", help="compare with the released code on the same weights")
+    p.add_argument("checkpoint", help="policy.pt or a toolkit checkpoint folder")
+    p.add_argument("--reference", required=True, help="root of a Copper-Policy checkout (the released code)")
+    p.add_argument("--preset", help="preset of a released checkpoint")
+    p.add_argument("--seed", type=int, default=0, help="seed of the random inputs")
+    p.add_argument("--json", action="store_true", help="print JSON")
+    p.set_defaults(func=_verify)
+
+
+def _inspect(args: argparse.Namespace) -> int:
+    from copper_probe.models.checkpoint import inspect_checkpoint
+
+    info = inspect_checkpoint(args.checkpoint, args.preset, args.variant)
+    if args.json:
+        print(json.dumps(info, indent=2, sort_keys=True))
+        return 0
+    print(f"source:        {info['source'] or '(preset on the meta device)'}  [{info['format']}]")
+    print(f"preset:        {info['preset']}   variant: {info['variant']}   untrained: {info['untrained']}")
+    print(f"dtype:         {info['dtype']}  {info['dtypes']}")
+    print(f"parameters:    {info['parameters']['total']:,} (+ {info['buffers']:,} buffer elements, "
+          f"{info['tensors']} tensors)")  # fmt: skip
+    for part, n in info["parameters"]["per_part"].items():
+        print(f"  {part:<30} {n:>15,}")
+    print(f"K = {info['K']}   |v_t| = {info['v_tokens']}   N_f = {info['N_f']}   "
+          f"horizon = {info['action_horizon']}   token budget = {info['token_budget']}")  # fmt: skip
+    print(f"canvas:        {info['canvas'][0]}x{info['canvas'][1]} patches")
+    for v in info["views"]:
+        print(f"  view {v['key']}: {v['height']}x{v['width']} px, grid {v['grid'][0]}x{v['grid'][1]}, "
+              f"origin {tuple(v['origin'])}")  # fmt: skip
+    print(f"key check:     {info['key_check']}")
+    missing = info["extraction"]["missing_parts"]
+    print(f"extraction:    {'missing ' + ', '.join(missing) if missing else 'all parts present'}")
+    for item in info["extraction"]["external"]:
+        where = (f"found at {item['found']}" if item["found"]
+                 else f"not found (the release keeps it at {item['release_path']})")  # fmt: skip
+        print(f"  also needs the {item['what']}: {where}")
+    return 0
+
+
+def _init(args: argparse.Namespace) -> int:
+    import torch
+
+    from copper_probe.models.checkpoint import init_checkpoint
+
+    out = init_checkpoint(args.preset, args.out, seed=args.seed, dataset=args.dataset, variant=args.variant,
+                          dtype=getattr(torch, args.dtype))  # fmt: skip
+    print(f"wrote untrained {args.preset} checkpoint (seed {args.seed}) to {out}")
+    return 0
+
+
+def _convert(args: argparse.Namespace) -> int:
+    from copper_probe.models.checkpoint import checkpoint_hash, convert, read_checkpoint, resolve_config
+
+    preset = resolve_config(read_checkpoint(args.src), args.preset).preset
+    out = convert(args.src, args.dst, preset=args.preset)
+    # The written file is hashed as read back, under the source's preset.
+    print(f"wrote {out} ({checkpoint_hash(out, preset=preset)})")
+    return 0
+
+
+def _verify(args: argparse.Namespace) -> int:
+    from copper_probe.models.checkpoint import verify_against_reference
+
+    result = verify_against_reference(args.checkpoint, args.reference, preset=args.preset, seed=args.seed)
+    if args.json:
+        print(json.dumps(result, indent=2, sort_keys=True))
+    else:
+        for key, value in result.items():
+            print(f"{key}: {value}")
+    return 0
