@@ -208,7 +208,12 @@ def load_export(root: str | os.PathLike[str], *, verify: bool = True) -> Represe
             )
         arrays, meta = _read_safetensors(path)
         if "perturbed.names" in meta:
-            names = meta["perturbed.names"] if names is None else names
+            if names is not None and meta["perturbed.names"] != names:
+                raise UserInputError(
+                    f"{root}: shard {entry['file']} names perturbations {meta['perturbed.names']!r}, an earlier "
+                    f"shard {names!r}; every shard of an export must use the same perturbation list"
+                )
+            names = meta["perturbed.names"]
         parts.append(arrays)
     if not parts:
         raise UserInputError(f"{root}: the export lists no shards; rerun the extraction")

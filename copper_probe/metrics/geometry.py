@@ -264,8 +264,9 @@ def geometry(table: RepresentationTable, rep: str = "z", cfg: GeometryConfig = G
         res, skipped = _evaluate(u_t, cv.nuisance[tr_n], cv.nuisance[te_n], randoms, ranks)
         skipped_total += skipped
         _merge(overall, res)
+        main_overlap = res["overlap"][cfg.rank]
         per_split.append({"split": s.index, "seed": s.seed, "test_episodes": list(s.test),
-                          "overlap": res["overlap"][cfg.rank][0], "energy": res["energy"][cfg.rank][0]})
+                          "overlap": main_overlap[0] if main_overlap else None, "energy": res["energy"][cfg.rank][0]})
         for k in range(len(pert.names)):
             kind = cv.nuisance_kind == k
             if not bool(kind.any()):

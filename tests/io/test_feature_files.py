@@ -190,3 +190,16 @@ def test_truncated_and_unknown_files(tmp_path):
         load_feature_file(tmp_path / "x.pt")
     with pytest.raises(UserInputError, match="must end in .npz or .safetensors"):
         save_feature_file(t, tmp_path / "x.h5")
+
+
+def test_shards_with_different_perturbation_lists_are_refused(tmp_path):
+    from copper_probe.io.table import PerturbedViews
+
+    t = _small()
+    renamed = RepresentationTable(
+        reps=t.reps, episode=t.episode + 100, frame=t.frame, task=t.task, action=t.action, variant=t.variant,
+        perturbed=PerturbedViews(reps=t.perturbed.reps, row=t.perturbed.row, kind=t.perturbed.kind,
+                                 names=tuple(f"x{i}" for i in range(5))))
+    root = write_export(tmp_path / "exp", [t, renamed])
+    with pytest.raises(UserInputError, match="every shard of an export must use the same perturbation list"):
+        load_export(root)
