@@ -7,6 +7,17 @@ import json
 from typing import Any
 
 _DTYPES = ("float32", "bfloat16", "float16")
+_VERIFY_DTYPES = ("float32", "bfloat16")
+
+
+def _encoder_flags(p: argparse.ArgumentParser) -> None:
+    """The flags that name the separately shipped encoders (else found in pretrained_weights/)."""
+    p.add_argument("--world-encoder", metavar="PATH",
+                   help="V-JEPA 2.1 vjepa2_1_vitl_dist_vitG_384.pt (or its folder), or 'pixels' for pixel patches")
+    p.add_argument("--text-encoder", metavar="PATH", help="umT5 folder (config.json + model*.safetensors)")
+    p.add_argument("--text-tokenizer", metavar="PATH", help="umT5 tokenizer folder (default: tokenizer/ beside it)")
+    p.add_argument("--text-embeddings", metavar="FILE",
+                   help="precomputed text embeddings (.safetensors), used instead of the umT5 encoder")  # fmt: skip
 
 
 def register(subparsers: Any) -> None:
@@ -16,6 +27,7 @@ def register(subparsers: Any) -> None:
     p.add_argument("--preset", help="preset name (alone: the preset built on the meta device)")
     p.add_argument("--variant", help="override the variant (full, no_future, no_vision, ...)")
     p.add_argument("--json", action="store_true", help="print JSON instead of text")
+    _encoder_flags(p)
     p.set_defaults(func=_inspect)
 
     p = subparsers.add_parser("init", help="write a randomly initialised (untrained) toolkit checkpoint")
@@ -37,7 +49,16 @@ def register(subparsers: Any) -> None:
     p.add_argument("checkpoint", help="policy.pt or a toolkit checkpoint folder")
     p.add_argument("--reference", required=True, help="root of a Copper-Policy checkout (the released code)")
     p.add_argument("--preset", help="preset of a released checkpoint")
-    p.add_argument("--seed", type=int, default=0, help="seed of the random inputs")
+    p.add_argument("--seed", type=int, default=0,
+                   help="seed of the random inputs (with --dataset: of the pixel-patch projection)")
+    p.add_argument("--dataset", help="LeRobot dataset root: compare on its frames instead of random inputs")
+    p.add_argument("--frames", type=int, help="frames of the episode, spread evenly over it (default 4)")
+    p.add_argument("--episode", type=int, help="episode to read (default: the first listed)")
+    p.add_argument("--cameras", nargs="+", help="dataset camera per checkpoint view, in view order")
+    p.add_argument("--resize", choices=("direct", "center_crop"),
+                   help="how frames reach the checkpoint's view sizes (default direct)")
+    p.add_argument("--dtype", choices=_VERIFY_DTYPES, default="float32", help="dtype both implementations run in")
+    _encoder_flags(p)
     p.add_argument("--json", action="store_true", help="print JSON")
     p.set_defaults(func=_verify)
 
@@ -45,7 +66,9 @@ def register(subparsers: Any) -> None:
 def _inspect(args: argparse.Namespace) -> int:
     from copper_probe.models.checkpoint import inspect_checkpoint
 
-    info = inspect_checkpoint(args.checkpoint, args.preset, args.variant)
+    info = inspect_checkpoint(args.checkpoint, args.preset, args.variant, world_encoder=args.world_encoder,
+                              text_encoder=args.text_encoder, text_tokenizer=args.text_tokenizer,
+                              text_embeddings=args.text_embeddings)  # fmt: skip
     if args.json:
         print(json.dumps(info, indent=2, sort_keys=True))
         return 0
@@ -66,7 +89,11 @@ def _inspect(args: argparse.Namespace) -> int:
     missing = info["extraction"]["missing_parts"]
     print(f"extraction:    {'missing ' + ', '.join(missing) if missing else 'all parts present'}")
     for item in info["extraction"]["external"]:
-        where = (f"found at {item['found']}" if item["found"]
+        if item["kind"] == "pixels":
+            print(f"  uses the {item['what']}: no file needed")
+            continue
+        given = " (given)" if item["source"] == "flag" else ""
+        where = (f"found at {item['found']}{given}" if item["found"]
                  else f"not found (the release keeps it at {item['release_path']})")  # fmt: skip
         print(f"  also needs the {item['what']}: {where}")
     return 0
@@ -94,12 +121,24 @@ def _convert(args: argparse.Namespace) -> int:
 
 
 def _verify(args: argparse.Namespace) -> int:
-    from copper_probe.models.checkpoint import verify_against_reference
+    from copper_probe.models.checkpoint import VERIFY_DTYPES, verify_against_reference
 
-    result = verify_against_reference(args.checkpoint, args.reference, preset=args.preset, seed=args.seed)
+    result = verify_against_reference(
+        args.checkpoint, args.reference, preset=args.preset, seed=args.seed, dataset=args.dataset,
+        frames=args.frames, episode=args.episode, cameras=args.cameras, resize=args.resize,
+        world_encoder=args.world_encoder, text_encoder=args.text_encoder, text_tokenizer=args.text_tokenizer,
+        text_embeddings=args.text_embeddings, dtype=VERIFY_DTYPES[args.dtype],
+    )  # fmt: skip
     if args.json:
         print(json.dumps(result, indent=2, sort_keys=True))
-    else:
-        for key, value in result.items():
-            print(f"{key}: {value}")
+        return 0
+    print(f"checkpoint: {result['checkpoint']}   reference: {result['reference']}")
+    print(f"inputs: {result['inputs']}   dtype: {result['dtype']}   batch: {result['batch']}")
+    for key in ("dataset", "world_encoder", "text", "dino", "seed"):
+        if key in result:
+            value = result[key]
+            print(f"{key}: {json.dumps(value, sort_keys=True) if isinstance(value, dict) else value}")
+    for key in ("z_max_abs_diff", "attn_max_abs_diff", "v_max_abs_diff", "coords_max_abs_diff"):
+        if key in result:
+            print(f"{key}: {result[key]:.3e}")
     return 0

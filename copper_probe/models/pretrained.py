@@ -13,8 +13,10 @@ folder, usually the one that also holds ``copper_policy/{libero,robotwin}/policy
 Flatter trees are accepted too: ``world_encoder/vjepa2_1_vitl_dist_vitG_384.pt``, and a
 ``text_encoder/`` that is itself the Wan folder (``text_encoder/{tokenizer,text_encoder}``)
 or the model folder with its ``tokenizer/`` inside. Explicit paths always win over the
-search. The fine-tuned DINOv2 is not looked for here: its weights are in the
-checkpoint.
+search. ``resolve_encoders`` turns the commands' encoder flags (``--world-encoder``,
+``--text-encoder``, ``--text-tokenizer``, ``--text-embeddings``) into files, the same
+way for every command that takes them. The fine-tuned DINOv2 is not looked for
+here: its weights are in the checkpoint.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ import os
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from copper_probe.errors import UserInputError
 
@@ -268,3 +271,136 @@ def find_encoders(
     text = find_text_encoder(text_encoder, tokenizer=text_tokenizer, root=root) if need_text else None
     logger.info("encoders: world=%s text=%s (root %s)", world, text.model_dir if text else None, root)
     return PretrainedEncoders(root=root, world_encoder=world, text_encoder=text)
+
+
+# The ``world`` value that selects the frozen pixel patches (no file) instead of V-JEPA.
+WORLD_PIXELS = "pixels"
+WORLD_WHAT = "world encoder (V-JEPA 2.1 ViT-L)"
+PIXELS_WHAT = "world encoder (pixel patches)"
+TEXT_WHAT = "text encoder (umT5 + tokenizer)"
+EMBEDDINGS_WHAT = "text embeddings (precomputed)"
+
+
+def resolve_encoders(
+    checkpoint_path: str | os.PathLike[str] | None,
+    world: str | os.PathLike[str] | None = None,
+    text: str | os.PathLike[str] | None = None,
+    tokenizer: str | os.PathLike[str] | None = None,
+    *,
+    embeddings: str | os.PathLike[str] | None = None,
+    pretrained_root: str | os.PathLike[str] | None = None,
+    need_world: bool = True,
+    need_text: bool = True,
+    strict: bool = True,
+) -> dict[str, Any]:
+    """The encoders a run uses, from explicit choices (``--world-encoder``, ...) or the release tree.
+
+    ``inspect`` and ``verify`` turn their encoder flags into files here, and extraction
+    can too, so every command reads a flag the same way.
+
+    Args:
+        checkpoint_path: the policy checkpoint; ``pretrained_weights/`` is searched
+            upwards from it (unless ``pretrained_root`` is given). None: no search.
+        world: the V-JEPA 2.1 ``.pt`` file or a folder holding it, or ``"pixels"`` for
+            the frozen pixel patches (no file). None: search the release tree.
+        text: the umT5 folder (see ``find_text_encoder``). None: search.
+        tokenizer: the umT5 tokenizer folder (else ``tokenizer/`` beside the model).
+        embeddings: a precomputed text-embeddings ``.safetensors`` file, used instead
+            of the umT5 encoder (``copper_probe.models.text_encoder`` documents it).
+        pretrained_root: an explicit ``pretrained_weights/`` folder to search.
+        need_world, need_text: which encoders the task needs; an unneeded one is None.
+        strict: raise when a searched-for encoder is missing. With ``strict=False``
+            (for reports such as ``inspect``) a missing one gets ``path=None`` and its
+            message in ``error``. An explicit path that does not exist always raises.
+
+    Returns:
+        ``{"root": Path | None, "world": entry | None, "text": entry | None}``; each
+        entry is a dict with ``what`` (a readable name), ``kind`` ("vjepa2_1",
+        "pixels", "umt5" or "precomputed"), ``path`` (the V-JEPA file, the umT5
+        model folder or the embeddings file; None for pixels and for a missing
+        encoder), ``source`` ("flag" or "search"), ``release_path`` (where the
+        release keeps it; None when the release has no such file), ``files``
+        (``TextEncoderFiles`` for umT5, else None) and ``error`` (None when found).
+
+    Raises:
+        UserInputError: an explicit path is missing or incomplete, ``text`` and
+            ``embeddings`` are both given, ``tokenizer`` comes with ``embeddings``,
+            or (strict) a searched-for encoder is not found.
+    """
+    if text is not None and embeddings is not None:
+        raise UserInputError(
+            f"got both a text encoder ({text}) and precomputed text embeddings ({embeddings}); "
+            "pass --text-encoder or --text-embeddings, not both"
+        )
+    if tokenizer is not None and embeddings is not None:
+        raise UserInputError(
+            f"--text-tokenizer {tokenizer} is only read with the umT5 encoder, but precomputed embeddings "
+            f"({embeddings}) replace it; drop --text-tokenizer"
+        )
+    root: Path | None = None
+    if pretrained_root is not None:
+        root = Path(pretrained_root)
+        if not root.is_dir():
+            raise UserInputError(
+                f"pretrained weights folder {root} does not exist; pass the pretrained_weights/ folder"
+            )
+    elif checkpoint_path is not None:
+        root = find_pretrained_root(checkpoint_path)
+    out: dict[str, Any] = {"root": root, "world": None, "text": None}
+    if need_world:
+        out["world"] = _resolve_world(world, root, strict)
+    if need_text:
+        out["text"] = _resolve_text(text, tokenizer, embeddings, root, strict)
+    logger.info(
+        "encoders: world=%s text=%s (root %s)",
+        out["world"] and (out["world"]["path"] or out["world"]["kind"]),
+        out["text"] and out["text"]["path"],
+        root,
+    )
+    return out
+
+
+def _entry(what: str, kind: str, path: Path | None, source: str, release_path: str | None,
+           files: TextEncoderFiles | None = None, error: str | None = None) -> dict[str, Any]:  # fmt: skip
+    return {"what": what, "kind": kind, "path": path, "source": source, "release_path": release_path,
+            "files": files, "error": error}  # fmt: skip
+
+
+def _resolve_world(world: str | os.PathLike[str] | None, root: Path | None, strict: bool) -> dict[str, Any]:
+    if world is not None and str(world) == WORLD_PIXELS:
+        return _entry(PIXELS_WHAT, "pixels", None, "flag", None)
+    if world is not None:
+        return _entry(WORLD_WHAT, "vjepa2_1", find_world_encoder(world), "flag", RELEASE_WORLD_PATH)
+    try:
+        found = find_world_encoder(root=root)
+    except UserInputError as exc:
+        if strict:
+            raise
+        return _entry(WORLD_WHAT, "vjepa2_1", None, "search", RELEASE_WORLD_PATH, error=str(exc))
+    return _entry(WORLD_WHAT, "vjepa2_1", found, "search", RELEASE_WORLD_PATH)
+
+
+def _resolve_text(text: str | os.PathLike[str] | None, tokenizer: str | os.PathLike[str] | None,
+                  embeddings: str | os.PathLike[str] | None, root: Path | None,
+                  strict: bool) -> dict[str, Any]:  # fmt: skip
+    if embeddings is not None:
+        file = Path(embeddings)
+        if not file.is_file():
+            raise UserInputError(
+                f"precomputed text embeddings not found: expected a .safetensors file at {file} "
+                "(write one with copper_probe.models.text_encoder.save_text_embeddings)"
+            )
+        return _entry(EMBEDDINGS_WHAT, "precomputed", file, "flag", None)
+    if tokenizer is not None and not _tokenizer_ready(Path(tokenizer)):
+        raise UserInputError(
+            f"umT5 tokenizer not found at {tokenizer}: expected tokenizer_config.json and tokenizer.json "
+            f"(or spiece.model) in it; the release keeps it at {RELEASE_TEXT_PATH}"
+        )
+    source = "flag" if text is not None else "search"
+    try:
+        files = find_text_encoder(text, tokenizer=tokenizer, root=root)
+    except UserInputError as exc:
+        if strict or text is not None:
+            raise
+        return _entry(TEXT_WHAT, "umt5", None, source, RELEASE_TEXT_PATH, error=str(exc))
+    return _entry(TEXT_WHAT, "umt5", files.model_dir, source, RELEASE_TEXT_PATH, files=files)
