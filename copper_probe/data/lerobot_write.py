@@ -20,7 +20,9 @@ channel on values scaled to [0, 1], shape [3, 1, 1].
 The dataset is written into a temporary folder beside ``root`` and renamed onto it
 at the end, so an interrupted write leaves nothing at ``root``. Parquet and JSON
 bytes are deterministic for the same input; mp4 bytes are deterministic with the
-same FFmpeg/encoder build (checked in the tests for H.264 and AV1 with one thread).
+same FFmpeg/encoder build (checked in the tests for H.264 and AV1 with one thread, and
+for H.264 across processes that rendered with EGL first; x264 runs without its
+macroblock-tree rate control, which reads uninitialised memory).
 """
 
 from __future__ import annotations
@@ -87,7 +89,7 @@ def _check_episodes(episodes: Sequence[dict[str, Any]], video: bool) -> dict[str
     reserved = {"timestamp", "frame_index", "episode_index", "index", "task_index"} & set(keys)
     if reserved:
         raise UserInputError(
-            f"episode key {sorted(reserved)[0]!r} is written by the writer itself; remove it from the episode dicts"
+            f"episode key {min(reserved)!r} is written by the writer itself; remove it from the episode dicts"
         )
     features: dict[str, dict[str, Any]] = {}
     for n, episode in enumerate(episodes):
@@ -327,6 +329,12 @@ def _encode_video(path: Path, frames: list[np.ndarray], fps: int, options: Video
         codec_options["svtav1-params"] = f"lp={options.threads}"
     else:
         codec_options["threads"] = str(options.threads)
+        # x264's macroblock-tree rate control reads an uninitialised stack buffer on
+        # small frames (valgrind: "use of uninitialised value ... created by a stack
+        # allocation" under the lookahead), so its output followed whatever an earlier
+        # library, such as the EGL renderer, had left on the stack: the same frames gave
+        # different mp4s in different processes. Without it the bytes depend on the frames only.
+        codec_options["mbtree"] = "0"
     path.parent.mkdir(parents=True, exist_ok=True)
     # bitexact keeps FFmpeg's version string out of the file; faststart puts the index
     # first, as LeRobot's files have it.
