@@ -1,7 +1,9 @@
 """``temporal``, ``geometry``, ``paired`` and ``probe``: the paper's diagnostics.
 
-Each takes a feature file (.npz / .safetensors) or an export directory, prints a
-table, and with ``--json FILE`` (``-`` for stdout) writes the result document.
+Each takes a feature file (.npz / .safetensors), an export directory or a checkpoint
+(extracted on ``--dataset DS``, or a matching export reused: ``--export-dir`` or the
+cache, see ``copper_probe.extractors.resolve``), prints a table, and with
+``--json FILE`` (``-`` for stdout) writes the result document.
 """
 
 from __future__ import annotations
@@ -11,6 +13,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from copper_probe.cli.extract import add_extraction_args
 from copper_probe.errors import UserInputError
 
 
@@ -32,9 +35,11 @@ def _str_list(text: str) -> list[str]:
 
 
 def _common(p: argparse.ArgumentParser) -> None:
-    p.add_argument("input", help="feature file (.npz / .safetensors) or export directory")
+    p.add_argument("input", help="feature file (.npz / .safetensors), export directory, or checkpoint")
     p.add_argument("--variant", help="variant name recorded in the results (default: the input's)")
     p.add_argument("--json", metavar="FILE", help="write the result document here ('-' for stdout)")
+    p.add_argument("--export-dir", help="with a checkpoint: the export to reuse or write (default: the cache)")
+    add_extraction_args(p, stride_flag="--extract-stride")
 
 
 def _split_args(p: argparse.ArgumentParser) -> None:
@@ -84,8 +89,18 @@ def register(sub: Any) -> None:
 
 
 def _load(args: argparse.Namespace):
+    from copper_probe.extractors.resolve import checkpoint_representations, is_checkpoint
     from copper_probe.io import load_representations
 
+    if is_checkpoint(args.input):
+        from copper_probe.cli.extract import options_from_args
+
+        return checkpoint_representations(args.input, args.dataset, args.export_dir, options_from_args(args))
+    if args.dataset or args.export_dir:
+        raise UserInputError(
+            f"--dataset and --export-dir apply to a checkpoint input; {args.input} is not a checkpoint "
+            "(a policy.pt or a folder with config.json and model.safetensors): drop them or pass a checkpoint"
+        )
     return load_representations(args.input)
 
 

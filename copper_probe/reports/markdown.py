@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -17,8 +18,11 @@ def _pm(s: Mapping[str, Any] | None) -> str:
 
 
 def _table(headers: Sequence[str], rows: Sequence[Sequence[str]]) -> list[str]:
-    return ["| " + " | ".join(headers) + " |", "|" + "|".join("---" for _ in headers) + "|",
-            *("| " + " | ".join(r) + " |" for r in rows)]
+    def line(cells: Sequence[str]) -> str:
+        # A "|" inside a cell (a path, a variant name) would start a new column.
+        return "| " + " | ".join(str(c).replace("|", "\\|") for c in cells) + " |"
+
+    return [line(headers), "|" + "|".join("---" for _ in headers) + "|", *(line(r) for r in rows)]
 
 
 def comparison_report(title: str, docs: Mapping[str, Mapping[str, Mapping[str, Any]]], preface: str = "") -> str:
@@ -77,4 +81,311 @@ def comparison_report(title: str, docs: Mapping[str, Mapping[str, Mapping[str, A
         for name, d in docs[v].items():
             out.append(f"- {v} / {name}: input `{d['input'].get('path')}` (sha256 `{d['input'].get('sha256', '')[:16]}…`), "
                        f"copper-probe {d['toolkit']['version']}, {len(d['episodes'])} episodes")
+    return "\n".join(out) + "\n"
+
+
+# ----------------------------------------------------------------------------- the comparison report
+
+
+def _n(x: float | None, digits: int = 4) -> str:
+    return "—" if x is None else f"{x:.{digits}f}"
+
+
+def _g(x: float | None) -> str:
+    """A difference: four decimals, or four significant digits where that would print ±0.0000."""
+    if x is None:
+        return "—"
+    return f"{x:.3e}" if 0 < abs(x) < 1e-3 else f"{x:.4f}"
+
+
+def _sd(s: Mapping[str, Any] | None) -> str:
+    """``mean ± sd (n)``."""
+    if not s or s.get("mean") is None:
+        return "—"
+    body = _n(s["mean"]) if s.get("sd") is None else f"{_n(s['mean'])} ± {_n(s['sd'])}"
+    return f"{body} (n={s['n']})" if "n" in s else body
+
+
+def _ci(mean: float | None, ci: float | None) -> str:
+    if mean is None:
+        return "—"
+    return _n(mean) if ci is None else f"{_n(mean)} ± {_n(ci)}"
+
+
+def _diff_cells(d: Mapping[str, Any] | None) -> list[str]:
+    """n, mean, 95% interval, whether it excludes 0."""
+    if not d:
+        return ["—", "—", "—", "—"]
+    interval = "—" if d["low"] is None else f"[{_g(d['low'])}, {_g(d['high'])}]"
+    excl = "—" if d["excludes_zero"] is None else ("yes" if d["excludes_zero"] else "no")
+    return [f"{d['n']} {d.get('unit', '')}".strip(), _g(d["mean"]), interval, excl]
+
+
+_DIFF_HEAD = ("n", "mean difference", "95% CI", "excludes 0")
+
+
+def _code(x: Any) -> str:
+    return "—" if x is None or x == "" else f"`{x}`"
+
+
+def _provenance_section(comparison: Mapping[str, Any], documents: Mapping[str, Mapping[str, Any]]) -> list[str]:
+    out = ["## Inputs and provenance", ""]
+    rows = []
+    for rec in comparison["inputs"]:
+        rows.append([rec["label"], _code(rec["variant"]), _code(rec["path"]), _code(rec["format"]), _code(rec["sha256"]),
+                     str(rec["episodes"]), "—" if rec["tasks"] is None else ", ".join(map(str, rec["tasks"])),
+                     str(rec["rows"]), str(rec["perturbed_rows"]),
+                     ", ".join(f"{k} {tuple(v)}" for k, v in rec["reps"].items()), "yes" if rec["has_action"] else "no"])
+    out += _table(["label", "variant", "path", "format", "sha256", "episodes", "tasks", "rows", "perturbed rows",
+                   "representations", "actions"], rows) + [""]
+    for rec in comparison["inputs"]:
+        ck = json.dumps(rec["checkpoint"], sort_keys=True) if rec["checkpoint"] is not None else "not recorded"
+        ds = json.dumps(rec["dataset"], sort_keys=True) if rec["dataset"] is not None else "not recorded"
+        out.append(f"- **{rec['label']}**: checkpoint {_code(ck)}; dataset {_code(ds)}; "
+                   f"documents in `{rec['documents']}/`")
+    st = comparison["settings"]
+    out += ["", f"Toolkit: copper-probe {comparison['toolkit']['version']}. Settings: horizons "
+            f"{', '.join(map(str, st['horizons']))} (main Δ = {st['main_horizon']}, stride {st['stride']}); "
+            f"geometry rank {st['rank']}, {st['geometry']['space']} space, {st['random_draws']} random draws; "
+            f"{st['n_splits']} splits holding out {st['test_fraction']} of each task's episodes; seed {st['seed']} "
+            f"(split j uses seed + j; the random baseline uses the seed); probes "
+            f"{'on' if st['probes'] else 'off (--no-probes)'}; representations "
+            f"{', '.join(st['reps']) if st['reps'] else 'the defaults present in each input'}.", ""]
+    out += ["Readings:", ""]
+    out += [f"- {k.replace('_', ' ')}: {v}" for k, v in comparison["readings"].items()]
+    seen: set[str] = set()
+    for docs in documents.values():
+        for command, doc in docs.items():
+            for k, v in doc.get("readings", {}).items():
+                line = f"- {command} {k.replace('_', ' ')}: {json.dumps(v, sort_keys=True) if isinstance(v, dict) else v}"
+                if line not in seen:
+                    seen.add(line)
+                    out.append(line)
+    shared = comparison["shared_episodes"]
+    counts = ", ".join(f"{r['label']} has {r['episodes']}" for r in comparison["inputs"])
+    same = all(r["episodes"] == len(shared) for r in comparison["inputs"])
+    out += ["", f"Baseline: **{comparison['baseline']}**. Paired differences use the {len(shared)} episodes "
+            f"that all {len(comparison['inputs'])} inputs share "
+            + ("(every input has exactly these)." if same else f"({counts}).")]
+    if comparison["notes"]:
+        out += ["", "Notes:", ""] + [f"- {n}" for n in comparison["notes"]]
+    return out + [""]
+
+
+def _temporal_section(documents: Mapping[str, Mapping[str, Any]], comparison: Mapping[str, Any]) -> list[str]:
+    temporal = {lb: d["temporal"] for lb, d in documents.items() if "temporal" in d}
+    if not temporal:
+        return []
+    h_main = comparison["settings"]["main_horizon"]
+    out = ["## Temporal stability", "",
+           f"### At Δ = {h_main} (mean ± 95% CI half-width over episodes, Student t)", ""]
+    rows = []
+    for lb, doc in temporal.items():
+        for rep, rws in doc["results"].items():
+            r = next(x for x in rws if x["horizon"] == h_main)
+            rows.append([lb, rep, str(r["episodes"]), _ci(r["cosine_mean"], r["cosine_ci95"]),
+                         _ci(r["displacement_mean"], r["displacement_ci95"])])
+    out += _table(["variant", "rep", "episodes", "cosine", "displacement"], rows) + [""]
+    horizons = comparison["settings"]["horizons"]
+    for stat in ("cosine", "displacement"):
+        out += [f"### {stat.capitalize()} at every horizon (mean ± 95% CI over episodes; n episodes in brackets)", ""]
+        rows = []
+        for lb, doc in temporal.items():
+            for rep, rws in doc["results"].items():
+                by_h = {x["horizon"]: x for x in rws}
+                rows.append([lb, rep, *(f"{_ci(by_h[h][f'{stat}_mean'], by_h[h][f'{stat}_ci95'])} [{by_h[h]['episodes']}]"
+                                         for h in horizons)])
+        out += _table(["variant", "rep", *(f"Δ={h}" for h in horizons)], rows) + [""]
+    diffs = [(lb, rep, row) for lb, d in comparison["differences"].items() for rep, rws in d.get("temporal", {}).items()
+             for row in rws]
+    if diffs:
+        out += [f"### Differences from {comparison['baseline']} (per-episode differences over shared episodes, "
+                "Student-t 95% CI)", ""]
+        rows = [[f"{lb} − {comparison['baseline']}", rep, str(row["horizon"]), stat, *_diff_cells(row[stat])]
+                for lb, rep, row in diffs for stat in ("cosine", "displacement")]
+        out += _table(["difference", "rep", "Δ", "statistic", *_DIFF_HEAD], rows) + [""]
+    return out
+
+
+def _geometry_section(documents: Mapping[str, Mapping[str, Any]], comparison: Mapping[str, Any]) -> list[str]:
+    geom = {lb: d["geometry"] for lb, d in documents.items() if "geometry" in d}
+    if not geom:
+        return []
+    keys = ("overlap", "energy", "overlap_heldout", "energy_pooled", "random_overlap", "random_energy")
+    rank = comparison["settings"]["rank"]
+    out = ["## Perturbation–temporal geometry", "",
+           f"### At rank {rank} (mean ± sd over splits, n = splits; random: n = draws × splits)", ""]
+    rows = []
+    for lb, doc in geom.items():
+        for rep, res in doc["results"].items():
+            rows.append([lb, rep, res["space"], str(res["dim"]), *(_sd(res[k]) for k in keys), _n(res["random_expectation"])])
+    out += _table(["variant", "rep", "space", "D", *keys, "k/D"], rows) + [""]
+    out += [f"### Per perturbation at rank {rank} (mean ± sd over splits)", ""]
+    rows = [[lb, rep, kind, _sd(p["overlap"]), _sd(p["energy"]), _sd(p["energy_pooled"])]
+            for lb, doc in geom.items() for rep, res in doc["results"].items() for kind, p in res["per_perturbation"].items()]
+    out += _table(["variant", "rep", "perturbation", "overlap", "energy", "energy_pooled"], rows) + [""]
+    for stat in ("overlap", "energy"):
+        out += [f"### {stat.capitalize()} across the rank sweep (mean ± sd over splits)", ""]
+        ranks = sorted({s["rank"] for d in geom.values() for res in d["results"].values() for s in res["sweep"]})
+        rows = []
+        dims: dict[int, None] = {}
+        for lb, doc in geom.items():
+            for rep, res in doc["results"].items():
+                by_k = {s["rank"]: s for s in res["sweep"]}
+                rows.append([lb, rep, *(_sd(by_k[k][stat]) if k in by_k else "—" for k in ranks)])
+                dims[res["dim"]] = None
+        rows += [[f"random k/D (D = {dim})", "", *(_n(k / dim) for k in ranks)] for dim in dims]
+        out += _table(["variant", "rep", *(f"k={k}" for k in ranks)], rows) + [""]
+        dropped = {lb: res["dropped_ranks"] for lb, d in geom.items() for res in d["results"].values() if res["dropped_ranks"]}
+        if dropped and stat == "energy":
+            out += ["Ranks dropped as infeasible: " + "; ".join(f"{lb}: {v}" for lb, v in dropped.items()), ""]
+    diffs = [(lb, rep, stat, dd) for lb, d in comparison["differences"].items()
+             for rep, res in d.get("geometry", {}).items() for stat, dd in res.items()]
+    if diffs:
+        out += [f"### Differences from {comparison['baseline']} at rank {rank} (per-split differences over the same "
+                "splits of the shared episodes, Student-t 95% CI over splits)", ""]
+        rows = [[f"{lb} − {comparison['baseline']}", rep, stat, *_diff_cells(dd)] for lb, rep, stat, dd in diffs]
+        out += _table(["difference", "rep", "statistic", *_DIFF_HEAD], rows) + [""]
+    return out
+
+
+def _paired_section(documents: Mapping[str, Mapping[str, Any]], comparison: Mapping[str, Any]) -> list[str]:
+    paired = {lb: d["paired"] for lb, d in documents.items() if "paired" in d}
+    if not paired:
+        return []
+    out = ["## Paired perturbation (mean ± sd over clean/perturbed pairs, n = pairs)", ""]
+    rows = []
+    for lb, doc in paired.items():
+        for rep, res in doc["results"].items():
+            rows.append([lb, rep, "all", _sd(res["normalized_l2"]), _sd(res["cosine"])])
+            rows += [[lb, rep, kind, _sd(p["normalized_l2"]), _sd(p["cosine"])] for kind, p in res["per_perturbation"].items()]
+    out += _table(["variant", "rep", "perturbation", "normalized L2", "cosine"], rows) + [""]
+    diffs = [(lb, rep, stat, dd) for lb, d in comparison["differences"].items()
+             for rep, res in d.get("paired", {}).items() for stat, dd in res.items()]
+    if diffs:
+        out += [f"### Differences from {comparison['baseline']} (per-episode means over pairs, differences over shared "
+                "episodes, Student-t 95% CI)", ""]
+        rows = [[f"{lb} − {comparison['baseline']}", rep, stat, *_diff_cells(dd)] for lb, rep, stat, dd in diffs]
+        out += _table(["difference", "rep", "statistic", *_DIFF_HEAD], rows) + [""]
+    return out
+
+
+def _probe_section(documents: Mapping[str, Mapping[str, Any]], comparison: Mapping[str, Any]) -> list[str]:
+    out: list[str] = []
+    act = {lb: d["probe_action"] for lb, d in documents.items() if "probe_action" in d}
+    if act:
+        out += ["## Action probes (R² on held-out episodes, mean ± sd over splits, n = splits)", ""]
+        rows = [[lb, rep, str(r["features"]), _sd(r["r2"]), _sd(r["r2_variance_weighted"])]
+                for lb, d in act.items() for rep, r in d["results"].items()]
+        out += _table(["variant", "rep", "features", "R² (uniform)", "R² (variance-weighted)"], rows) + [""]
+    nui = {lb: d["probe_perturbation"] for lb, d in documents.items() if "probe_perturbation" in d}
+    if nui:
+        out += ["## Nuisance probe (balanced accuracy of the perturbation identity, mean ± sd over splits)", ""]
+        rows = [[lb, rep, str(len(r["classes"])), _sd(r["balanced_accuracy"]), _n(r["chance"])]
+                for lb, d in nui.items() for rep, r in d["results"].items()]
+        out += _table(["variant", "rep", "classes", "balanced accuracy", "chance"], rows) + [""]
+    diffs = [(lb, cmd, rep, stat, dd) for lb, d in comparison["differences"].items()
+             for cmd in ("probe_action", "probe_perturbation") for rep, res in d.get(cmd, {}).items()
+             for stat, dd in res.items()]
+    if diffs:
+        out += [f"### Probe differences from {comparison['baseline']} (per-split differences over the same splits of "
+                "the shared episodes, Student-t 95% CI over splits)", ""]
+        rows = [[f"{lb} − {comparison['baseline']}", cmd.replace("probe_", ""), rep, stat, *_diff_cells(dd)]
+                for lb, cmd, rep, stat, dd in diffs]
+        out += _table(["difference", "probe", "rep", "statistic", *_DIFF_HEAD], rows) + [""]
+    return out
+
+
+def _task_section(comparison: Mapping[str, Any]) -> list[str]:
+    per = comparison["per_task"]
+    if not per:
+        return []
+    scopes = ["all", *([] if comparison["tasks"] is None else list(comparison["tasks"]))]
+    head = ["metric", "rep", "variant", *("shared episodes" if s == "all" else f"task {s}" for s in scopes)]
+    out = ["## Per task", "",
+           "Values on the shared episodes overall and within each task; temporal and paired values are mean ± 95% CI "
+           "over episodes, geometry and probe values mean ± sd over splits fitted within the task.", ""]
+    rows = []
+    for entry in per.values():
+        for lb, vals in entry["values"].items():
+            cells = []
+            for s in scopes:
+                v = vals.get(s)
+                if v is None:
+                    cells.append("n/a")
+                elif v["unit"] == "episodes":
+                    cells.append(f"{_ci(v['mean'], v['ci95'])} (n={v['n']})")
+                else:
+                    cells.append(_sd(v))
+            rows.append([entry["metric"], entry["rep"], lb, *cells])
+    out += _table(head, rows) + [""]
+    errors = [(entry["metric"], entry["rep"], s, msg) for entry in per.values() for s, msg in entry["errors"].items()]
+    if errors:
+        out += ["Not computable: " + "; ".join(f"{m} {r} on {'the shared episodes' if s == 'all' else 'task ' + s}: {msg}"
+                                               for m, r, s, msg in errors), ""]
+    rows = []
+    for entry in per.values():
+        for lb, by_scope in entry["differences"].items():
+            for s in scopes:
+                if s in by_scope:
+                    rows.append([entry["metric"], entry["rep"], f"{lb} − {comparison['baseline']}",
+                                 "shared episodes" if s == "all" else f"task {s}", *_diff_cells(by_scope[s])])
+    if rows:
+        out += [f"### Differences from {comparison['baseline']} per task (episodes: per-episode differences; splits: "
+                "per-split differences; Student-t 95% CI)", ""]
+        out += _table(["metric", "rep", "difference", "scope", *_DIFF_HEAD], rows) + [""]
+    out += ["### Ordering of the variants (by decreasing mean)", ""]
+    rows = []
+    for entry in per.values():
+        overall = entry["ordering"].get("all")
+        cells = [entry["ordering"][s]["text"] if s in entry["ordering"] else "n/a" for s in scopes]
+        h = entry["holds_on_tasks"]
+        if h is None:
+            verdict = "n/a"
+        else:
+            total = len(h["holds"]) + len(h["fails"]) + len(h["not_computable"])
+            verdict = f"{'yes' if not h['fails'] and not h['not_computable'] else 'no'} ({len(h['holds'])} of {total} tasks"
+            verdict += f"; {len(h['not_computable'])} not computable)" if h["not_computable"] else ")"
+        diffs = [d for by_scope in entry["differences"].values() for d in by_scope.values() if d["excludes_zero"] is not None]
+        clear = f"{sum(d['excludes_zero'] for d in diffs)} of {len(diffs)}" if diffs else "—"
+        rows.append([entry["metric"], entry["rep"], *cells, verdict if overall is not None else "n/a", clear])
+    out += _table(["metric", "rep", *("shared episodes" if s == "all" else f"task {s}" for s in scopes),
+                   "same ordering on every task", f"differences from {comparison['baseline']} whose 95% CI excludes 0"],
+                  rows) + [""]
+    return out
+
+
+def report_markdown(documents: Mapping[str, Mapping[str, Mapping[str, Any]]], comparison: Mapping[str, Any]) -> str:
+    """The comparison report: every number in tables, the plots linked below them.
+
+    Args:
+        documents: variant label -> command -> result document.
+        comparison: the ``comparison.json`` object of :func:`copper_probe.reports.report.compare`
+            with ``files`` (the CSV and plots written beside the report).
+    """
+    labels = list(documents)
+    out = ["# copper-probe report", "",
+           f"{len(labels)} variant{'s' if len(labels) != 1 else ''} compared: " + ", ".join(f"**{lb}**" for lb in labels)
+           + f"; differences are variant − {comparison['baseline']}.", ""]
+    plots = comparison.get("files", {}).get("plots", {})
+    out += _provenance_section(comparison, documents)
+    sections = (
+        (_temporal_section(documents, comparison), "temporal_cosine", "temporal cosine against horizon"),
+        (_geometry_section(documents, comparison), "geometry_rank", "overlap and energy against rank"),
+        (_paired_section(documents, comparison), None, ""),
+        (_probe_section(documents, comparison), "probe_r2", "action-probe R² per representation"),
+    )
+    for lines, plot, alt in sections:
+        out += lines
+        if lines and plot in plots:
+            out += [f"![{alt}]({plots[plot]})", ""]
+    out += _task_section(comparison)
+    files = comparison.get("files", {})
+    out += ["## Files", ""]
+    if files.get("temporal_metrics_csv"):
+        out.append(f"- `{files['temporal_metrics_csv']}`: variant,horizon,episodes,cosine_mean,cosine_ci95 of "
+                   f"{files['csv_rep']}, one block per variant (the paper's figure-script layout)")
+    out.append("- `comparison.json`: differences, per-task values and orderings")
+    for lb, docs in comparison.get("documents", {}).items():
+        out.append(f"- {lb}: " + ", ".join(f"`{p}`" for p in docs.values()))
     return "\n".join(out) + "\n"
