@@ -41,6 +41,8 @@ def recorded_datasets(checkpoint: str | os.PathLike[str]) -> list[str]:
 
     raw = read_checkpoint(checkpoint)
     merged = {**raw.model_config, **raw.config_overrides}
+    if raw.config is not None and raw.config.dataset_path:
+        merged.setdefault("dataset_path", raw.config.dataset_path)
     found = []
     for key in _DATASET_KEYS:
         value = merged.get(key)
@@ -53,6 +55,9 @@ def checkpoint_representations(checkpoint: str | os.PathLike[str], datasets: Seq
                                export_dir: str | os.PathLike[str] | None, opts: Any) -> RepresentationTable:  # fmt: skip
     """The table of a checkpoint on datasets: extracted now, or read from a matching export.
 
+    Without ``datasets`` the export named by ``export_dir`` or the one cached export of
+    this checkpoint is used, else the dataset recorded in the checkpoint is extracted.
+
     Raises:
         UserInputError: no dataset known, several cached exports to choose from, or
             any extraction error.
@@ -63,8 +68,8 @@ def checkpoint_representations(checkpoint: str | os.PathLike[str], datasets: Seq
 
     content = cached_checkpoint_hash(checkpoint, opts.preset)
     if not datasets:
-        datasets = recorded_datasets(checkpoint)
-    if not datasets:
+        # Without --dataset: an export named or cached for this checkpoint, else the
+        # dataset the checkpoint records (extracted now), else say what to pass.
         if export_dir is not None and (Path(export_dir) / "manifest.json").is_file():
             return _matching(load_export(export_dir), content, export_dir)
         cached = cached_exports(content)
@@ -76,10 +81,13 @@ def checkpoint_representations(checkpoint: str | os.PathLike[str], datasets: Seq
                 f"{checkpoint} has {len(cached)} cached exports ({', '.join(p.name for p in cached)}); pass "
                 "--dataset DS (and the extraction options) or --export-dir with the one to use"
             )
-        raise UserInputError(
-            f"{checkpoint} records no dataset and has no cached export; pass --dataset DS (a LeRobot dataset "
-            "root, repeat for several) or --export-dir EXPORT"
-        )
+        datasets = recorded_datasets(checkpoint)
+        if not datasets:
+            raise UserInputError(
+                f"{checkpoint} records no dataset and has no cached export; pass --dataset DS (a LeRobot dataset "
+                "root, repeat for several) or --export-dir EXPORT"
+            )
+        logger.info("extracting on the dataset %s recorded in %s", ", ".join(datasets), checkpoint)
     summary = extract_checkpoint(checkpoint, datasets, export_dir, opts, content_hash=content)
     return _matching(load_export(summary["out"]), content, summary["out"])
 

@@ -634,12 +634,19 @@ def lerobot_cameras(dataset: str | Path) -> tuple[list[tuple[str, int, int]], in
     return cams, int(features["action"]["shape"][0]), int(features["observation.state"]["shape"][0])
 
 
+def _nearest_multiple(x: int, m: int) -> int:
+    """The multiple of ``m`` nearest to ``x`` (ties up), at least ``m``."""
+    return max(m, (x + m // 2) // m * m)
+
+
 def init_checkpoint(preset: str, out: str | Path, seed: int = 0, dataset: str | Path | None = None,
                     variant: str | None = None, dtype: torch.dtype = torch.float32) -> Path:  # fmt: skip
     """Write a randomly initialised toolkit checkpoint (config marked ``untrained``).
 
-    With ``dataset`` (tiny presets only) the cameras, image sizes and action/state
-    sizes come from the dataset, so the model fits the data it is made for.
+    With ``dataset`` (tiny presets only) the cameras, image sizes (rounded to the
+    nearest multiple of 16) and action/state sizes come from the dataset, so the model
+    fits the data it is made for; the dataset's path is recorded in the config, so
+    the diagnostics find it without ``--dataset``.
     """
     from copper_probe.models.config import tiny_preset
 
@@ -647,7 +654,14 @@ def init_checkpoint(preset: str, out: str | Path, seed: int = 0, dataset: str | 
         if not preset.startswith("tiny-"):
             raise UserInputError(f"--dataset sizes a tiny model; preset {preset!r} is a released size (use tiny-*)")
         cams, action_dim, state_dim = lerobot_cameras(dataset)
-        cfg = tiny_preset(preset[len("tiny-") :], cams, action_dim, state_dim)
+        # Tiny presets take multiples of 16 (the world encoder's patch); frames are
+        # resized to the nearest such size at extraction, as the released presets resize.
+        fitted = [(key, _nearest_multiple(h, 16), _nearest_multiple(w, 16)) for key, h, w in cams]
+        for (key, h, w), (_, fh, fw) in zip(cams, fitted):
+            if (h, w) != (fh, fw):
+                logger.info("camera %s is %dx%d: the tiny model takes it at %dx%d", key, h, w, fh, fw)
+        cfg = tiny_preset(preset[len("tiny-") :], fitted, action_dim, state_dim)
+        cfg = cfg.replace(dataset_path=str(Path(dataset).resolve()))
     else:
         cfg = get_preset(preset)
     if variant is not None:

@@ -117,6 +117,7 @@ class PolicyConfig:
     flow_steps: int = 10  # Euler steps of the action decoder
     untrained: bool = False  # True for random-init checkpoints written by `copper-probe init`
     init_seed: int | None = None  # seed of that random init (None for trained checkpoints)
+    dataset_path: str | None = None  # the dataset this checkpoint was sized for (init --dataset) or trained on
 
     def __post_init__(self) -> None:
         if not self.views:

@@ -155,10 +155,19 @@ def test_metric_commands_agree_on_checkpoint_export_and_feature_file(setup, tmp_
     assert reused["results"] == from_ckpt["results"]
 
 
-def test_checkpoint_without_dataset_or_cache_says_what_to_pass(setup, capsys):
-    ckpt, *_ = setup
-    assert main(["temporal", str(ckpt)]) == 2
-    assert "pass --dataset DS" in capsys.readouterr().err
+def test_checkpoint_without_dataset_or_cache_says_what_to_pass(setup, tmp_path, capsys):
+    _, ds, text, _ = setup
+    bare = init_checkpoint("tiny-robotwin", tmp_path / "bare", seed=3)  # records no dataset
+    assert main(["temporal", str(bare)]) == 2
+    assert "records no dataset and has no cached export; pass --dataset DS" in capsys.readouterr().err
+
+
+def test_checkpoint_uses_the_dataset_it_records(setup, capsys):
+    ckpt, ds, text, _ = setup
+    assert main(["temporal", str(ckpt)]) == 2  # the recorded dataset is found; its text is not
+    assert "no text embeddings" in capsys.readouterr().err
+    doc = _results(capsys, ["temporal", str(ckpt), "--text-embeddings", str(text), *BASE, "--json", "-"])
+    assert doc["checkpoint"]["content_hash"] and doc["dataset"]
 
 
 def test_dataset_flag_with_a_feature_file_is_refused(setup, tmp_path, capsys):
