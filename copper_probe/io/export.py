@@ -158,7 +158,9 @@ def write_export(
     return writer.root
 
 
-def _manifest(root: Path) -> dict[str, Any]:
+def read_manifest(root: str | os.PathLike[str]) -> dict[str, Any]:
+    """The validated ``manifest.json`` of a complete export."""
+    root = Path(root)
     path = root / MANIFEST
     if not path.exists():
         raise UserInputError(
@@ -193,7 +195,7 @@ def load_export(root: str | os.PathLike[str], *, verify: bool = True) -> Represe
         UserInputError: incomplete export, missing or altered shard, bad values.
     """
     root = Path(root)
-    manifest = _manifest(root)
+    manifest = read_manifest(root)
     parts: list[dict[str, np.ndarray]] = []
     names: str | None = None
     variant = manifest.get("variant")

@@ -1,0 +1,174 @@
+"""``copper-probe attention`` (a Rerun recording of attention maps) and ``copper-probe explore`` (viser)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from copper_probe.cli.extract import add_extraction_args
+from copper_probe.errors import UserInputError
+
+if TYPE_CHECKING:
+    from copper_probe.viz.recording import AttentionExport
+
+
+def _episode_list(text: str) -> list[int]:
+    try:
+        values = [int(p) for p in text.replace(",", " ").split()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected episode ids like '3' or '3,7,12', got {text!r}") from None
+    if not values or any(v < 0 for v in values):
+        raise argparse.ArgumentTypeError(f"expected non-negative episode ids like '3,7', got {text!r}")
+    return values
+
+
+def _port(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a port number 0..65535, got {text!r}") from None
+    if not 0 <= value <= 65535:
+        raise argparse.ArgumentTypeError(f"expected a port number 0..65535, got {value}")
+    return value
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "attention",
+        help="write the attention maps of exported frames as a Rerun recording",
+        description="Draw m^Z (final read block) and m^V (sampler source patches) on the dataset's frames "
+        "(PROTOCOL.md section 7) and write them, with the frames, sampler points, actions, states and the "
+        "instruction, to a Rerun .rrd recording.",
+    )
+    p.add_argument(
+        "source",
+        type=Path,
+        help="export directory with attention (from 'copper-probe extract'), or a checkpoint to extract "
+        "first (its export is cached; --attention-frames sets the frames kept per episode)",
+    )
+    p.add_argument(
+        "--episodes",
+        type=_episode_list,
+        action="extend",
+        default=None,
+        help="export episode ids, e.g. '3,7' (default: every episode with attention)",
+    )
+    p.add_argument("--out", type=Path, required=True, help="the recording to write (FILE.rrd)")
+    p.add_argument("--compare", type=Path, default=None, help="a second export or checkpoint drawn beside the first")
+    steps = p.add_mutually_exclusive_group()
+    steps.add_argument("--all-steps", action="store_true", help="draw every frame with attention (default: six)")
+    steps.add_argument("--steps", type=int, default=6, help="evenly spaced steps per episode (default: 6)")
+    p.add_argument("--no-smooth", action="store_true", help="no Gaussian smoothing (sigma = 6 px) of the maps")
+    viewer = p.add_mutually_exclusive_group()
+    viewer.add_argument("--spawn", action="store_true", help="open the recording in the Rerun viewer")
+    viewer.add_argument("--serve", action="store_true", help="serve the recording to browsers (rerun --serve-web)")
+    p.add_argument("--bind", default="127.0.0.1", help="address --serve listens on (default: 127.0.0.1)")
+    p.add_argument("--port", type=_port, default=9090, help="web viewer port of --serve (default: 9090)")
+    p.add_argument("--grpc-port", type=_port, default=9876, help="gRPC port of --serve (default: 9876)")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    # --dataset (the frames of an export, or what a checkpoint is extracted on) comes with these options.
+    add_extraction_args(p)
+    p.set_defaults(func=run_attention)
+
+    e = subparsers.add_parser(
+        "explore",
+        help="browse z trajectories in 3D and the attention maps in a browser (viser)",
+        description="Serve a viser page: each export's representation projected on a PCA fitted on that "
+        "export, one curve per episode coloured by time, perturbed states joined to their clean state, and a "
+        "frame slider that shows the frame with its attention overlay.",
+    )
+    e.add_argument("exports", type=Path, nargs="+", help="export directories (one variant each)")
+    e.add_argument(
+        "--dataset",
+        type=Path,
+        action="append",
+        default=None,
+        help="LeRobot dataset with the frames (repeat in the extraction's order; default: from the export)",
+    )
+    e.add_argument("--host", default="127.0.0.1", help="address to listen on (default: 127.0.0.1)")
+    e.add_argument("--port", type=_port, default=8080, help="port to listen on (default: 8080)")
+    e.set_defaults(func=run_explore)
+
+
+def _attention_source(path: Path, args: argparse.Namespace) -> AttentionExport:
+    """An export directory as it is, or a checkpoint extracted (or its cached export reused)."""
+    from copper_probe.extractors.resolve import (
+        checkpoint_representations,
+        is_checkpoint,
+    )
+    from copper_probe.viz.recording import load_attention_export
+
+    if not is_checkpoint(path):
+        return load_attention_export(path)
+    from copper_probe.cli.extract import options_from_args
+
+    table = checkpoint_representations(path, args.dataset, None, options_from_args(args))
+    return load_attention_export(table.source["path"])
+
+
+def run_attention(args: argparse.Namespace) -> int:
+    from copper_probe.viz.recording import (
+        AttentionRecordingConfig,
+        check_port_free,
+        check_writable,
+        open_viewer,
+        stop_viewer,
+        write_attention_recording,
+    )
+
+    if args.steps < 1:
+        raise UserInputError(f"--steps must be >= 1, got {args.steps}; or pass --all-steps")
+    check_writable(args.out)
+    if args.serve:
+        check_port_free(args.bind, args.port)
+        check_port_free(args.bind, args.grpc_port)
+    sources = [_attention_source(args.source, args)]
+    if args.compare is not None:
+        sources.append(_attention_source(args.compare, args))
+    episodes = args.episodes
+    if episodes is None:
+        episodes = [e for e in sources[0].episodes if sources[0].attention_frames(e)]
+        if not episodes:
+            raise UserInputError(
+                f"{args.source} holds no attention (no extra.attn_rows in any shard); extract with --attention-frames"
+            )
+    try:
+        cfg = AttentionRecordingConfig(
+            episodes=tuple(episodes), steps=None if args.all_steps else args.steps, smooth=not args.no_smooth
+        )
+    except ValueError as exc:
+        raise UserInputError(f"{exc}; pass each episode once") from None
+    # A checkpoint is extracted on --dataset, so its export lists the same datasets in the same order.
+    summary = write_attention_recording(sources, args.out, cfg, datasets=args.dataset)
+    if args.json:
+        print(json.dumps(summary, indent=2))
+    else:
+        drawn = sum(len(s) for s in summary["steps"].values())
+        print(f"wrote {summary['recording']}: {len(summary['steps'])} episode(s), {drawn} step(s), "
+              f"sources {', '.join(s['name'] for s in summary['sources'])}")  # fmt: skip
+    if args.spawn or args.serve:
+        proc = open_viewer(args.out, serve=args.serve, bind=args.bind, port=args.port, grpc_port=args.grpc_port)
+        if args.serve:
+            print(f"serving on http://{args.bind}:{args.port} (Ctrl-C stops)")
+            try:
+                return int(proc.wait())
+            except KeyboardInterrupt:
+                stop_viewer(proc)
+    return 0
+
+
+def run_explore(args: argparse.Namespace) -> int:
+    from copper_probe.viz.explorer import Explorer, load_variants
+
+    variants = load_variants(args.exports, datasets=args.dataset)
+    explorer = Explorer(variants, host=args.host, port=args.port)
+    print(f"explorer on http://{args.host}:{explorer.port} (Ctrl-C stops)")
+    try:
+        explorer.wait()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        explorer.stop()
+    return 0

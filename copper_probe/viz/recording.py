@@ -1,0 +1,546 @@
+"""Attention maps of exported frames as a Rerun recording (``copper-probe attention``).
+
+What an export must carry for this, as ``copper-probe extract`` writes it (beside
+the feature-file keys, ``extra.*`` arrays in each shard, rows local to the shard):
+
+===================  ==================  =============================================
+key                  shape               meaning
+===================  ==================  =============================================
+extra.attn_rows      int [R]             clean rows that have attention
+extra.attn_z         float [R, H, K, N]  final read-block probabilities (m^Z source)
+extra.mz             float [R, N]        or m^Z already reduced
+extra.mv             float [R, N]        m^V (cosine softmax, τ = 0.10)
+extra.source_keys    float [R, N, d_v]   or the k_p from which m^V is computed with v
+extra.coords         float [n, T, 2]     sampler points (n = rows or R; [n, V, T, 2]
+                                         for a per-view sampler), x = column, y = row
+===================  ==================  =============================================
+
+and in the manifest's ``provenance``: ``layout`` (``views`` with ``key``, ``grid``
+and ``origin`` each, ``camera_keys``, ``canvas``, ``view_layout``) and ``dataset``
+(a list of records with ``path``, in extraction order). An export's episode id is
+``dataset index * 1_000_000 + the dataset's episode index``.
+
+The recording holds one entity per episode (``episode_<id>``), with timelines
+``frame`` (frame index) and ``time`` (seconds). Under ``episode_<id>/<source>/<view>``
+it logs, at each drawn step, ``attention_z/overlay`` and ``attention_v/overlay``
+(coloured, blended images), ``attention_z/map`` and ``attention_v/map`` (the
+normalised float maps as depth images, so the viewer can recolour them),
+``attention_z/patches`` / ``attention_v/patches`` (the raw patch grids) and
+``attention_v/points`` (the sampler's points); ``episode_<id>/<source>/attention_z_figure``
+and ``attention_v_figure`` are the views' overlays on one canvas (the paper's figure
+panel); ``episode_<id>/camera/<view>/rgb`` holds the RGB frame, ``episode_<id>/action`` and ``episode_<id>/state`` the scalars of
+every frame (one ``send_columns`` call each) and ``episode_<id>/instruction`` the
+task text. The blueprint draws each map kind as the paper does (a T for three
+views, wrists above the front view), one column per source.
+
+The recording id is a hash of the inputs and options, and two runs log the same
+rows; the file bytes still differ, since Rerun stamps its own row ids and log times.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import hashlib
+import json
+import logging
+import os
+import re
+import shutil
+import signal
+import socket
+import subprocess
+import tempfile
+import time
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from copper_probe._atomic import atomic_path
+from copper_probe.errors import UserInputError
+from copper_probe.extractors.sampling import EPISODE_ID_STRIDE
+from copper_probe.viz.attention import (
+    CMAP_V,
+    CMAP_Z,
+    DEFAULT_STEPS,
+    ViewLayout,
+    compose_canvas,
+    map_v,
+    map_z,
+    render_maps,
+    sampler_points,
+    select_steps,
+)
+
+logger = logging.getLogger(__name__)
+
+
+APPLICATION_ID = "copper-probe-attention"
+MAP_KINDS = ("attention_z", "attention_v")  # entity names of m^Z and m^V
+_CMAPS = {"attention_z": CMAP_Z, "attention_v": CMAP_V}
+
+
+# ---------------------------------------------------------------------- reading exports
+@dataclasses.dataclass(frozen=True)
+class FrameAttention:
+    """The attention of one exported frame."""
+
+    frame: int  # frame index within the episode
+    mz: torch.Tensor | None  # m^Z [N], float64
+    mv: torch.Tensor | None  # m^V [N], float64
+    coords: torch.Tensor | None  # sampler points [T, 2] or [V, T, 2]
+
+
+@dataclasses.dataclass(frozen=True)
+class AttentionExport:
+    """What an export directory gives the attention figures."""
+
+    path: Path  # the export directory
+    name: str  # label in entity paths and titles (variant, else the directory name)
+    sha256: str  # content hash of the export (its manifest's SHA-256)
+    layout: ViewLayout | None  # cameras and patch grids; None if the provenance lacks them
+    datasets: tuple[Path, ...]  # datasets named in the provenance, in extraction order
+    episodes: tuple[int, ...]  # every episode in the export
+    frames: Mapping[int, tuple[int, ...]]  # episode -> every exported frame
+    attention: Mapping[int, Mapping[int, FrameAttention]]  # episode -> frame -> attention
+
+    def require_layout(self) -> ViewLayout:
+        if self.layout is None:
+            raise UserInputError(
+                f"{self.path}: the manifest's provenance has no view layout ('layout'); "
+                "extract again with a toolkit that records it"
+            )
+        return self.layout
+
+    def attention_frames(self, episode: int) -> list[int]:
+        return sorted(self.attention.get(episode, {}))
+
+
+def _layout_from_provenance(prov: Mapping[str, Any], where: Path, global_canvas: bool) -> ViewLayout | None:
+    lay = prov.get("layout")
+    if not isinstance(lay, Mapping) or "views" not in lay:
+        logger.debug("%s: no view layout in provenance (keys: %s)", where, sorted(prov))
+        return None
+    try:
+        views = list(lay["views"])
+        keys = lay.get("camera_keys") or [v["key"] for v in views]
+        return ViewLayout(
+            camera_keys=tuple(str(k) for k in keys),
+            grids=tuple((int(v["grid"][0]), int(v["grid"][1])) for v in views),
+            view_origins=tuple((int(v["origin"][0]), int(v["origin"][1])) for v in views),
+            canvas=(int(lay["canvas"][0]), int(lay["canvas"][1])),
+            global_canvas=global_canvas,
+            view_layout="horizontal" if lay.get("view_layout") == "horizontal" else "tshape",
+        )
+    except (KeyError, TypeError, ValueError, IndexError) as exc:
+        raise UserInputError(
+            f"{where}: the provenance's layout is invalid ({type(exc).__name__}: {exc}); expected views with "
+            "key, grid and origin, canvas and view_layout as 'copper-probe extract' writes them"
+        ) from None
+
+
+def _datasets_from_provenance(prov: Mapping[str, Any]) -> tuple[Path, ...]:
+    value = prov.get("dataset")
+    records = value if isinstance(value, list) else [value]
+    out = []
+    for rec in records:
+        if isinstance(rec, Mapping):
+            rec = rec.get("path") or rec.get("root")
+        if isinstance(rec, str) and rec:
+            out.append(Path(rec))
+    return tuple(out)
+
+
+def split_episode_id(episode: int) -> tuple[int, int]:
+    """(dataset index, the dataset's episode index) of an export's global episode id."""
+    return episode // EPISODE_ID_STRIDE, episode % EPISODE_ID_STRIDE
+
+
+def _safe_name(text: str) -> str:
+    return re.sub(r"[^A-Za-z0-9_-]+", "_", text).strip("_") or "export"
+
+
+def load_attention_export(root: str | os.PathLike[str], *, verify: bool = True) -> AttentionExport:
+    """Read the attention arrays of an export directory (see the module docstring).
+
+    Raises:
+        UserInputError: not a complete export, altered shard, inconsistent arrays.
+    """
+    from safetensors import SafetensorError, safe_open
+
+    from copper_probe.io.export import export_sha256, read_manifest
+    from copper_probe.io.features import file_sha256
+
+    root = Path(root)
+    if not root.is_dir():
+        raise UserInputError(f"{root} is not a directory; pass an export directory written by 'copper-probe extract'")
+    manifest = read_manifest(root)
+    prov = manifest.get("provenance") or {}
+    frames: dict[int, list[int]] = {}
+    attention: dict[int, dict[int, FrameAttention]] = {}
+    coords_ndim = 2
+    for entry in manifest["shards"]:
+        path = root / entry["file"]
+        if not path.is_file():
+            raise UserInputError(
+                f"{root}: shard {entry['file']} listed in the manifest is missing; rerun the extraction"
+            )
+        if verify and file_sha256(path) != entry["sha256"]:
+            raise UserInputError(
+                f"{root}: shard {entry['file']} does not match the hash in the manifest (altered or truncated); "
+                "rerun the extraction"
+            )
+        try:
+            with safe_open(str(path), framework="pt") as fh:
+                keys = set(fh.keys())
+                get = fh.get_tensor
+                episode = get("episode").to(torch.int64)
+                frame = get("frame").to(torch.int64)
+                for e, f in zip(episode.tolist(), frame.tolist(), strict=True):
+                    frames.setdefault(e, []).append(f)
+                if "extra.attn_rows" not in keys:
+                    continue
+                rows = get("extra.attn_rows").to(torch.int64)
+                r = int(rows.shape[0])
+                n = int(episode.shape[0])
+                mz = mv = coords = None
+                if "extra.mz" in keys:
+                    mz = get("extra.mz").to(torch.float64)
+                elif "extra.attn_z" in keys:
+                    mz = map_z(get("extra.attn_z"))
+                if "extra.mv" in keys:
+                    mv = get("extra.mv").to(torch.float64)
+                elif "extra.source_keys" in keys and "v" in keys:
+                    mv = map_v(get("v")[rows], get("extra.source_keys"))
+                if "extra.coords" in keys:
+                    coords = get("extra.coords").to(torch.float64)
+                    if coords.shape[0] == n and n != r:
+                        coords = coords[rows]
+                    coords_ndim = coords.ndim - 1
+        except SafetensorError as exc:
+            raise UserInputError(f"{path} is not a readable safetensors file ({exc}); rerun the extraction") from None
+        for name, arr in (("extra.mz/attn_z", mz), ("extra.mv", mv), ("extra.coords", coords)):
+            if arr is not None and arr.shape[0] != r:
+                raise UserInputError(
+                    f"{path}: {name} has {arr.shape[0]} rows but extra.attn_rows has {r}; rerun the extraction"
+                )
+        if r and (int(rows.min()) < 0 or int(rows.max()) >= n):
+            raise UserInputError(f"{path}: extra.attn_rows points outside the shard's {n} rows; rerun the extraction")
+        for i, row in enumerate(rows.tolist()):
+            e, f = int(episode[row]), int(frame[row])
+            attention.setdefault(e, {})[f] = FrameAttention(
+                frame=f,
+                mz=None if mz is None else mz[i],
+                mv=None if mv is None else mv[i],
+                coords=None if coords is None else coords[i],
+            )
+    # The sampler's points are [T, 2] per row on one canvas, [V, T, 2] with a sampler per view.
+    global_canvas = coords_ndim != 3
+    name = manifest.get("variant") or root.resolve().name
+    return AttentionExport(
+        path=root,
+        name=_safe_name(str(name)),
+        sha256=export_sha256(root),
+        layout=_layout_from_provenance(prov, root, global_canvas),
+        datasets=_datasets_from_provenance(prov),
+        episodes=tuple(sorted(frames)),
+        frames={e: tuple(sorted(f)) for e, f in frames.items()},
+        attention=attention,
+    )
+
+
+# ---------------------------------------------------------------------- the recording
+@dataclasses.dataclass(frozen=True)
+class AttentionRecordingConfig:
+    """What ``copper-probe attention`` draws."""
+
+    episodes: tuple[int, ...]  # episodes to draw (each must be in every source)
+    steps: int | None = DEFAULT_STEPS  # evenly spaced steps per episode; None draws every frame with attention
+    smooth: bool = True  # Gaussian smoothing (σ = 6 px) of the resized maps
+
+    def __post_init__(self) -> None:
+        if not self.episodes:
+            raise ValueError("AttentionRecordingConfig.episodes: expected at least one episode, got none")
+        if len(set(self.episodes)) != len(self.episodes):
+            raise ValueError(f"AttentionRecordingConfig.episodes: {list(self.episodes)} names an episode twice")
+        if self.steps is not None and self.steps < 1:
+            raise ValueError(f"AttentionRecordingConfig.steps: expected >= 1 or None, got {self.steps}")
+
+
+def check_writable(out: Path) -> None:
+    """A clear error now, before any work, when ``out`` cannot be written."""
+    if out.is_dir():
+        raise UserInputError(f"--out {out} is a directory; give a file path ending in .rrd")
+    if out.suffix != ".rrd":
+        raise UserInputError(f"--out {out}: expected a file ending in .rrd, got suffix {out.suffix!r}")
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".probe", dir=out.parent)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise UserInputError(
+            f"--out {out} cannot be written ({exc.strerror or exc}); choose a writable location"
+        ) from None
+
+
+def _steps_for(sources: Sequence[AttentionExport], episode: int, steps: int | None) -> list[int]:
+    for src in sources:
+        if episode not in src.frames:
+            shown = ", ".join(str(e) for e in src.episodes[:10]) + (" ..." if len(src.episodes) > 10 else "")
+            raise UserInputError(
+                f"episode {episode} is not in {src.path} (it holds episodes {shown or 'none'}); "
+                "pick episodes the export holds"
+            )
+    common = set(sources[0].attention_frames(episode))
+    for src in sources[1:]:
+        common &= set(src.attention_frames(episode))
+    if not common:
+        where = " and ".join(str(s.path) for s in sources)
+        raise UserInputError(
+            f"{where} holds no attention for episode {episode} (extra.attn_rows lists none of its frames"
+            f"{' in common' if len(sources) > 1 else ''}); extract with attention for that episode"
+        )
+    return select_steps(sorted(common), steps)
+
+
+def _view_tree(views: Sequence[Any], layout: ViewLayout, name: str) -> Any:
+    import rerun.blueprint as rrb
+
+    if layout.view_layout == "tshape" and len(views) == 3:
+        return rrb.Vertical(rrb.Horizontal(views[1], views[2]), views[0], name=name)
+    return rrb.Horizontal(*views, name=name)
+
+
+def build_blueprint(layout: ViewLayout, sources: Sequence[str], episodes: Sequence[int]) -> Any:
+    """One tab per episode: per source a column with the m^Z and m^V figures, then the scalars and text."""
+    import rerun.blueprint as rrb
+
+    tabs = []
+    for e in episodes:
+        base = f"episode_{e}"
+        columns = []
+        for src in sources:
+            kinds = []
+            for kind in MAP_KINDS:
+                views = []
+                for view in layout.view_names:
+                    origin = f"{base}/{src}/{view}"
+                    contents = [f"$origin/{kind}/overlay"]
+                    if kind == "attention_v":
+                        contents.append("$origin/attention_v/points")
+                    views.append(rrb.Spatial2DView(origin=origin, contents=contents, name=f"{src} {view} {kind}"))
+                kinds.append(_view_tree(views, layout, f"{src} {kind}"))
+            columns.append(rrb.Vertical(*kinds, name=src))
+        scalars = rrb.Horizontal(
+            rrb.TimeSeriesView(origin=f"{base}/action", name="action"),
+            rrb.TimeSeriesView(origin=f"{base}/state", name="state"),
+            rrb.TextDocumentView(origin=f"{base}/instruction", name="instruction"),
+        )
+        tabs.append(rrb.Vertical(rrb.Horizontal(*columns), scalars, row_shares=[4, 1], name=base))
+    return rrb.Blueprint(rrb.Tabs(*tabs), collapse_panels=False)
+
+
+def _recording_id(sources: Sequence[AttentionExport], cfg: AttentionRecordingConfig) -> str:
+    key = json.dumps(
+        {"sources": [s.sha256 for s in sources], "episodes": list(cfg.episodes), "steps": cfg.steps,
+         "smooth": cfg.smooth},
+        sort_keys=True,
+    )  # fmt: skip
+    return "attention-" + hashlib.sha256(key.encode()).hexdigest()[:16]
+
+
+def _log_episode(rec: Any, ds: Any, index: int, sources: Sequence[AttentionExport], layout: ViewLayout,
+                 episode: int, steps: list[int], smooth: bool, names: Sequence[str]) -> None:  # fmt: skip
+    """Log one episode: ``index`` is the dataset's episode index, ``episode`` the export's id."""
+    import rerun as rr
+
+    base = f"episode_{episode}"
+    info = ds.episode(index)
+    cams = ds.resolve_cameras(list(layout.camera_keys))
+    table = ds.table(index)
+    frame_ids = np.arange(info.length, dtype=np.int64)
+    times = table["timestamp"].astype(np.float64).reshape(-1) if "timestamp" in table else frame_ids / float(ds.fps)
+    timelines = [rr.TimeColumn("frame", sequence=frame_ids), rr.TimeColumn("time", duration=times)]
+    for key, entity in ((ds.action_key, "action"), (ds.state_key, "state")):
+        if key is None or key not in table:
+            continue
+        values = table[key].astype(np.float64).reshape(info.length, -1)  # (T, channels)
+        rec.log(f"{base}/{entity}", rr.SeriesLines(names=[f"{entity}[{i}]" for i in range(values.shape[1])]),
+                static=True)  # fmt: skip
+        rec.send_columns(
+            f"{base}/{entity}", indexes=timelines,
+            columns=rr.Scalars.columns(scalars=values.reshape(-1)).partition([values.shape[1]] * info.length),
+        )  # fmt: skip
+    rec.log(f"{base}/instruction", rr.TextDocument(info.task), static=True)
+    decoded = ds.frames(index, steps, cams)
+    for n, f in enumerate(tqdm(steps, desc=f"episode {episode}", unit="step", disable=None)):
+        rec.set_time("frame", sequence=int(f))
+        rec.set_time("time", duration=float(times[f]))
+        rgb = [decoded[k][n] for k in cams]
+        sizes = [(int(im.shape[0]), int(im.shape[1])) for im in rgb]
+        for view, image in zip(layout.view_names, rgb, strict=True):
+            rec.log(f"{base}/camera/{view}/rgb", rr.Image(image))
+        for src, name in zip(sources, names, strict=True):
+            att = src.attention[episode][f]
+            for kind, patch_map in (("attention_z", att.mz), ("attention_v", att.mv)):
+                if patch_map is None:
+                    continue
+                rendered = render_maps(patch_map, rgb, layout, _CMAPS[kind], smooth)
+                for view, vm in zip(layout.view_names, rendered, strict=True):
+                    path = f"{base}/{name}/{view}/{kind}"
+                    rec.log(f"{path}/overlay", rr.Image(vm.overlay))
+                    rec.log(
+                        f"{path}/map", rr.DepthImage(vm.map01, meter=1.0, colormap=_CMAPS[kind], depth_range=[0.0, 1.0])
+                    )
+                    rec.log(f"{path}/patches", rr.Tensor(vm.patches, dim_names=["row", "col"]))
+                rec.log(f"{base}/{name}/{kind}_figure", rr.Image(compose_canvas([v.overlay for v in rendered],
+                                                                               layout.view_layout)))  # fmt: skip
+            if att.coords is not None:
+                for view, xy in zip(layout.view_names, sampler_points(att.coords, layout, sizes), strict=True):
+                    rec.log(
+                        f"{base}/{name}/{view}/attention_v/points", rr.Points2D(xy, radii=2.0, colors=[255, 255, 255])
+                    )
+
+
+def write_attention_recording(
+    sources: Sequence[AttentionExport],
+    out: str | os.PathLike[str],
+    cfg: AttentionRecordingConfig,
+    datasets: Sequence[str | os.PathLike[str]] | None = None,
+) -> dict[str, Any]:
+    """Write ``out`` (.rrd) with the attention maps of ``cfg.episodes`` from one or two exports.
+
+    Args:
+        sources: one export, or two to put side by side (``--compare``).
+        out: the recording file, written atomically.
+        cfg: episodes, steps and smoothing.
+        datasets: the LeRobot datasets with the frames, in the export's dataset order
+            (default: the paths in the first export's provenance).
+
+    Returns:
+        a summary: recording id, sources, datasets, and the steps drawn per episode.
+    """
+    import rerun as rr
+
+    from copper_probe.data.lerobot import open_dataset
+
+    if not 1 <= len(sources) <= 2:
+        raise UserInputError(f"expected one export (or two with --compare), got {len(sources)}")
+    out = Path(out)
+    check_writable(out)
+    layout = sources[0].require_layout()
+    for src in sources[1:]:
+        other = src.require_layout()
+        if other != layout:
+            raise UserInputError(
+                f"{src.path} has camera layout {other.to_dict()} but {sources[0].path} has "
+                f"{layout.to_dict()}; compare exports of one dataset and model layout"
+            )
+    names = [s.name for s in sources]
+    if len(names) == 2 and names[0] == names[1]:
+        names = [f"{n}_{i + 1}" for i, n in enumerate(names)]
+    plan = {e: _steps_for(sources, e, cfg.steps) for e in cfg.episodes}
+    roots = tuple(Path(d) for d in datasets) if datasets else sources[0].datasets
+    opened: dict[int, Any] = {}
+    for e in plan:
+        d, _ = split_episode_id(e)
+        if d >= len(roots):
+            raise UserInputError(
+                f"episode {e} comes from dataset {d} of the extraction, but {len(roots)} dataset(s) are known "
+                f"({', '.join(map(str, roots)) or 'none in the provenance'}); pass --dataset for each, in order"
+            )
+        if d not in opened:
+            opened[d] = open_dataset(roots[d])
+    rec_id = _recording_id(sources, cfg)
+    rec = rr.RecordingStream(APPLICATION_ID, recording_id=rec_id)
+    with atomic_path(out) as tmp:
+        rec.save(str(tmp))
+        try:
+            for e, steps in plan.items():
+                d, index = split_episode_id(e)
+                _log_episode(rec, opened[d], index, sources, layout, e, steps, cfg.smooth, names)
+            rec.send_blueprint(build_blueprint(layout, names, list(plan)))
+        finally:
+            rec.flush()
+            rec.disconnect()
+    logger.info("wrote %s (%d episodes)", out, len(plan))
+    return {
+        "recording": str(out),
+        "recording_id": rec_id,
+        "sources": [{"path": str(s.path), "name": n, "sha256": s.sha256} for s, n in zip(sources, names, strict=True)],
+        "datasets": [str(roots[d]) for d in sorted(opened)],
+        "steps": {str(e): s for e, s in plan.items()},
+        "smooth": cfg.smooth,
+    }
+
+
+# ---------------------------------------------------------------------- viewers
+def check_port_free(host: str, port: int) -> None:
+    """A clear error when ``host:port`` is already taken (the servers would pick another port silently)."""
+    with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind((host, port))
+        except OSError as exc:
+            raise UserInputError(
+                f"port {port} on {host} is not available ({exc.strerror or exc}); pass another --port"
+            ) from None
+
+
+def _rerun_cli() -> str:
+    exe = shutil.which("rerun")
+    if exe is None:
+        raise UserInputError("the 'rerun' command is not on PATH; install rerun-sdk (pip install 'copper-probe[viz]')")
+    return exe
+
+
+def viewer_command(recording: Path, *, serve: bool, bind: str = "127.0.0.1", port: int = 9090,
+                   grpc_port: int = 9876) -> list[str]:  # fmt: skip
+    """The ``rerun`` command line that opens ``recording`` natively or serves it to browsers on ``bind``."""
+    if not serve:
+        return [_rerun_cli(), str(recording)]
+    return [_rerun_cli(), "--serve-web", "--bind", bind, "--web-viewer-port", str(port), "--port", str(grpc_port),
+            str(recording)]  # fmt: skip
+
+
+def open_viewer(
+    recording: Path, *, serve: bool, bind: str = "127.0.0.1", port: int = 9090, grpc_port: int = 9876
+) -> subprocess.Popen[bytes]:
+    """Start the viewer (``--spawn``) or the web server (``--serve``) on ``recording``; returns the process.
+
+    The process leads its own process group: the ``rerun`` on PATH may be a wrapper
+    that starts the real binary, and :func:`stop_viewer` must reach both.
+    """
+    if serve:
+        check_port_free(bind, port)
+        check_port_free(bind, grpc_port)
+    cmd = viewer_command(recording, serve=serve, bind=bind, port=port, grpc_port=grpc_port)
+    logger.info("starting %s", " ".join(cmd))
+    return subprocess.Popen(cmd, start_new_session=True)
+
+
+def _group_alive(pgid: int) -> bool:
+    try:
+        os.killpg(pgid, 0)
+    except ProcessLookupError:
+        return False
+    return True
+
+
+def stop_viewer(proc: subprocess.Popen[bytes], timeout: float = 10.0) -> None:
+    """Terminate a process from :func:`open_viewer` and everything it started; returns when all are gone."""
+    with contextlib.suppress(ProcessLookupError):
+        os.killpg(proc.pid, signal.SIGTERM)
+    deadline = time.monotonic() + timeout
+    # The wrapper may exit before the binary it started: wait for the whole group.
+    while (proc.poll() is None or _group_alive(proc.pid)) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    if proc.poll() is None or _group_alive(proc.pid):
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
