@@ -22,6 +22,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
@@ -448,22 +449,35 @@ def run_extraction(out: str | os.PathLike[str], job: ExtractionJob, encoder: Bat
     start = time.perf_counter()
     bar = tqdm(total=total, unit="frame", desc=f"extract (rank {ranks.rank})" if ranks.world > 1 else "extract",
                disable=None, file=sys.stderr, smoothing=0.1)  # fmt: skip
-    try:
-        for i in todo:
-            arrays, meta = compute_shard(job, encoder, job.groups[i], times, bar.update)
-            t0 = time.perf_counter()
-            try:
-                save_safetensors(arrays, writer.shard_path(i), meta)
-            except OSError as exc:
-                raise UserInputError(
-                    f"cannot write shard {writer.shard_path(i)}: {exc.strerror}; free space or choose another --out "
-                    "(finished shards are kept: rerun the same command to resume)"
-                ) from exc
-            times.write += time.perf_counter() - t0
-            if on_shard is not None:
-                on_shard(i)
-    finally:
-        bar.close()
+    def write(i: int, arrays: dict[str, np.ndarray], meta: dict[str, str]) -> None:
+        t0 = time.perf_counter()
+        try:
+            save_safetensors(arrays, writer.shard_path(i), meta)
+        except OSError as exc:
+            raise UserInputError(
+                f"cannot write shard {writer.shard_path(i)}: {exc.strerror}; free space or choose another --out "
+                "(finished shards are kept: rerun the same command to resume)"
+            ) from exc
+        times.write += time.perf_counter() - t0
+
+    # Shard i is written on a second thread while shard i + 1 is computed; at most one
+    # write is in flight, and its errors surface before the next one starts.
+    pending: tuple[int, Future[None]] | None = None
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="shard-writer") as pool:
+        try:
+            for i in todo:
+                arrays, meta = compute_shard(job, encoder, job.groups[i], times, bar.update)
+                if pending is not None:
+                    pending[1].result()
+                    if on_shard is not None:
+                        on_shard(pending[0])
+                pending = (i, pool.submit(write, i, arrays, meta))
+            if pending is not None:
+                pending[1].result()
+                if on_shard is not None:
+                    on_shard(pending[0])
+        finally:
+            bar.close()
     elapsed = time.perf_counter() - start
     _barrier(ranks)
     if ranks.rank == 0:
