@@ -8,7 +8,8 @@ chunks, progress with frames/s, shard writing, resume and rank sharding.
 Determinism: a batch never crosses a shard, and shards are whole episodes in plan
 order, so the same shard is computed from the same batches whether the run was
 interrupted, resumed, or split over ranks. A decoding thread prepares the next batch
-while the model runs on the current one; the order of batches is fixed by the plan.
+while the model runs on the current one, and a writer thread saves the finished shard
+while the next is computed; the order of batches is fixed by the plan.
 """
 
 from __future__ import annotations
