@@ -61,6 +61,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     steps.add_argument("--all-steps", action="store_true", help="draw every frame with attention (default: six)")
     steps.add_argument("--steps", type=int, default=6, help="evenly spaced steps per episode (default: 6)")
     p.add_argument("--no-smooth", action="store_true", help="no Gaussian smoothing (sigma = 6 px) of the maps")
+    p.add_argument("--masks", type=Path, action="append", default=None, metavar="DIR",
+                   help="segmentation mask folder of each dataset (repeat, in the extraction's order; see "
+                   "'copper-probe focus --help'): draws the masks and the attention focus as time series")  # fmt: skip
+    p.add_argument("--focus-q", type=float, default=10.0,
+                   help="with --masks: top-q%% of each view's pixels for the focus IoU (default 10)")  # fmt: skip
     viewer = p.add_mutually_exclusive_group()
     viewer.add_argument("--spawn", action="store_true", help="open the recording in the Rerun viewer")
     viewer.add_argument("--serve", action="store_true", help="serve the recording to browsers (rerun --serve-web)")
@@ -140,8 +145,14 @@ def run_attention(args: argparse.Namespace) -> int:
         )
     except ValueError as exc:
         raise UserInputError(f"{exc}; pass each episode once") from None
+    masks = focus = None
+    if args.masks:
+        from copper_probe.data.masks import open_masks
+        from copper_probe.viz.focus import FocusConfig
+
+        masks, focus = [open_masks(m) for m in args.masks], FocusConfig(q=args.focus_q)
     # A checkpoint is extracted on --dataset, so its export lists the same datasets in the same order.
-    summary = write_attention_recording(sources, args.out, cfg, datasets=args.dataset)
+    summary = write_attention_recording(sources, args.out, cfg, datasets=args.dataset, masks=masks, focus=focus)
     if args.json:
         print(json.dumps(summary, indent=2))
     else:

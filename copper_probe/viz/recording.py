@@ -33,6 +33,17 @@ every frame (one ``send_columns`` call each) and ``episode_<id>/instruction`` th
 task text. The blueprint draws each map kind as the paper does (a T for three
 views, wrists above the front view), one column per source.
 
+With segmentation masks (``--masks DIR``, :mod:`copper_probe.data.masks`), each drawn
+step also logs ``episode_<id>/camera/<view>/mask`` (a segmentation image, class names
+and colours in the static annotation context of ``episode_<id>/camera``, drawn over
+the figure views at half opacity) and the attention focus of
+:mod:`copper_probe.metrics.focus` as scalar series:
+``episode_<id>/<source>/<view>/<attention_z|attention_v>/focus/<region>/mass`` and
+``.../iou`` per region present in the frame (each class and ``task_relevant``), and
+the random-map baselines ``episode_<id>/camera/<view>/focus/<region>/baseline_mass``
+and ``baseline_iou``; the blueprint adds one focus plot per source. The series measure
+the unsmoothed maps, as ``copper-probe focus`` does, whatever the figures' smoothing.
+
 The recording id is a hash of the inputs and options, and two runs log the same
 rows; the file bytes still differ, since Rerun stamps its own row ids and log times.
 """
@@ -316,8 +327,12 @@ def _view_tree(views: Sequence[Any], layout: ViewLayout, name: str) -> Any:
     return rrb.Horizontal(*views, name=name)
 
 
-def build_blueprint(layout: ViewLayout, sources: Sequence[str], episodes: Sequence[int]) -> Any:
-    """One tab per episode: per source a column with the m^Z and m^V figures, then the scalars and text."""
+def build_blueprint(layout: ViewLayout, sources: Sequence[str], episodes: Sequence[int], masks: bool = False) -> Any:
+    """One tab per episode: per source a column with the m^Z and m^V figures, then the scalars and text.
+
+    With ``masks`` each figure view also draws the view's segmentation mask over the
+    overlay, and the scalar row gains one attention-focus plot per source.
+    """
     import rerun.blueprint as rrb
 
     tabs = []
@@ -333,33 +348,92 @@ def build_blueprint(layout: ViewLayout, sources: Sequence[str], episodes: Sequen
                     contents = [f"$origin/{kind}/overlay"]
                     if kind == "attention_v":
                         contents.append("$origin/attention_v/points")
+                    if masks:
+                        contents.append(f"/{base}/camera/{view}/mask")
                     views.append(rrb.Spatial2DView(origin=origin, contents=contents, name=f"{src} {view} {kind}"))
                 kinds.append(_view_tree(views, layout, f"{src} {kind}"))
             columns.append(rrb.Vertical(*kinds, name=src))
-        scalars = rrb.Horizontal(
+        plots = [
             rrb.TimeSeriesView(origin=f"{base}/action", name="action"),
             rrb.TimeSeriesView(origin=f"{base}/state", name="state"),
-            rrb.TextDocumentView(origin=f"{base}/instruction", name="instruction"),
-        )
+        ]
+        if masks:
+            for src in sources:
+                focus = [f"$origin/{view}/{kind}/focus/**" for view in layout.view_names for kind in MAP_KINDS]
+                plots.append(rrb.TimeSeriesView(origin=f"{base}/{src}", contents=focus, name=f"{src} focus"))
+        scalars = rrb.Horizontal(*plots, rrb.TextDocumentView(origin=f"{base}/instruction", name="instruction"))
         tabs.append(rrb.Vertical(rrb.Horizontal(*columns), scalars, row_shares=[4, 1], name=base))
     return rrb.Blueprint(rrb.Tabs(*tabs), collapse_panels=False)
 
 
-def _recording_id(sources: Sequence[AttentionExport], cfg: AttentionRecordingConfig) -> str:
-    key = json.dumps(
-        {"sources": [s.sha256 for s in sources], "episodes": list(cfg.episodes), "steps": cfg.steps,
-         "smooth": cfg.smooth},
-        sort_keys=True,
-    )  # fmt: skip
+def _recording_id(sources: Sequence[AttentionExport], cfg: AttentionRecordingConfig,
+                  focus: Mapping[str, Any] | None = None) -> str:  # fmt: skip
+    inputs: dict[str, Any] = {"sources": [s.sha256 for s in sources], "episodes": list(cfg.episodes),
+                              "steps": cfg.steps, "smooth": cfg.smooth}  # fmt: skip
+    if focus is not None:
+        inputs["focus"] = focus
+    key = json.dumps(inputs, sort_keys=True)
     return "attention-" + hashlib.sha256(key.encode()).hexdigest()[:16]
 
 
+@dataclasses.dataclass(frozen=True)
+class EpisodeMasks:
+    """One episode's segmentation masks and what the focus series need of them."""
+
+    masks: Sequence[torch.Tensor]  # per view (model order) uint8 [T, H, W] at the frame size
+    views: Sequence[Any]  # per view a copper_probe.viz.focus.ViewFrame (camera, frame size, model crop)
+    classes: Sequence[str]  # class names, index = class id
+    regions: Mapping[str, Sequence[int]]  # region name -> class ids (copper_probe.metrics.focus.mask_regions)
+    focus: Any  # the copper_probe.viz.focus.FocusConfig of the series
+
+
+# Colours of the mask classes in the viewer, by class id (cycled); a class named "background" is transparent.
+_MASK_COLORS = ((120, 120, 120, 255), (230, 60, 60, 255), (60, 200, 90, 255), (70, 130, 240, 255),
+                (240, 200, 40, 255), (200, 80, 220, 255))  # fmt: skip
+MASK_OPACITY = 0.5  # of the segmentation image drawn over the overlays
+
+
+def _log_masks(rec: Any, base: str, layout: ViewLayout, masks: EpisodeMasks, f: int) -> None:
+    import rerun as rr
+
+    for view, m in zip(layout.view_names, masks.masks, strict=True):
+        rec.log(f"{base}/camera/{view}/mask", rr.SegmentationImage(m[f].numpy(), opacity=MASK_OPACITY))
+
+
+def _log_focus(rec: Any, base: str, name: str, kind: str, layout: ViewLayout, patch_map: torch.Tensor,
+               masks: EpisodeMasks, f: int, baseline_done: set[str]) -> None:  # fmt: skip
+    """Mass and IoU of one map per view and region (present regions only); the baselines once per view."""
+    import rerun as rr
+
+    from copper_probe.viz.focus import frame_views_focus
+
+    focus = frame_views_focus(patch_map, layout, [m[f] for m in masks.masks], masks.views, masks.regions, masks.focus)
+    for view, ff in zip(layout.view_names, focus, strict=True):
+        if ff is None:
+            continue
+        for r, region in enumerate(masks.regions):
+            if not bool(ff.present[r]):
+                continue
+            rec.log(f"{base}/{name}/{view}/{kind}/focus/{region}/mass", rr.Scalars(float(ff.mass[r])))
+            rec.log(f"{base}/{name}/{view}/{kind}/focus/{region}/iou", rr.Scalars(float(ff.iou[r])))
+            if view not in baseline_done:
+                rec.log(f"{base}/camera/{view}/focus/{region}/baseline_mass", rr.Scalars(float(ff.area[r])))
+                rec.log(f"{base}/camera/{view}/focus/{region}/baseline_iou", rr.Scalars(float(ff.random_iou[r])))
+        baseline_done.add(view)
+
+
 def _log_episode(rec: Any, ds: Any, index: int, sources: Sequence[AttentionExport], layout: ViewLayout,
-                 episode: int, steps: list[int], smooth: bool, names: Sequence[str]) -> None:  # fmt: skip
+                 episode: int, steps: list[int], smooth: bool, names: Sequence[str],
+                 masks: EpisodeMasks | None = None) -> None:  # fmt: skip
     """Log one episode: ``index`` is the dataset's episode index, ``episode`` the export's id."""
     import rerun as rr
 
     base = f"episode_{episode}"
+    if masks is not None:
+        labels = [rr.AnnotationInfo(id=i, label=c, color=(0, 0, 0, 0) if c == "background" else
+                                    _MASK_COLORS[i % len(_MASK_COLORS)])
+                  for i, c in enumerate(masks.classes)]  # fmt: skip
+        rec.log(f"{base}/camera", rr.AnnotationContext(labels), static=True)
     info = ds.episode(index)
     cams = ds.resolve_cameras(list(layout.camera_keys))
     table = ds.table(index)
@@ -385,11 +459,16 @@ def _log_episode(rec: Any, ds: Any, index: int, sources: Sequence[AttentionExpor
         sizes = [(int(im.shape[0]), int(im.shape[1])) for im in rgb]
         for view, image in zip(layout.view_names, rgb, strict=True):
             rec.log(f"{base}/camera/{view}/rgb", rr.Image(image))
+        baseline_done: set[str] = set()
+        if masks is not None:
+            _log_masks(rec, base, layout, masks, f)
         for src, name in zip(sources, names, strict=True):
             att = src.attention[episode][f]
             for kind, patch_map in (("attention_z", att.mz), ("attention_v", att.mv)):
                 if patch_map is None:
                     continue
+                if masks is not None:
+                    _log_focus(rec, base, name, kind, layout, patch_map, masks, f, baseline_done)
                 rendered = render_maps(patch_map, rgb, layout, _CMAPS[kind], smooth)
                 for view, vm in zip(layout.view_names, rendered, strict=True):
                     path = f"{base}/{name}/{view}/{kind}"
@@ -412,6 +491,8 @@ def write_attention_recording(
     out: str | os.PathLike[str],
     cfg: AttentionRecordingConfig,
     datasets: Sequence[str | os.PathLike[str]] | None = None,
+    masks: Sequence[Any] | None = None,
+    focus: Any = None,
 ) -> dict[str, Any]:
     """Write ``out`` (.rrd) with the attention maps of ``cfg.episodes`` from one or two exports.
 
@@ -421,9 +502,16 @@ def write_attention_recording(
         cfg: episodes, steps and smoothing.
         datasets: the LeRobot datasets with the frames, in the export's dataset order
             (default: the paths in the first export's provenance).
+        masks: segmentation mask folders (``copper_probe.data.masks.MaskSet``), one per
+            dataset in the same order; with them (or with ``focus``, which then reads
+            ``<dataset>/masks``) the recording also holds each view's mask and the
+            attention-focus series (module docstring).
+        focus: the ``copper_probe.viz.focus.FocusConfig`` of the series (default: q = 10,
+            unsmoothed maps, as ``copper-probe focus`` measures).
 
     Returns:
-        a summary: recording id, sources, datasets, and the steps drawn per episode.
+        a summary: recording id, sources, datasets, the steps drawn per episode and,
+        with masks, the focus settings.
     """
     import rerun as rr
 
@@ -456,20 +544,25 @@ def write_attention_recording(
             )
         if d not in opened:
             opened[d] = open_dataset(roots[d])
-    rec_id = _recording_id(sources, cfg)
+    focus_setup = None
+    if masks is not None or focus is not None:
+        focus_setup = _focus_setup(sources[0], roots, plan, masks, focus)
+    focus_key = None if focus_setup is None else focus_setup["key"]
+    rec_id = _recording_id(sources, cfg, focus_key)
     rec = rr.RecordingStream(APPLICATION_ID, recording_id=rec_id)
     with atomic_path(out) as tmp:
         rec.save(str(tmp))
         try:
             for e, steps in plan.items():
                 d, index = split_episode_id(e)
-                _log_episode(rec, opened[d], index, sources, layout, e, steps, cfg.smooth, names)
-            rec.send_blueprint(build_blueprint(layout, names, list(plan)))
+                ep_masks = None if focus_setup is None else focus_setup["episode"](e, steps)
+                _log_episode(rec, opened[d], index, sources, layout, e, steps, cfg.smooth, names, ep_masks)
+            rec.send_blueprint(build_blueprint(layout, names, list(plan), masks=focus_setup is not None))
         finally:
             rec.flush()
             rec.disconnect()
     logger.info("wrote %s (%d episodes)", out, len(plan))
-    return {
+    summary: dict[str, Any] = {
         "recording": str(out),
         "recording_id": rec_id,
         "sources": [{"path": str(s.path), "name": n, "sha256": s.sha256} for s, n in zip(sources, names, strict=True)],
@@ -477,6 +570,47 @@ def write_attention_recording(
         "steps": {str(e): s for e, s in plan.items()},
         "smooth": cfg.smooth,
     }
+    if focus_setup is not None:
+        summary["focus"] = {**focus_key, "masks": [m.record() for m in focus_setup["masks"]]}
+    return summary
+
+
+def _focus_setup(source: AttentionExport, roots: Sequence[Path], plan: Mapping[int, list[int]],
+                 masks: Sequence[Any] | None, focus: Any) -> dict[str, Any]:  # fmt: skip
+    """The mask folders, the recording-id key of the focus settings and a loader of each episode's masks."""
+    from copper_probe.metrics.focus import mask_regions
+    from copper_probe.viz.focus import FocusConfig, dataset_frames, default_masks, episode_masks
+
+    cfg = focus if focus is not None else FocusConfig()
+    sets = list(masks) if masks is not None else default_masks(roots)
+    classes = sets[0].classes
+    for ms in sets[1:]:
+        if ms.classes != classes:
+            raise UserInputError(
+                f"mask folder {ms.root} names classes {list(ms.classes)}, {sets[0].root} {list(classes)}: expected "
+                "one class list for every folder; make the info.json files agree"
+            )
+    regions = mask_regions(classes, cfg.relevant)
+    for e in plan:
+        d, _ = split_episode_id(e)
+        if d >= len(sets):
+            raise UserInputError(
+                f"episode {e} comes from dataset {d} of the extraction, but {len(sets)} mask folder(s) are given; "
+                "pass --masks once per dataset, in the extraction's order"
+            )
+    frames: dict[int, Any] = {}
+
+    def episode(e: int, steps: list[int]) -> EpisodeMasks:
+        d, index = split_episode_id(e)
+        if d not in frames:
+            frames[d] = dataset_frames(source, roots[d] if d < len(roots) else None)
+        views = frames[d].views
+        return EpisodeMasks(masks=episode_masks(sets[d], frames[d], index, steps), views=views, classes=classes,
+                            regions=regions, focus=cfg)  # fmt: skip
+
+    key = {"q": float(cfg.q), "smooth": cfg.smooth, "regions": {r: list(ids) for r, ids in regions.items()},
+           "mask_folders": [{"path": str(m.root), "info_sha256": m.info_sha256} for m in sets]}  # fmt: skip
+    return {"masks": sets, "key": key, "episode": episode}
 
 
 # ---------------------------------------------------------------------- viewers
