@@ -30,6 +30,8 @@ COMMAND_MODULES: tuple[str, ...] = (
     "copper_probe.cli.extract",
     "copper_probe.cli.viz",
     "copper_probe.cli.report",
+    "copper_probe.cli.similarity",
+    "copper_probe.cli.doctor",
     "copper_probe.cli.focus",
 )
 
