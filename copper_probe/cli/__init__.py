@@ -33,6 +33,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "copper_probe.cli.similarity",
     "copper_probe.cli.doctor",
     "copper_probe.cli.focus",
+    "copper_probe.cli.train",
 )
 
 

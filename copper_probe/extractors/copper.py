@@ -208,6 +208,7 @@ def _text_source(cfg: Any, opts: ExtractOptions, checkpoint: Path, instructions:
     found without the 11 GB umT5 ever being read.
     """
     from copper_probe.models.text_encoder import (
+        TEXT_EMBEDDINGS_FILE,
         PrecomputedTextEmbeddings,
         TextEncoderConfig,
         UMT5TextEncoder,
@@ -218,13 +219,18 @@ def _text_source(cfg: Any, opts: ExtractOptions, checkpoint: Path, instructions:
     overflow = opts.text_overflow or ("truncate" if cfg.preset.endswith("libero") else "error")
     tcfg = TextEncoderConfig(max_length=cfg.text_max_tokens, overflow=overflow, embed_dim=cfg.text_dim,
                              device=opts.device)  # fmt: skip
-    if opts.text_embeddings is not None:
+    embeddings_file = opts.text_embeddings
+    beside = checkpoint / TEXT_EMBEDDINGS_FILE if checkpoint.is_dir() else None
+    if embeddings_file is None and opts.text_encoder is None and beside is not None and beside.is_file():
+        # A checkpoint trained here ships its (frozen) instruction embeddings beside its weights.
+        embeddings_file = str(beside)
+    if embeddings_file is not None:
         from copper_probe.io.features import file_sha256
 
-        precomputed = PrecomputedTextEmbeddings(opts.text_embeddings, tcfg)
+        precomputed = PrecomputedTextEmbeddings(embeddings_file, tcfg)
         precomputed.encode(distinct)  # a missing instruction is an error now, not after the model is loaded
-        record = {"source": "precomputed", "path": str(opts.text_embeddings),
-                  "sha256": file_sha256(opts.text_embeddings), "encoder": precomputed.encoder}  # fmt: skip
+        record = {"source": "precomputed", "path": str(embeddings_file),
+                  "sha256": file_sha256(embeddings_file), "encoder": precomputed.encoder}  # fmt: skip
 
         def make() -> Any:
             return precomputed

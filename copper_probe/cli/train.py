@@ -1,0 +1,100 @@
+"""``copper-probe train`` and ``copper-probe evaluate``: small Copper-Policy variants on a simulated dataset."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from typing import Any
+
+# Kept in step with copper_probe.training.trainer.VARIANTS; repeated so --help imports no torch.
+_VARIANTS = ("full", "no_future", "no_vision", "no_future_no_vision", "no_world")
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add the ``train`` and ``evaluate`` subcommands."""
+    p = sub.add_parser(
+        "train",
+        help="train a small Copper-Policy variant on a LeRobot dataset (the paper's joint objective)",
+        description=(
+            "Train a tiny Copper-Policy with the joint objective: flow matching of the action chunk and, for "
+            "variants with joint-embedding prediction, of the EMA compactor's future targets. The world source "
+            "is the pixels (fixed orthogonal patch projection); the text encoder a frozen word table. "
+            "Deterministic for a seed at a fixed --threads; an interrupted run resumes where it stopped."
+        ),
+    )
+    p.add_argument("dataset", metavar="DS", help="LeRobot dataset folder (cameras multiples of 16 px)")
+    p.add_argument("--out", required=True, help="checkpoint folder (written in the toolkit format)")
+    p.add_argument("--variant", default="full", choices=_VARIANTS, help="ablation variant (default full)")
+    p.add_argument("--steps", type=int, default=3000, help="optimizer steps (default 3000)")
+    p.add_argument("--batch-size", type=int, default=32, help="frames per step (default 32)")
+    p.add_argument("--lr", type=float, default=1e-3, help="peak learning rate (default 1e-3)")
+    p.add_argument("--ema-decay", type=float, default=0.99, help="EMA compactor decay m (default 0.99)")
+    p.add_argument("--future-weight", type=float, default=1.0, help="weight of the prediction loss (default 1)")
+    p.add_argument("--holdout-per-task", type=int, default=2, help="episodes per task kept out (default 2)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the init, batches and noise (default 0)")
+    p.add_argument("--checkpoint-every", type=int, default=500, help="steps between checkpoints (default 500)")
+    p.add_argument("--log-every", type=int, default=50, help="steps between loss log entries (default 50)")
+    p.add_argument("--threads", type=int, default=1, help="torch threads (default 1; results depend on it)")
+    p.add_argument("--overwrite", action="store_true", help="start afresh even if OUT holds a run")
+    p.add_argument("--no-resume", action="store_true", help="refuse to continue a run found in OUT")
+    p.add_argument("--stop-after", type=int, default=None, help=argparse.SUPPRESS)
+    p.set_defaults(func=run_train)
+
+    e = sub.add_parser(
+        "evaluate",
+        help="action-chunk error on held-out episodes and closed-loop success in the MuJoCo world",
+        description=(
+            "For each checkpoint trained by `copper-probe train`: the error of the decoded action chunk "
+            "(10-step decoder) on its held-out episodes, and closed-loop success of rollouts in the simulated "
+            "world from fixed scene seeds."
+        ),
+    )
+    e.add_argument("checkpoints", nargs="+", metavar="CKPT", help="checkpoint folders written by `copper-probe train`")
+    e.add_argument("--dataset", default=None, help="dataset of the held-out episodes (default: the training dataset)")
+    e.add_argument("--rollouts", type=int, default=10, help="closed-loop rollouts per task (default 10; 0 skips)")
+    e.add_argument("--scene-seed", type=int, default=1000, help="base seed of the rollout scenes (default 1000)")
+    e.add_argument("--max-frames", type=int, default=96, help="frame budget of a rollout (default 96)")
+    e.add_argument("--execute", type=int, default=8, help="actions executed per decoded chunk (default 8)")
+    e.add_argument("--chunk-stride", type=int, default=4, help="held-out frames between scored chunks (default 4)")
+    e.add_argument("--seed", type=int, default=0, help="seed of the decoder's start noise (default 0)")
+    e.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    e.add_argument("--json", dest="json_out", default=None, help="also write the results to this JSON file")
+    e.set_defaults(func=run_evaluate)
+
+
+def run_train(args: argparse.Namespace) -> int:
+    import torch
+
+    from copper_probe.training.trainer import TrainConfig, train
+
+    torch.set_num_threads(max(1, args.threads))
+    tcfg = TrainConfig(variant=args.variant, steps=args.steps, batch_size=args.batch_size, lr=args.lr,
+                       ema_decay=args.ema_decay, future_weight=args.future_weight,
+                       holdout_per_task=args.holdout_per_task, seed=args.seed,
+                       checkpoint_every=args.checkpoint_every, log_every=args.log_every)  # fmt: skip
+    record = train(args.dataset, args.out, tcfg, resume=not args.no_resume, overwrite=args.overwrite,
+                   stop_after=args.stop_after, show_progress=sys.stderr.isatty())  # fmt: skip
+    last = record["log"][-1] if record["log"] else {}
+    losses = ", ".join(f"{k} {v:.4f}" for k, v in last.items() if k not in ("step", "lr"))
+    state = "complete" if record["complete"] else "stopped (resume with the same command)"
+    print(f"{args.out}: {record['train_config']['variant']} step {record['steps_done']}/{args.steps} {state}; {losses}")
+    return 0
+
+
+def run_evaluate(args: argparse.Namespace) -> int:
+    import torch
+
+    from copper_probe._atomic import atomic_write_text
+    from copper_probe.training.evaluate import EvalConfig, evaluate_many, format_table
+
+    torch.set_num_threads(max(1, args.threads))
+    ecfg = EvalConfig(rollouts=args.rollouts, scene_seed=args.scene_seed, max_frames=args.max_frames,
+                      execute=args.execute, chunk_stride=args.chunk_stride, seed=args.seed)  # fmt: skip
+    result: dict[str, Any] = evaluate_many(args.checkpoints, ecfg, dataset=args.dataset,
+                                           show_progress=sys.stderr.isatty())  # fmt: skip
+    print(format_table(result))
+    if args.json_out:
+        atomic_write_text(args.json_out, json.dumps(result, indent=2, sort_keys=True) + "\n")
+        print(f"wrote {args.json_out}")
+    return 0

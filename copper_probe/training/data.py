@@ -1,0 +1,166 @@
+"""Training data: a LeRobot dataset held in memory as the model's inputs.
+
+Every frame of the chosen episodes is decoded once and turned into what the policy
+reads: the camera views in [-1, 1] at the model's sizes, the frozen world encoder's
+tokens S (computed once: the encoder never changes), the normalised state, the
+normalised action chunk a_{t:t+H} and the frame indices of the future targets.
+
+Conventions (stated, since the release's training code is not public):
+
+* **Action chunks past the episode's end** repeat the last action: the arm holds
+  its final target, which is what the simulated servos do.
+* **Future target nodes**: N_f nodes split the horizon H into equal blocks; node k
+  is the frame at the end of block k, t + (k + 1)·H / N_f, clamped to the last frame.
+* **Normalisation**: z-score per channel over the training episodes' frames, the
+  standard deviation floored at 1e-3 (constant channels pass through centred).
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+from copper_probe.errors import UserInputError
+
+logger = logging.getLogger(__name__)
+
+STD_FLOOR = 1e-3
+
+
+@dataclass
+class TrainingData:
+    """Model inputs of every frame of the selected episodes, flattened over frames.
+
+    Frame ``i`` belongs to episode ``episode[i]`` at index ``frame[i]``.
+    """
+
+    views: list[torch.Tensor]  # one float32 [F, 3, h_v, w_v] per model view, in [-1, 1]
+    world: torch.Tensor | None  # S float32 [F, N, C] (None without world input)
+    state: torch.Tensor  # float32 [F, P] normalised
+    chunks: torch.Tensor  # float32 [F, H, A] normalised action chunks
+    future_index: torch.Tensor  # int64 [F, N_f] flat frame index of each future target
+    task: torch.Tensor  # int64 [F] index into ``instructions``
+    episode: torch.Tensor  # int64 [F] dataset episode index
+    frame: torch.Tensor  # int64 [F] frame index inside the episode
+    instructions: tuple[str, ...]  # distinct instructions, sorted
+    normalization: dict[str, Any]  # checkpoint_normalization: {"action": {...}, "proprio": {...}}
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.frame.shape[0])
+
+
+def zscore_entry(x: np.ndarray) -> dict[str, Any]:
+    """A z-score ``checkpoint_normalization`` entry for the rows of ``x`` [n, C]."""
+    x = np.asarray(x, dtype=np.float64)
+    mean = x.mean(axis=0)
+    std = np.maximum(x.std(axis=0), STD_FLOOR)
+    return {"mode": "z-score", "center": [float(v) for v in mean], "scale": [float(v) for v in std]}
+
+
+def apply_zscore(x: np.ndarray, entry: dict[str, Any]) -> np.ndarray:
+    """(x - center) / scale, float32."""
+    c = np.asarray(entry["center"], dtype=np.float64)
+    s = np.asarray(entry["scale"], dtype=np.float64)
+    return ((np.asarray(x, dtype=np.float64) - c) / s).astype(np.float32)
+
+
+def chunk_indices(length: int, horizon: int) -> np.ndarray:
+    """[length, horizon] frame indices of a_{t:t+H}, repeating the last frame past the end."""
+    t = np.arange(length)[:, None] + np.arange(horizon)[None, :]
+    return np.minimum(t, length - 1)
+
+
+def future_frames(length: int, horizon: int, nodes: int) -> np.ndarray:
+    """[length, nodes] frame of each future target node: t + (k + 1)·H/N_f, clamped."""
+    step = horizon / nodes
+    offsets = np.array([round((k + 1) * step) for k in range(nodes)])
+    return np.minimum(np.arange(length)[:, None] + offsets[None, :], length - 1)
+
+
+def load_training_data(
+    ds: Any,
+    cfg: Any,
+    cameras: Sequence[str],
+    episodes: Sequence[int],
+    world_encoder: Any | None,
+    normalization: dict[str, Any] | None = None,
+    show_progress: bool = False,
+) -> TrainingData:
+    """Decode and prepare ``episodes`` of the dataset ``ds`` for the model ``cfg``.
+
+    Args:
+        ds: an open LeRobot dataset (copper_probe.data.lerobot).
+        cfg: the PolicyConfig being trained.
+        cameras: dataset camera keys in the model's view order.
+        episodes: dataset episode indices.
+        world_encoder: the frozen WorldEncoder (None for a variant without world input).
+        normalization: statistics to use; None computes them from these episodes.
+    """
+    from tqdm import tqdm
+
+    from copper_probe.data.episodes import preprocess_views
+
+    if not episodes:
+        raise UserInputError("training data: expected at least one episode, got none")
+    if ds.state_key is None or ds.action_key is None:
+        raise UserInputError(
+            f"{ds.root} has no observation.state / action features; training needs both (features: "
+            f"{', '.join(ds.features)})"
+        )
+    horizon = cfg.action_horizon
+    nodes = max(cfg.num_future_steps, 1)
+    sizes = [(v.height, v.width) for v in cfg.views]
+    views: list[list[torch.Tensor]] = [[] for _ in cameras]
+    world: list[torch.Tensor] = []
+    states, actions, chunk_rows, fut_rows, tasks, eps, frames = [], [], [], [], [], [], []
+    instructions = sorted({ds.episode(e).task for e in episodes})
+    offset = 0
+    for e in tqdm(list(episodes), desc="load episodes", unit="episode", disable=not show_progress):
+        info = ds.episode(e)
+        length = info.length
+        table = ds.table(e, [ds.state_key, ds.action_key])
+        decoded = ds.frames(e, list(range(length)), list(cameras))
+        per_view = preprocess_views(decoded, list(cameras), sizes)  # [T, 3, h, w] each
+        for i, v in enumerate(per_view):
+            views[i].append(v)
+        if world_encoder is not None:
+            with torch.inference_mode():
+                world.append(torch.cat([world_encoder([v[j : j + 64].unsqueeze(2) for v in per_view])
+                                        for j in range(0, length, 64)]))  # fmt: skip
+        states.append(table[ds.state_key].reshape(length, -1))
+        actions.append(table[ds.action_key].reshape(length, -1))
+        chunk_rows.append(offset + chunk_indices(length, horizon))
+        fut_rows.append(offset + future_frames(length, horizon, nodes))
+        tasks.append(np.full(length, instructions.index(info.task)))
+        eps.append(np.full(length, int(e)))
+        frames.append(np.arange(length))
+        offset += length
+    state = np.concatenate(states)
+    action = np.concatenate(actions)
+    if state.shape[1] != cfg.proprio_dim or action.shape[1] != cfg.action_dim:
+        raise UserInputError(
+            f"{ds.root} has state [{state.shape[1]}] and action [{action.shape[1]}], the model takes "
+            f"[{cfg.proprio_dim}] and [{cfg.action_dim}]; build the model from this dataset"
+        )
+    if normalization is None:
+        normalization = {"action": zscore_entry(action), "proprio": zscore_entry(state)}
+    action_n = torch.from_numpy(apply_zscore(action, normalization["action"]))
+    chunks = action_n[torch.from_numpy(np.concatenate(chunk_rows))]  # (F, H, A)
+    return TrainingData(
+        views=[torch.cat(v) for v in views],
+        world=torch.cat(world) if world else None,
+        state=torch.from_numpy(apply_zscore(state, normalization["proprio"])),
+        chunks=chunks.contiguous(),
+        future_index=torch.from_numpy(np.concatenate(fut_rows)).long(),
+        task=torch.from_numpy(np.concatenate(tasks)).long(),
+        episode=torch.from_numpy(np.concatenate(eps)).long(),
+        frame=torch.from_numpy(np.concatenate(frames)).long(),
+        instructions=tuple(instructions),
+        normalization=normalization,
+    )

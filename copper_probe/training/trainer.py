@@ -1,0 +1,416 @@
+"""``copper-probe train``: the paper's joint objective on a small Copper-Policy.
+
+One training step (the Method section's joint objective):
+
+1. z_t = C_phi(f(o_t), e_s) from the online compactor and v_t = S_xi(g_psi(o_t)) from
+   the current-frame encoder and grid sampler, both with gradients (f is frozen:
+   its tokens S are computed once, when the data is loaded);
+2. the stop-gradient targets z~ = C_phi'(f(o_{t+tau}), e_s) of the EMA compactor at the
+   N_f future nodes (variants with joint-embedding prediction only);
+3. noise levels u for the action chunk and the future tokens, drawn uniformly and
+   mapped through the inference schedule's shift (u -> s u / (1 + (s - 1) u), s = 5),
+   the straight path x_u = (1 - u) x + u eps, and one joint forward of the two
+   experts under the structured mask;
+4. loss = ||v^a - (eps_a - a+)||^2 + lambda ||v^z - (eps - z~)||^2 (means over
+   elements), AdamW, gradient clipping, then the EMA update phi' <- m phi' + (1 - m) phi.
+
+The world encoder is the pixels themselves (``world_encoder = "pixels"``: each 16 x 16
+patch, ImageNet-normalised, mapped by a fixed seeded orthogonal matrix to the
+compactor's input width), the source space the paper allows. The text encoder is
+the frozen word table of :mod:`copper_probe.training.text`.
+
+Everything is deterministic for a seed at a fixed torch thread count: the
+initialisation, the batches and the noise come from generators seeded from it.
+A run writes, in ``OUT/``: the checkpoint (``config.json`` + ``model.safetensors``,
+the toolkit format, every ``checkpoint_every`` steps and at the end), the text
+embeddings, ``training.json`` (the settings, the held-out episodes, the loss log)
+and ``resume/`` (optimizer, generator and step), from which an interrupted run
+continues to the result an uninterrupted one gives.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from copper_probe._atomic import atomic_path, atomic_write_text
+from copper_probe.errors import UserInputError
+
+logger = logging.getLogger(__name__)
+
+TRAINING_FILE = "training.json"
+RESUME_DIR = "resume"
+VARIANTS = ("full", "no_future", "no_vision", "no_future_no_vision", "no_world")
+PIXEL_SEED = 0  # seed of the frozen pixel projection; extraction rebuilds it from the config
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Settings of one training run (all recorded in ``training.json``)."""
+
+    variant: str = "full"  # one of VARIANTS
+    steps: int = 3000  # optimizer steps
+    batch_size: int = 32
+    lr: float = 1e-3  # peak learning rate (AdamW)
+    warmup: int = 100  # linear warm-up steps, then cosine decay to lr_floor * lr
+    lr_floor: float = 0.1
+    weight_decay: float = 0.01
+    grad_clip: float = 1.0  # max global gradient norm
+    ema_decay: float = 0.99  # m of the EMA compactor update
+    future_weight: float = 1.0  # lambda of the prediction loss
+    time_shift: float = 5.0  # shift of the noise-level distribution
+    holdout_per_task: int = 2  # episodes per task kept out of training (for the action-chunk error)
+    seed: int = 0
+    checkpoint_every: int = 500
+    log_every: int = 50
+    world_dim: int = 64  # width of the frozen pixel projection (the compactor's input)
+    text_seed: int = 0  # seed of the word table
+
+    def __post_init__(self) -> None:
+        if self.variant not in VARIANTS:
+            raise UserInputError(f"unknown variant {self.variant!r}; expected one of {', '.join(VARIANTS)}")
+        for name in ("steps", "batch_size", "checkpoint_every", "log_every", "world_dim"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise UserInputError(f"--{name.replace('_', '-')} must be an integer >= 1, got {value!r}")
+        for name in ("lr", "grad_clip", "time_shift"):
+            if not getattr(self, name) > 0:
+                raise UserInputError(f"--{name.replace('_', '-')} must be > 0, got {getattr(self, name)!r}")
+        if not 0.0 <= self.ema_decay < 1.0:
+            raise UserInputError(f"--ema-decay must lie in [0, 1), got {self.ema_decay!r}")
+        if self.holdout_per_task < 0 or self.warmup < 0 or self.seed < 0 or self.future_weight < 0:
+            raise UserInputError("--holdout-per-task, --warmup, --seed and --future-weight must be >= 0")
+
+
+# ---- model and data ---------------------------------------------------------------------
+
+
+def model_config(ds: Any, cams: list[tuple[str, int, int]], tcfg: TrainConfig) -> Any:
+    """The tiny Copper-Policy for this dataset: structure from its camera count, sizes from its data."""
+    from copper_probe.models.config import tiny_preset
+
+    kind = "robotwin" if len(cams) >= 3 else "libero"
+    action_dim = int(ds.action_shape[0]) if ds.action_shape else None
+    state_dim = int(ds.state_shape[0]) if ds.state_shape else None
+    cfg = tiny_preset(kind, cams, action_dim, state_dim)
+    cfg = cfg.replace(world_encoder="pixels", world_dim=tcfg.world_dim, dataset_path=str(Path(ds.root).resolve()))
+    return cfg.with_variant(tcfg.variant)
+
+
+def pixel_world_encoder(cfg: Any) -> Any:
+    """The frozen pixel-patch source f, as extraction rebuilds it from the config."""
+    from copper_probe.models.world_encoder import WorldEncoderConfig, build_world_encoder
+
+    return build_world_encoder(WorldEncoderConfig(kind="pixels", pixel_projection="orthogonal", out_dim=cfg.world_dim,
+                                                  seed=PIXEL_SEED, patch_size=cfg.image_patch_size))  # fmt: skip
+
+
+def dataset_cameras(ds: Any) -> list[tuple[str, int, int]]:
+    """(key, height, width) of every camera; sizes must already be multiples of 16."""
+    cams = [(k, c.height, c.width) for k, c in ds.cameras.items()]
+    bad = [f"{k} {h}x{w}" for k, h, w in cams if h % 16 or w % 16]
+    if bad:
+        raise UserInputError(
+            f"{ds.root}: cameras {', '.join(bad)} are not multiples of 16, which training needs so that the "
+            "closed-loop renders match the data; simulate with e.g. --image-size cam_left_wrist=32x48"
+        )
+    return cams
+
+
+def holdout_episodes(ds: Any, per_task: int, seed: int) -> tuple[list[int], list[int]]:
+    """(train, held-out) episode indices: ``per_task`` episodes of each task held out, seeded."""
+    by_task: dict[str, list[int]] = {}
+    for e in ds.episodes:
+        by_task.setdefault(e.task, []).append(e.episode_index)
+    held: list[int] = []
+    for k, task in enumerate(sorted(by_task)):
+        eps = sorted(by_task[task])
+        if per_task and len(eps) <= per_task:
+            raise UserInputError(
+                f"task {task!r} has {len(eps)} episodes; holding out {per_task} leaves none to train on; "
+                "lower --holdout-per-task or simulate more episodes"
+            )
+        order = torch.randperm(len(eps), generator=torch.Generator().manual_seed(seed * 1009 + k)).tolist()
+        held.extend(eps[i] for i in order[:per_task])
+    held = sorted(held)
+    train = sorted(e.episode_index for e in ds.episodes if e.episode_index not in set(held))
+    return train, held
+
+
+def build_policy(cfg: Any, seed: int) -> Any:
+    """A freshly initialised policy; the EMA compactor starts as a copy of the online one."""
+    from copper_probe.models.policy import CopperPolicy
+
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        policy = CopperPolicy(cfg)
+    if policy.compactor_ema is not None:
+        policy.compactor_ema.load_state_dict(policy.compactor.state_dict())
+    return policy
+
+
+# ---- one step -----------------------------------------------------------------------------
+
+
+def shifted(u: torch.Tensor, shift: float) -> torch.Tensor:
+    """u -> s u / (1 + (s - 1) u), the inference schedule's shift applied to uniform draws."""
+    return shift * u / (1 + (shift - 1) * u)
+
+
+def training_loss(policy: Any, decoder: Any, data: Any, rows: torch.Tensor, text: tuple[torch.Tensor, torch.Tensor],
+                  tcfg: TrainConfig, gen: torch.Generator) -> tuple[torch.Tensor, dict[str, float]]:  # fmt: skip
+    """The joint loss on the frames ``rows`` [B] of ``data``; returns (loss, {name: value})."""
+    from copper_probe.models.flow import noised, velocity_target
+
+    cfg = policy.cfg
+    b = rows.shape[0]
+    emb, mask = text[0][data.task[rows]], text[1][data.task[rows]]  # (B, L, D), (B, L)
+    z = v = None
+    if cfg.use_world:
+        z, _ = policy.compactor(policy.normalize_world(data.world[rows]), emb, mask)  # (B, K, d)
+    if cfg.use_vision:
+        v = policy.abstract_grid_sampler(policy.current_spatial_dino_encoder([x[rows] for x in data.views])).tokens
+    clean = data.chunks[rows]  # (B, H, A)
+    noise = torch.randn(clean.shape, generator=gen)
+    sigma = shifted(torch.rand(b, generator=gen), tcfg.time_shift)
+    future = future_sigma = target_f = None
+    if cfg.use_future:
+        idx = data.future_index[rows]  # (B, N_f)
+        n_f = idx.shape[1]
+        with torch.no_grad():
+            src = policy.normalize_world(data.world[idx.reshape(-1)])  # (B*N_f, N, C)
+            rep = lambda t: t.repeat_interleave(n_f, dim=0)  # noqa: E731 - one row per target node
+            z_target, _ = policy.compactor_ema(src, rep(emb), rep(mask))  # (B*N_f, K, d)
+            z_target = z_target.reshape(b, n_f, *z_target.shape[1:])  # (B, N_f, K, d)
+        noise_f = torch.randn(z_target.shape, generator=gen)
+        future_sigma = shifted(torch.rand(b, generator=gen), tcfg.time_shift)
+        future = noised(z_target, noise_f, future_sigma)
+        target_f = velocity_target(z_target, noise_f)
+    out = decoder.training_forward(z, v, emb, mask, data.state[rows], noised(clean, noise, sigma), sigma,
+                                   future, future_sigma)  # fmt: skip
+    action_loss = torch.mean((out.action_velocity.float() - velocity_target(clean, noise)) ** 2)
+    parts = {"action": float(action_loss.detach())}
+    loss = action_loss
+    if target_f is not None:
+        pred_loss = torch.mean((out.future_velocity.float() - target_f) ** 2)
+        parts["prediction"] = float(pred_loss.detach())
+        loss = loss + tcfg.future_weight * pred_loss
+    parts["total"] = float(loss.detach())
+    return loss, parts
+
+
+@torch.no_grad()
+def ema_update(ema: torch.nn.Module, online: torch.nn.Module, decay: float) -> None:
+    """phi' <- m phi' + (1 - m) phi, parameter by parameter (buffers copied)."""
+    for p_ema, p in zip(ema.parameters(), online.parameters(), strict=True):
+        p_ema.mul_(decay).add_(p.detach(), alpha=1.0 - decay)
+    for b_ema, b in zip(ema.buffers(), online.buffers(), strict=True):
+        b_ema.copy_(b)
+
+
+def lr_at(step: int, tcfg: TrainConfig) -> float:
+    """Learning rate of optimizer step ``step`` (0-based): linear warm-up, then cosine to lr_floor."""
+    if step < tcfg.warmup:
+        return tcfg.lr * (step + 1) / tcfg.warmup
+    span = max(tcfg.steps - tcfg.warmup, 1)
+    frac = min((step - tcfg.warmup) / span, 1.0)
+    return tcfg.lr * (tcfg.lr_floor + (1 - tcfg.lr_floor) * 0.5 * (1 + math.cos(math.pi * frac)))
+
+
+# ---- checkpoint and resume ----------------------------------------------------------------
+
+
+def _policy_tensors(policy: Any) -> dict[str, torch.Tensor]:
+    return {k: t.detach().clone().contiguous() for k, t in policy.state_dict().items()}
+
+
+def _save_resume(out: Path, step: int, policy: Any, opt: torch.optim.Optimizer, gen: torch.Generator,
+                 log: list[dict[str, Any]], window: dict[str, float], identity: dict[str, Any]) -> None:  # fmt: skip
+    """Optimizer moments, generator state and step, written atomically under OUT/resume/."""
+    from safetensors.torch import save_file
+
+    folder = out / RESUME_DIR
+    folder.mkdir(parents=True, exist_ok=True)
+    names = {id(p): n for n, p in policy.named_parameters()}
+    tensors: dict[str, torch.Tensor] = {"generator": gen.get_state().clone()}
+    steps: dict[str, float] = {}
+    for group in opt.param_groups:
+        for p in group["params"]:
+            state = opt.state.get(p)
+            if not state:
+                continue
+            name = names[id(p)]
+            tensors[f"exp_avg.{name}"] = state["exp_avg"].contiguous()
+            tensors[f"exp_avg_sq.{name}"] = state["exp_avg_sq"].contiguous()
+            steps[name] = float(state["step"])
+    with atomic_path(folder / "optimizer.safetensors") as tmp:
+        save_file(tensors, str(tmp))
+    meta = {"step": step, "adam_steps": steps, "log": log, "window": window, "identity": identity}
+    atomic_write_text(folder / "state.json", json.dumps(meta, sort_keys=True) + "\n")
+
+
+def _load_resume(out: Path, policy: Any, opt: torch.optim.Optimizer, gen: torch.Generator,
+                 identity: dict[str, Any]) -> tuple[int, list[dict[str, Any]], dict[str, float]]:  # fmt: skip
+    from safetensors.torch import load_file
+
+    from copper_probe.models.checkpoint import read_toolkit
+
+    folder = out / RESUME_DIR
+    meta = json.loads((folder / "state.json").read_text(encoding="utf-8"))
+    if meta.get("identity") != identity:
+        old, new = meta.get("identity") or {}, identity
+        diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
+        raise UserInputError(
+            f"{out} holds a run with other settings ({', '.join(diff)} differ); resume with the same settings, "
+            "or pass --overwrite to start again"
+        )
+    raw = read_toolkit(out)
+    policy.load_state_dict(raw.tensors, strict=True)
+    tensors = load_file(str(folder / "optimizer.safetensors"))
+    params = dict(policy.named_parameters())
+    for name, step in meta["adam_steps"].items():
+        opt.state[params[name]] = {"step": torch.tensor(step), "exp_avg": tensors[f"exp_avg.{name}"].clone(),
+                                   "exp_avg_sq": tensors[f"exp_avg_sq.{name}"].clone()}  # fmt: skip
+    gen.set_state(tensors["generator"])
+    return int(meta["step"]), list(meta["log"]), dict(meta.get("window") or {})
+
+
+def _write_checkpoint(out: Path, cfg: Any, policy: Any, normalization: dict[str, Any]) -> None:
+    from copper_probe.models.checkpoint import write_toolkit
+
+    write_toolkit(out, cfg, _policy_tensors(policy), normalization)
+
+
+# ---- the run --------------------------------------------------------------------------------
+
+
+def train(dataset: str | Path, out: str | Path, tcfg: TrainConfig, *, resume: bool = True, overwrite: bool = False,
+          stop_after: int | None = None, show_progress: bool = False,
+          on_log: Callable[[dict[str, Any]], None] | None = None) -> dict[str, Any]:  # fmt: skip
+    """Train one variant on a LeRobot dataset; returns the ``training.json`` record.
+
+    Args:
+        dataset: a LeRobot dataset folder whose cameras are multiples of 16 pixels.
+        out: the checkpoint folder.
+        resume: continue a run found in ``out`` (same settings); otherwise refuse a non-empty ``out``.
+        overwrite: start afresh even if ``out`` holds a run.
+        stop_after: stop (checkpointed) after this many steps of this call, for tests of resuming.
+    """
+    import shutil
+
+    from tqdm import tqdm
+
+    from copper_probe.data.episodes import map_cameras
+    from copper_probe.data.lerobot import open_dataset
+    from copper_probe.models.flow import ActionDecoderParts, FlowActionDecoder, FlowConfig
+    from copper_probe.models.policy import decoder_layout
+    from copper_probe.training.data import load_training_data
+    from copper_probe.training.text import TEXT_EMBEDDINGS_FILE, word_table_embeddings, write_word_table
+
+    out = Path(out)
+    ds = open_dataset(dataset)
+    cams = dataset_cameras(ds)
+    cfg = model_config(ds, cams, tcfg)
+    keys = map_cameras(list(ds.cameras), [v.key for v in cfg.views])
+    train_eps, held = holdout_episodes(ds, tcfg.holdout_per_task, tcfg.seed)
+    identity = {"train_config": dataclasses.asdict(tcfg), "model_config": cfg.to_dict(),
+                "train_episodes": train_eps, "torch_threads": torch.get_num_threads()}  # fmt: skip
+    has_run = (out / RESUME_DIR / "state.json").is_file()
+    if out.exists() and any(out.iterdir()):
+        if overwrite:
+            shutil.rmtree(out)
+        elif not (resume and has_run):
+            raise UserInputError(f"{out} is not empty and holds no run to resume; pass --overwrite or a new folder")
+    out.mkdir(parents=True, exist_ok=True)
+
+    world = pixel_world_encoder(cfg) if cfg.use_world else None
+    data = load_training_data(ds, cfg, keys, train_eps, world, show_progress=show_progress)
+    text = word_table_embeddings(data.instructions, cfg.text_max_tokens, cfg.text_dim, tcfg.text_seed)
+    all_instructions = sorted({e.task for e in ds.episodes})
+    write_word_table(out / TEXT_EMBEDDINGS_FILE, all_instructions, cfg.text_max_tokens, cfg.text_dim, tcfg.text_seed)
+
+    policy = build_policy(cfg, tcfg.seed)
+    policy.train()
+    if policy.compactor_ema is not None:
+        policy.compactor_ema.eval()
+    decoder = FlowActionDecoder(ActionDecoderParts.from_policy(policy), decoder_layout(cfg),
+                                FlowConfig(num_steps=cfg.flow_steps))  # fmt: skip
+    params = [p for p in policy.parameters() if p.requires_grad]
+    opt = torch.optim.AdamW(params, lr=tcfg.lr, weight_decay=tcfg.weight_decay)
+    gen = torch.Generator().manual_seed(tcfg.seed + 1)
+    step, log, window = 0, [], {}
+    if has_run and resume and not overwrite:
+        step, log, window = _load_resume(out, policy, opt, gen, identity)
+        logger.info("resuming %s at step %d of %d", out, step, tcfg.steps)
+    n = data.num_frames
+    bar = tqdm(total=tcfg.steps, initial=step, desc=f"train {tcfg.variant}", unit="step", disable=not show_progress)
+    t0 = time.perf_counter()
+    done_here = 0
+    while step < tcfg.steps:
+        for g in opt.param_groups:
+            g["lr"] = lr_at(step, tcfg)
+        rows = torch.randint(n, (tcfg.batch_size,), generator=gen)
+        loss, parts = training_loss(policy, decoder, data, rows, text, tcfg, gen)
+        if not math.isfinite(parts["total"]):
+            raise UserInputError(f"training diverged at step {step} (loss {parts['total']}); lower --lr")
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(params, tcfg.grad_clip)
+        opt.step()
+        if policy.compactor_ema is not None:
+            ema_update(policy.compactor_ema, policy.compactor, tcfg.ema_decay)
+        step += 1
+        done_here += 1
+        for k, val in parts.items():
+            window[k] = window.get(k, 0.0) + val
+        if step % tcfg.log_every == 0 or step == tcfg.steps:
+            count = tcfg.log_every if step % tcfg.log_every == 0 else step % tcfg.log_every
+            entry = {"step": step, "lr": lr_at(step - 1, tcfg), **{k: v / count for k, v in sorted(window.items())}}
+            log.append(entry)
+            window = {}
+            logger.info("step %d: %s", step, ", ".join(f"{k} {v:.4f}" for k, v in entry.items() if k != "step"))
+            bar.set_postfix(loss=f"{entry['total']:.4f}")
+            if on_log is not None:
+                on_log(entry)
+        bar.update(1)
+        stopping = stop_after is not None and done_here >= stop_after
+        if step % tcfg.checkpoint_every == 0 or step == tcfg.steps or stopping:
+            _write_checkpoint(out, _trained(cfg), policy, data.normalization)
+            _save_resume(out, step, policy, opt, gen, log, window, identity)
+        if stopping:
+            break
+    bar.close()
+    record = {
+        "format": "copper_probe.training",
+        "train_config": dataclasses.asdict(tcfg),
+        "dataset": {"path": str(Path(ds.root).resolve()), "episodes": len(ds.episodes), "cameras": keys},
+        "train_episodes": train_eps,
+        "heldout_episodes": held,
+        "instructions": all_instructions,
+        "text_encoder": {"kind": "word-table", "seed": tcfg.text_seed, "file": TEXT_EMBEDDINGS_FILE},
+        "world_encoder": {"kind": "pixels", "projection": "orthogonal", "out_dim": cfg.world_dim, "seed": PIXEL_SEED,
+                          "patch_size": cfg.image_patch_size},  # fmt: skip
+        "frames": n,
+        "steps_done": step,
+        "complete": step >= tcfg.steps,
+        "torch_version": torch.__version__,
+        "torch_threads": torch.get_num_threads(),
+        "parameters": sum(p.numel() for p in params),
+        "log": log,
+    }
+    atomic_write_text(out / TRAINING_FILE, json.dumps(record, indent=2, sort_keys=True) + "\n")
+    logger.info("trained %s to step %d in %.1f s (this call)", tcfg.variant, step, time.perf_counter() - t0)
+    return record
+
+
+def _trained(cfg: Any) -> Any:
+    return cfg.replace(untrained=False, init_seed=None)

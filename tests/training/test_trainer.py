@@ -1,0 +1,215 @@
+"""The trainer: determinism, resuming, the joint objective's structure, errors."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from copper_probe.cli import main
+from copper_probe.errors import UserInputError
+from copper_probe.training.data import chunk_indices, future_frames
+from copper_probe.training.text import word_table_embeddings, word_vector
+from copper_probe.training.trainer import TrainConfig, build_policy, ema_update, lr_at, shifted, train
+
+SIZES = (("cam_high", 64, 80), ("cam_left_wrist", 32, 48), ("cam_right_wrist", 32, 48))
+
+
+def _simulate(root: Path, sizes=SIZES, episodes: int = 3, frames: int = 36) -> Path:
+    from copper_probe.data.sim.generate import SimulateConfig, write_simulated_dataset
+
+    cfg = SimulateConfig(("lift_cube", "touch_green"), episodes, seed=5, frames=frames, image_sizes=sizes)
+    write_simulated_dataset(root, cfg, video=False, progress=False)
+    return root
+
+
+@pytest.fixture(scope="module")
+def sim_ds(tmp_path_factory) -> Path:
+    return _simulate(tmp_path_factory.mktemp("train") / "ds")
+
+
+def _cfg(**kw) -> TrainConfig:
+    base = {"steps": 6, "batch_size": 4, "checkpoint_every": 2, "log_every": 2, "holdout_per_task": 1, "warmup": 2}
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def _files(folder: Path) -> dict[str, bytes]:
+    return {name: (folder / name).read_bytes() for name in ("model.safetensors", "config.json", "training.json")}
+
+
+def test_two_runs_give_identical_files(sim_ds, tmp_path):
+    a = train(sim_ds, tmp_path / "a", _cfg())
+    b = train(sim_ds, tmp_path / "b", _cfg())
+    assert _files(tmp_path / "a") == _files(tmp_path / "b")
+    assert a["complete"] and a["steps_done"] == 6 and [e["step"] for e in a["log"]] == [2, 4, 6]
+    assert set(a["log"][0]) == {"step", "lr", "action", "prediction", "total"}
+    # A different seed gives a different model.
+    train(sim_ds, tmp_path / "c", _cfg(seed=1))
+    assert (tmp_path / "c" / "model.safetensors").read_bytes() != (tmp_path / "a" / "model.safetensors").read_bytes()
+
+
+def test_interrupted_run_resumes_to_the_uninterrupted_result(sim_ds, tmp_path):
+    train(sim_ds, tmp_path / "whole", _cfg())
+    part = train(sim_ds, tmp_path / "parts", _cfg(), stop_after=3)  # stops between two log entries
+    assert not part["complete"] and part["steps_done"] == 3
+    rest = train(sim_ds, tmp_path / "parts", _cfg())
+    assert rest["complete"]
+    assert _files(tmp_path / "whole") == _files(tmp_path / "parts")
+
+
+def test_resume_with_other_settings_is_refused(sim_ds, tmp_path):
+    train(sim_ds, tmp_path / "r", _cfg(), stop_after=2)
+    with pytest.raises(UserInputError, match=r"other settings \(train_config differ\).*--overwrite"):
+        train(sim_ds, tmp_path / "r", _cfg(lr=5e-4))
+    with pytest.raises(UserInputError, match="is not empty and holds no run to resume"):
+        train(sim_ds, tmp_path / "r", _cfg(), resume=False)
+    done = train(sim_ds, tmp_path / "r", _cfg(lr=5e-4), overwrite=True)
+    assert done["train_config"]["lr"] == 5e-4 and done["complete"]
+
+
+@pytest.mark.parametrize(
+    ("variant", "has_ema", "has_dino", "has_compactor", "logs_prediction"),
+    [("no_future", False, True, True, False), ("no_vision", True, False, True, True),
+     ("no_world", False, True, False, False)],
+)  # fmt: skip
+def test_variants_train_what_they_have(sim_ds, tmp_path, variant, has_ema, has_dino, has_compactor, logs_prediction):
+    from safetensors import safe_open
+
+    rec = train(sim_ds, tmp_path / variant, _cfg(variant=variant, steps=2))
+    with safe_open(str(tmp_path / variant / "model.safetensors"), framework="pt") as f:
+        keys = list(f.keys())
+    assert any(k.startswith("compactor_ema.") for k in keys) == has_ema
+    assert any(k.startswith("current_spatial_dino_encoder.") for k in keys) == has_dino
+    assert any(k.startswith("compactor.") for k in keys) == has_compactor
+    assert ("prediction" in rec["log"][-1]) == logs_prediction
+    cfg = json.loads((tmp_path / variant / "config.json").read_text())["config"]
+    assert cfg["variant"] == variant and cfg["world_encoder"] == "pixels" and cfg["untrained"] is False
+
+
+def test_training_lowers_the_action_loss(sim_ds, tmp_path):
+    rec = train(sim_ds, tmp_path / "long", _cfg(steps=40, batch_size=8, log_every=10, checkpoint_every=40,
+                                                 lr=3e-3, warmup=5))  # fmt: skip
+    losses = [e["action"] for e in rec["log"]]
+    assert losses[-1] < 0.8 * losses[0], losses
+
+
+def test_heldout_episodes_are_kept_out(sim_ds, tmp_path):
+    rec = train(sim_ds, tmp_path / "h", _cfg(steps=1))
+    assert len(rec["heldout_episodes"]) == 2  # one per task
+    assert not set(rec["heldout_episodes"]) & set(rec["train_episodes"])
+    assert sorted(rec["heldout_episodes"] + rec["train_episodes"]) == list(range(6))
+    assert rec["frames"] == 4 * 36
+
+
+def test_ema_update_closed_form():
+    a, b = torch.nn.Linear(3, 2), torch.nn.Linear(3, 2)
+    before = a.weight.detach().clone()
+    ema_update(a, b, 0.75)
+    assert torch.allclose(a.weight, 0.75 * before + 0.25 * b.weight)
+    ema_update(a, b, 0.0)
+    assert torch.equal(a.weight, b.weight)
+
+
+def test_ema_compactor_starts_as_the_online_copy(sim_ds):
+    from copper_probe.data.lerobot import open_dataset
+    from copper_probe.training.trainer import dataset_cameras, model_config
+
+    ds = open_dataset(sim_ds)
+    policy = build_policy(model_config(ds, dataset_cameras(ds), TrainConfig()), seed=0)
+    for (k, p), (_, q) in zip(policy.compactor.state_dict().items(), policy.compactor_ema.state_dict().items()):
+        assert torch.equal(p, q), k
+    assert not any(p.requires_grad for p in policy.compactor_ema.parameters())
+
+
+def test_action_loss_never_sees_the_future_tokens(sim_ds):
+    """The structured mask: the action stream's output does not depend on the noised future tokens."""
+    from copper_probe.data.lerobot import open_dataset
+    from copper_probe.models.flow import ActionDecoderParts, FlowActionDecoder
+    from copper_probe.models.policy import decoder_layout
+    from copper_probe.training.trainer import dataset_cameras, model_config
+
+    ds = open_dataset(sim_ds)
+    cfg = model_config(ds, dataset_cameras(ds), TrainConfig())
+    policy = build_policy(cfg, seed=0)
+    dec = FlowActionDecoder(ActionDecoderParts.from_policy(policy), decoder_layout(cfg))
+    g = torch.Generator().manual_seed(0)
+    b, k = 2, cfg.num_queries
+    z = torch.randn(b, k, cfg.compact_dim, generator=g)
+    v = torch.randn(b, cfg.num_current_tokens, cfg.hidden_dim, generator=g)
+    text = torch.randn(b, cfg.text_max_tokens, cfg.text_dim, generator=g)
+    mask = torch.ones(b, cfg.text_max_tokens, dtype=torch.bool)
+    q = torch.randn(b, cfg.proprio_dim, generator=g)
+    x = torch.randn(b, cfg.action_horizon, cfg.action_dim, generator=g)
+    fut = torch.randn(b, cfg.num_future_steps, k, cfg.compact_dim, generator=g, requires_grad=True)
+    sig = torch.full((b,), 0.5)
+    out = dec.training_forward(z, v, text, mask, q, x, sig, fut, sig)
+    (grad,) = torch.autograd.grad(out.action_velocity.sum(), fut, allow_unused=True, retain_graph=True)
+    assert grad is None or float(grad.abs().max()) == 0.0
+    (grad_f,) = torch.autograd.grad(out.future_velocity.sum(), fut)
+    assert float(grad_f.abs().max()) > 0
+
+
+def test_schedule_and_targets():
+    assert float(shifted(torch.tensor(0.0), 5.0)) == 0.0 and float(shifted(torch.tensor(1.0), 5.0)) == 1.0
+    assert abs(float(shifted(torch.tensor(0.5), 5.0)) - 2.5 / 3.0) < 1e-7
+    cfg = TrainConfig(steps=100, warmup=10, lr=1.0, lr_floor=0.1)
+    assert lr_at(0, cfg) == pytest.approx(0.1) and lr_at(9, cfg) == pytest.approx(1.0)
+    assert lr_at(99, cfg) == pytest.approx(0.1 + 0.9 * 0.5 * (1 + np.cos(np.pi * 89 / 90)))
+    assert chunk_indices(5, 3).tolist() == [[0, 1, 2], [1, 2, 3], [2, 3, 4], [3, 4, 4], [4, 4, 4]]
+    assert future_frames(40, 32, 4)[0].tolist() == [8, 16, 24, 32]
+    assert future_frames(40, 32, 4)[20].tolist() == [28, 36, 39, 39]
+
+
+def test_word_table_is_frozen_and_shares_words():
+    emb, mask = word_table_embeddings(["lift the cube", "touch the green target"], 8, 12, seed=3)
+    assert emb.shape == (2, 8, 12) and mask.sum(1).tolist() == [3, 4]
+    assert torch.equal(emb[0, 1], emb[1, 1])  # "the" in both
+    assert torch.equal(emb[0, 1], torch.from_numpy(word_vector("the", 12, 3)))
+    assert float(emb[0, 3:].abs().max()) == 0.0
+    assert not torch.equal(emb[0, 0], torch.from_numpy(word_vector("lift", 12, 4)))
+    with pytest.raises(UserInputError, match="has 9 words, the model takes 8 tokens"):
+        word_table_embeddings(["a b c d e f g h i"], 8, 12)
+    with pytest.raises(UserInputError, match="empty instruction"):
+        word_table_embeddings(["  "], 8, 12)
+
+
+def test_bad_inputs(sim_ds, tmp_path):
+    odd = _simulate(tmp_path / "odd", sizes=(("cam_high", 64, 80), ("cam_left_wrist", 32, 40), ("cam_right_wrist", 32, 48)),
+                    episodes=2, frames=4)  # fmt: skip
+    with pytest.raises(UserInputError, match=r"cam_left_wrist 32x40 are not multiples of 16.*--image-size"):
+        train(odd, tmp_path / "o", _cfg())
+    with pytest.raises(UserInputError, match="holding out 3 leaves none to train on"):
+        train(sim_ds, tmp_path / "x", _cfg(holdout_per_task=3))
+    with pytest.raises(UserInputError, match="unknown variant 'tiny'"):
+        TrainConfig(variant="tiny")
+    with pytest.raises(UserInputError, match="--steps must be an integer >= 1"):
+        TrainConfig(steps=0)
+    with pytest.raises(UserInputError, match=r"--ema-decay must lie in \[0, 1\)"):
+        TrainConfig(ema_decay=1.0)
+
+
+def test_cli_train_and_its_errors(sim_ds, tmp_path, capsys):
+    assert main(["train", str(sim_ds), "--out", str(tmp_path / "c"), "--steps", "2", "--batch-size", "2",
+                 "--holdout-per-task", "1", "--log-every", "1"]) == 0  # fmt: skip
+    out = capsys.readouterr().out
+    assert "full step 2/2 complete; action" in out
+    assert main(["train", str(sim_ds), "--out", str(tmp_path / "c"), "--steps", "2", "--variant", "huge"]) == 2
+    assert "invalid choice: 'huge'" in capsys.readouterr().err
+    assert main(["train", str(tmp_path / "nope"), "--out", str(tmp_path / "d")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "Traceback" not in err
+
+
+def test_extraction_finds_the_text_embeddings_beside_the_checkpoint(sim_ds, tmp_path):
+    from copper_probe.io.export import read_manifest
+
+    train(sim_ds, tmp_path / "m", _cfg(steps=1))
+    assert main(["extract", str(tmp_path / "m"), "--dataset", str(sim_ds), "--out", str(tmp_path / "e"),
+                 "--episodes-per-task", "1", "--frames-per-episode", "2", "--threads", "1"]) == 0  # fmt: skip
+    manifest = read_manifest(tmp_path / "e")
+    text = json.dumps(manifest)
+    assert "text_embeddings.safetensors" in text and "word-table (seed 0)" in text
