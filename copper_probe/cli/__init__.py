@@ -34,6 +34,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "copper_probe.cli.doctor",
     "copper_probe.cli.focus",
     "copper_probe.cli.train",
+    "copper_probe.cli.masking",
 )
 
 

@@ -30,6 +30,14 @@ def register(sub: Any) -> None:
     p.add_argument("--no-probes", action="store_true", help="skip the action and nuisance probes (the slow part)")
     p.add_argument("--allow-mixed", action="store_true", help="accept inputs whose provenance names different datasets")
     p.add_argument("--overwrite", action="store_true", help="replace an existing report folder")
+    p.add_argument("--no-similarity", action="store_true",
+                   help="skip the CKA / Procrustes similarity of each variant to the baseline")
+    p.add_argument("--masks", action="append", default=None, metavar="DIR",
+                   help="mask folder per dataset for attention focus and patch masking (default: DS/masks beside "
+                        "each dataset the exports record)")
+    p.add_argument("--patch-masking", action="store_true",
+                   help="rerun each export's recorded checkpoint with mask regions removed (the patch-masking table)")
+    p.add_argument("--device", default="cpu", help="torch device of --patch-masking (default cpu)")
     p.set_defaults(func=run)
 
 
@@ -49,6 +57,10 @@ def run(args: argparse.Namespace) -> int:
         probes=not args.no_probes,
         allow_mixed=args.allow_mixed,
         overwrite=args.overwrite,
+        similarity=not args.no_similarity,
+        masks=tuple(args.masks) if args.masks else None,
+        patch_masking=args.patch_masking,
+        device=args.device,
     )
     result = build_report(args.inputs, args.out, cfg)
     print(f"report: {result['report']}")
@@ -58,4 +70,7 @@ def run(args: argparse.Namespace) -> int:
     print(f"comparison: {result['comparison']}")
     for name, path in result["plots"].items():
         print(f"plot {name}: {path}")
+    for name in ("focus", "masking"):
+        if result[name]:
+            print(f"{name}: {result[name]}")
     return 0

@@ -355,14 +355,22 @@ def _task_section(comparison: Mapping[str, Any]) -> list[str]:
     return out
 
 
-def report_markdown(documents: Mapping[str, Mapping[str, Mapping[str, Any]]], comparison: Mapping[str, Any]) -> str:
+def report_markdown(documents: Mapping[str, Mapping[str, Mapping[str, Any]]], comparison: Mapping[str, Any],
+                    extras: Mapping[str, Mapping[str, Any] | None] | None = None) -> str:
     """The comparison report: every number in tables, the plots linked below them.
 
     Args:
         documents: variant label -> command -> result document.
         comparison: the ``comparison.json`` object of :func:`copper_probe.reports.report.compare`
-            with ``files`` (the CSV and plots written beside the report).
+            with ``files`` (the CSV and plots written beside the report); its ``similarity``
+            section becomes a table.
+        extras: ``focus`` and ``masking`` documents (:mod:`copper_probe.reports.measures`), each
+            a section when present.
     """
+    from copper_probe.reports.masking import masking_markdown
+    from copper_probe.reports.measures import similarity_markdown
+    from copper_probe.viz.focus import focus_markdown
+
     labels = list(documents)
     out = ["# copper-probe report", "",
            f"{len(labels)} variant{'s' if len(labels) != 1 else ''} compared: " + ", ".join(f"**{lb}**" for lb in labels)
@@ -379,13 +387,23 @@ def report_markdown(documents: Mapping[str, Mapping[str, Mapping[str, Any]]], co
         out += lines
         if lines and plot in plots:
             out += [f"![{alt}]({plots[plot]})", ""]
+    out += similarity_markdown(comparison.get("similarity"))
+    extras = extras or {}
+    if extras.get("focus") is not None:
+        out += focus_markdown(extras["focus"])
+    if extras.get("masking") is not None:
+        out += masking_markdown(extras["masking"])
     out += _task_section(comparison)
     files = comparison.get("files", {})
     out += ["## Files", ""]
     if files.get("temporal_metrics_csv"):
         out.append(f"- `{files['temporal_metrics_csv']}`: variant,horizon,episodes,cosine_mean,cosine_ci95 of "
                    f"{files['csv_rep']}, one block per variant (the paper's figure-script layout)")
-    out.append("- `comparison.json`: differences, per-task values and orderings")
+    out.append("- `comparison.json`: differences, per-task values, orderings and the similarity to the baseline")
+    if files.get("focus"):
+        out.append(f"- `{files['focus']}`: the attention-focus document (per episode, view, map and region)")
+    if files.get("masking"):
+        out.append(f"- `{files['masking']}`: the patch-masking document (per episode, region and channel)")
     for lb, docs in comparison.get("documents", {}).items():
         out.append(f"- {lb}: " + ", ".join(f"`{p}`" for p in docs.values()))
     return "\n".join(out) + "\n"

@@ -16,6 +16,11 @@ the action probe refitted on that task alone; the nuisance probe, the slowest fi
 only overall), and an ordering table states whether the overall ordering of the
 variants holds on every task.
 
+Beyond the paper's tables (:mod:`copper_probe.reports.measures`): the CKA and
+Procrustes similarity of each variant to the baseline on their shared frames, the
+attention focus of exports with attention on segmentation masks, and, with
+``patch_masking``, the patch-masking table from each export's checkpoint.
+
 Everything is built in a temporary folder beside the output folder and renamed
 into place at the end, so a report folder is either complete or absent.
 """
@@ -69,6 +74,13 @@ from copper_probe.reports.documents import (
     temporal_document,
     write_json,
 )
+from copper_probe.reports.measures import (
+    FOCUS_JSON,
+    MASKING_JSON,
+    focus_section,
+    masking_section,
+    similarity_section,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -110,6 +122,10 @@ class ReportConfig:
     probe_max_iter: int = 100  # L-BFGS iterations per logistic fit of the nuisance probe
     allow_mixed: bool = False  # accept inputs whose provenance names different datasets
     overwrite: bool = False  # replace an existing report folder
+    similarity: bool = True  # CKA and Procrustes of each variant's z and v against the baseline's (shared frames)
+    masks: tuple[str, ...] | None = None  # mask folders, one per dataset (None: <dataset>/masks where present)
+    patch_masking: bool = False  # run each export's checkpoint again for the patch-masking table
+    device: str = "cpu"  # torch device of the patch masking
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "horizons", check_horizons(self.horizons))
@@ -558,14 +574,20 @@ def compare(variants: Sequence[Variant], cfg: ReportConfig) -> dict[str, Any]:
         doc = documents[label].get(command)
         return list(doc["settings"]["reps"]) if doc else []
 
-    def common_reps(command: str) -> list[str]:
-        return [r for r in reps_of(baseline, command) if all(r in reps_of(lb, command) for lb in labels)]
+    def common_reps(command: str, among: Sequence[str] | None = None) -> list[str]:
+        """Representations of the baseline that every label in ``among`` (default: all) also has."""
+        group = labels if among is None else among
+        return [r for r in reps_of(baseline, command) if all(r in reps_of(lb, command) for lb in group)]
+
+    def holders(command: str, rep: str) -> list[str]:
+        """The labels that have ``rep`` for ``command`` (a no_world variant has no z, a no_vision one no v)."""
+        return [lb for lb in labels if rep in reps_of(lb, command)]
 
     differences: dict[str, dict[str, Any]] = {lb: {} for lb in others}
     for lb in others:
         a = analyses[lb]
         d = differences[lb]
-        for rep in common_reps("temporal"):
+        for rep in common_reps("temporal", [baseline, lb]):
             rows = []
             for h in cfg.horizons:
                 row: dict[str, Any] = {"horizon": h}
@@ -575,14 +597,14 @@ def compare(variants: Sequence[Variant], cfg: ReportConfig) -> dict[str, Any]:
                         {e: x[stat][h] for e, x in base.temporal(rep).items() if h in x[stat]}, shared)
                 rows.append(row)
             d.setdefault("temporal", {})[rep] = rows
-        for rep in common_reps("geometry"):
+        for rep in common_reps("geometry", [baseline, lb]):
             ga, gb = a.geometry(rep, shared), base.geometry(rep, shared)
             _check_same_splits(ga, gb, f"geometry {rep}")
             d.setdefault("geometry", {})[rep] = {
                 stat: {**diff_stats([x - y for x, y in zip(_split_values(ga, stat), _split_values(gb, stat), strict=True)]), "unit": "splits"}
                 for stat in ("overlap", "energy")
             }
-        for rep in common_reps("paired"):
+        for rep in common_reps("paired", [baseline, lb]):
             pa, pb = a.paired(rep), base.paired(rep)
             d.setdefault("paired", {})[rep] = {
                 stat: _paired_episode_diff({e: x[stat] for e, x in pa.items()}, {e: x[stat] for e, x in pb.items()}, shared)
@@ -590,14 +612,16 @@ def compare(variants: Sequence[Variant], cfg: ReportConfig) -> dict[str, Any]:
             }
         for command, stats, fn_name in (("probe_action", ("r2", "r2_variance_weighted"), "action"),
                                         ("probe_perturbation", ("balanced_accuracy",), "nuisance")):
-            for rep in common_reps(command):
+            for rep in common_reps(command, [baseline, lb]):
                 ra = getattr(a, fn_name)(rep, shared)
                 rb = getattr(base, fn_name)(rep, shared)
                 d.setdefault(command, {})[rep] = {
                     stat: {**diff_stats([x - y for x, y in zip(_split_values(ra, stat), _split_values(rb, stat), strict=True)]), "unit": "splits"}
                     for stat in stats
                 }
-    per_task = _per_task(analyses, labels, baseline, shared, by_task, tasks is not None, cfg, common_reps, notes)
+    per_task = _per_task(analyses, labels, baseline, shared, by_task, tasks is not None, cfg,
+                         lambda command: common_reps(command, [baseline]), holders, notes)
+    similarity = similarity_section(variants, baseline, notes) if cfg.similarity else None
     comparison = {
         "command": "report",
         "toolkit": {"name": "copper-probe", "version": __version__},
@@ -614,6 +638,11 @@ def compare(variants: Sequence[Variant], cfg: ReportConfig) -> dict[str, Any]:
                         "the nuisance probe overall only",
             "ordering": "variants by decreasing mean; '=' an exact tie",
             "values": "each variant's own numbers use all of its episodes (the per-variant documents)",
+            "similarity": "linear CKA (plain, debiased) and Procrustes of each variant against the baseline on the "
+                          "clean frames both hold",
+            "focus": f"attention focus of the exports with attention, on --masks or <dataset>/masks ({FOCUS_JSON})",
+            "patch_masking": f"with --patch-masking only: each export's checkpoint rerun on its sampled frames with "
+                             f"each mask region removed ({MASKING_JSON})",
         },
         "baseline": baseline,
         "variants": labels,
@@ -621,6 +650,7 @@ def compare(variants: Sequence[Variant], cfg: ReportConfig) -> dict[str, Any]:
         "tasks": None if tasks is None else {str(t): eps for t, eps in sorted(by_task.items())},
         "differences": differences,
         "per_task": per_task,
+        "similarity": similarity,
         "notes": notes,
     }
     return {"documents": documents, "comparison": comparison}
@@ -635,6 +665,7 @@ def _per_task(
     has_tasks: bool,
     cfg: ReportConfig,
     common_reps: Callable[[str], list[str]],
+    holders: Callable[[str, str], list[str]],
     notes: list[str],
 ) -> dict[str, Any]:
     """Values, differences and orderings per metric, overall (shared episodes) and per task."""
@@ -648,24 +679,28 @@ def _per_task(
         if command.startswith("probe") and not cfg.probes:
             continue
         for rep in common_reps(command):
+            # Compared among the variants that have this representation.
+            present = holders(command, rep)
+            if len(present) < 2:
+                continue
             entry: dict[str, Any] = {"metric": metric, "rep": rep, "statistic": stat, "what": what,
                                      "values": {}, "differences": {}, "ordering": {}, "errors": {}}
             for scope, eps in scopes:
                 unit_vals: dict[str, dict[int, float]] = {}
                 try:
-                    for lb in labels:
+                    for lb in present:
                         value, vals = _metric_values(analyses[lb], metric, rep, eps, cfg)
                         entry["values"].setdefault(lb, {})[scope] = value
                         unit_vals[lb] = vals
                 except UserInputError as exc:
                     # A task too small for its own splits or rank has no within-task value; say why.
                     entry["errors"][scope] = str(exc)
-                    for lb in labels:
+                    for lb in present:
                         entry["values"].get(lb, {}).pop(scope, None)
                     continue
-                means = {lb: entry["values"][lb][scope]["mean"] for lb in labels}
+                means = {lb: entry["values"][lb][scope]["mean"] for lb in present}
                 entry["ordering"][scope] = {"text": _ordering(means), "groups": _rank_order(means)}
-                for lb in labels:
+                for lb in present:
                     if lb == baseline:
                         continue
                     a, b = unit_vals[lb], unit_vals[baseline]
@@ -788,10 +823,13 @@ def build_report(
     """Compute the comparison of ``inputs`` and write the report folder ``out``.
 
     Writes ``REPORT.md``, ``REPORT.html``, ``temporal_metrics.csv``,
-    ``comparison.json``, ``<variant>/<command>.json`` and ``plots/*.png``.
+    ``comparison.json``, ``<variant>/<command>.json``, ``plots/*.png`` and, when the
+    inputs allow, ``focus.json`` (exports with attention and masks) and ``masking.json``
+    (with ``cfg.patch_masking``); see :mod:`copper_probe.reports.measures`.
 
     Returns:
-        ``{"out", "report", "html", "csv", "comparison", "documents": {label: {command: path}}, "plots"}``.
+        ``{"out", "report", "html", "csv", "comparison", "documents": {label: {command: path}}, "plots",
+        "focus", "masking"}`` (the last two None when not written).
 
     Raises:
         UserInputError: any bad input or option; nothing is written then.
@@ -807,6 +845,12 @@ def build_report(
     with _staging(out) as tmp:
         result = compare(variants, cfg)
         documents, comparison = result["documents"], result["comparison"]
+        focus = focus_section(variants, cfg.masks, comparison["notes"])
+        masking = masking_section(variants, cfg.masks, cfg.device) if cfg.patch_masking else None
+        extras = {"focus": focus, "masking": masking}
+        for name, doc in ((FOCUS_JSON, focus), (MASKING_JSON, masking)):
+            if doc is not None:
+                write_json(doc, tmp / name)
         paths: dict[str, dict[str, str]] = {}
         for v in variants:
             for command, doc in documents[v.label].items():
@@ -820,11 +864,13 @@ def build_report(
         if csv_rep is not None:
             (tmp / TEMPORAL_CSV).write_text(temporal_metrics_csv(documents, csv_rep), encoding="utf-8")
             files["csv"] = TEMPORAL_CSV
-        comparison["files"] = {"temporal_metrics_csv": files["csv"], "csv_rep": csv_rep}
+        comparison["files"] = {"temporal_metrics_csv": files["csv"], "csv_rep": csv_rep,
+                               "focus": FOCUS_JSON if focus is not None else None,
+                               "masking": MASKING_JSON if masking is not None else None}
         plots = write_plots(documents, tmp / "plots")
         comparison["files"]["plots"] = {k: f"plots/{Path(p).name}" for k, p in plots.items()}
         write_json(comparison, tmp / COMPARISON_JSON)
-        md = report_markdown(documents, comparison)
+        md = report_markdown(documents, comparison, extras)
         (tmp / REPORT_MD).write_text(md, encoding="utf-8")
         (tmp / REPORT_HTML).write_text(markdown_to_html(md, "copper-probe report", tmp), encoding="utf-8")
     logger.info("wrote report %s", out)
@@ -836,4 +882,6 @@ def build_report(
         "comparison": str(out / COMPARISON_JSON),
         "documents": {lb: {c: str(out / p) for c, p in d.items()} for lb, d in paths.items()},
         "plots": {k: str(out / "plots" / Path(p).name) for k, p in plots.items()},
+        "focus": None if focus is None else str(out / FOCUS_JSON),
+        "masking": None if masking is None else str(out / MASKING_JSON),
     }
