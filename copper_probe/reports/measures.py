@@ -139,23 +139,24 @@ def focus_section(variants: Sequence[Any], masks: Sequence[str] | None, notes: l
     """
     from copper_probe.data.masks import open_masks
     from copper_probe.viz.focus import FocusConfig, focus_document
-    from copper_probe.viz.recording import load_attention_export
+    from copper_probe.viz.recording import _datasets_from_provenance, load_attention_export
 
     sources = []
     for v in variants:
         path = _export_path(v.table)
         if path is None:
             continue
+        if not masks:  # look for the masks before reading any attention map
+            roots = _datasets_from_provenance(_provenance(v.table))
+            missing = [str(Path(d) / "masks") for d in roots if not (Path(d) / "masks" / "info.json").is_file()]
+            if not roots or missing:
+                where = missing[0] if missing else "(the provenance names no dataset)"
+                notes.append(f"{v.label}: no mask folder at {where}: no attention focus (pass --masks DIR)")
+                continue
         src = load_attention_export(path)
         if src.layout is None or not any(src.attention_frames(e) for e in src.episodes):
             notes.append(f"{v.label}: the export holds no attention maps: no attention focus")
             continue
-        if not masks:
-            missing = [str(Path(d) / "masks") for d in src.datasets if not (Path(d) / "masks" / "info.json").is_file()]
-            if not src.datasets or missing:
-                where = missing[0] if missing else "(the provenance names no dataset)"
-                notes.append(f"{v.label}: no mask folder at {where}: no attention focus (pass --masks DIR)")
-                continue
         sources.append(dataclasses.replace(src, name=v.label))
     if not sources:
         return None
