@@ -15,3 +15,10 @@ train() { copper-probe train "$work/train_ds" --out "$work/$1" --variant "$1" --
 wait
 copper-probe evaluate "$work"/{full,no_future,no_vision,no_future_no_vision,no_world} --rollouts 10 \
   --json "$work/evaluation.json"
+# Ship what extraction needs (not the optimizer state under resume/).
+dest="$(dirname "$0")/../copper_probe/assets/variants"
+for v in full no_future no_vision no_future_no_vision no_world; do
+  mkdir -p "$dest/$v"
+  cp "$work/$v"/{config.json,model.safetensors,text_embeddings.safetensors,training.json} "$dest/$v/"
+done
+cp "$work/evaluation.json" "$dest/evaluation.json"

@@ -1,10 +1,10 @@
-"""The embedded default run: every diagnostic on two variants, one report.
+"""Synthetic known-answer demo (``copper-probe demo --synthetic``).
 
-Until trained Copper-Policy variants ship with the toolkit, the demo runs on
-synthetic representations with planted geometry (:mod:`copper_probe.io.synthetic`):
-a ``shaped`` variant whose perturbation changes are orthogonal to its temporal
+Representations with planted geometry (:mod:`copper_probe.io.synthetic`): a
+``shaped`` variant whose perturbation changes are orthogonal to its temporal
 changes and an ``unshaped`` one whose perturbation changes lie inside them. The
-report therefore has known answers: overlap and energy near 0 versus near 1.
+report therefore has known answers: overlap and energy near 0 versus near 1. The
+default demo, on the shipped trained variants, is :mod:`copper_probe.reports.trained_demo`.
 """
 
 from __future__ import annotations
@@ -43,7 +43,7 @@ PREFACE = (
 )
 
 
-def run_demo(
+def run_synthetic_demo(
     out: str | os.PathLike[str],
     seed: int = 0,
     episodes_per_task: int = 5,

@@ -5,7 +5,7 @@ from copper_probe.cli import main
 
 def test_demo_writes_every_diagnostic_and_a_report_with_the_planted_answers(tmp_path, capsys):
     out = tmp_path / "demo"
-    rc = main(["demo", "--out", str(out), "--episodes-per-task", "3", "--frames", "26"])
+    rc = main(["demo", "--synthetic", "--out", str(out), "--episodes-per-task", "3", "--frames", "26"])
     printed = capsys.readouterr().out
     assert rc == 0
     assert f"report: {out / 'report.md'}" in printed

@@ -1,0 +1,106 @@
+"""The demo's verdicts on the paper's orderings, and its input checks."""
+
+from __future__ import annotations
+
+import pytest
+
+from copper_probe.errors import UserInputError
+from copper_probe.reports.trained_demo import DemoConfig, _verdict, paper_orderings, shipped_variants
+
+
+def _d(mean: float, half: float | None, n: int = 5) -> dict:
+    if half is None:
+        return {"mean": mean, "n": n, "low": None, "high": None}
+    return {"mean": mean, "n": n, "low": mean - half, "high": mean + half, "unit": "episodes"}
+
+
+def test_verdict_needs_the_whole_interval_on_the_paper_side():
+    assert _verdict(_d(0.3, 0.1), ">") == "reproduces"
+    assert _verdict(_d(-0.3, 0.1), ">") == "opposite"
+    assert _verdict(_d(0.05, 0.1), ">").startswith("not resolved")
+    assert _verdict(_d(-0.3, 0.1), "<") == "reproduces"
+    assert _verdict(_d(0.3, None, n=1), ">").startswith("not resolved (too few")
+    assert _verdict(None, ">").startswith("not resolved")
+
+
+def test_paper_orderings_read_the_comparison():
+    comparison = {
+        "settings": {"main_horizon": 8, "rank": 8},
+        "differences": {"no_future": {
+            "temporal": {"z": [{"horizon": 1, "cosine": _d(9.0, 0.1)}, {"horizon": 8, "cosine": _d(-0.2, 0.05)}]},
+            "geometry": {"z": {"overlap": _d(0.4, 0.1), "energy": _d(-0.1, 0.05)}},
+        }},
+    }  # fmt: skip
+    splits = lambda vals: [{"r2": v} for v in vals]  # noqa: E731
+    documents = {"full": {"probe_action": {"results": {"z": {"splits": splits([0.1, 0.2, 0.3])},
+                                                       "v": {"splits": splits([0.5, 0.5, 0.6])}}}}}  # fmt: skip
+    checks = paper_orderings(comparison, documents)
+    assert [c["verdict"] for c in checks] == ["reproduces", "reproduces", "opposite", "reproduces"]
+    assert "(Δ = 8)" in checks[0]["claim"] and checks[0]["stats"]["mean"] == -0.2
+    probe = checks[3]["stats"]
+    assert probe["mean"] == pytest.approx(1.0 / 3.0) and probe["n"] == 3 and probe["unit"] == "splits"
+    # Without no_future or the probe, the checks say so instead of failing.
+    # Both probes below R² = 0 on held-out episodes: nothing to rank.
+    documents["full"]["probe_action"]["results"]["v"]["splits"] = splits([-0.1, -0.2, -0.1])
+    documents["full"]["probe_action"]["results"]["z"]["splits"] = splits([-0.5, -0.4, -0.6])
+    last = paper_orderings(comparison, documents)[3]
+    assert last["verdict"].startswith("not resolved (held-out R² is below 0 for both: z -0.500, v -0.133")
+    empty = paper_orderings({"settings": {"main_horizon": 8, "rank": 8}, "differences": {}}, {})
+    assert all(c["verdict"].startswith("not resolved") for c in empty)
+
+
+def test_demo_config_and_variant_errors(tmp_path):
+    with pytest.raises(UserInputError, match="--seed 7 is the training dataset's scene seed"):
+        DemoConfig(seed=7)
+    with pytest.raises(UserInputError, match="--episodes-per-task must be >= 5"):
+        DemoConfig(episodes_per_task=3)
+    with pytest.raises(UserInputError, match="--frames must be >= 34"):
+        DemoConfig(frames=20)
+    with pytest.raises(UserInputError, match="no trained variants in .*tools/train_variants.sh"):
+        shipped_variants(tmp_path)
+
+
+def test_the_shipped_variants_are_complete():
+    import json
+
+    found = shipped_variants()
+    assert list(found) == ["full", "no_future", "no_vision", "no_future_no_vision", "no_world"]
+    for name, path in found.items():
+        rec = json.loads((path / "training.json").read_text())
+        assert rec["complete"] and rec["train_config"]["variant"] == name
+        cfg = json.loads((path / "config.json").read_text())["config"]
+        assert cfg["variant"] == name and not cfg["untrained"]
+        assert (path / "model.safetensors").stat().st_size < 4 * 2**20
+
+
+@pytest.mark.slow
+def test_demo_on_the_shipped_variants_end_to_end(tmp_path, capsys):
+    """The README's first command, at its smallest: every output is written and the verdicts are readable."""
+    import json
+
+    from copper_probe.cli import main
+
+    out = tmp_path / "demo"
+    assert main(["demo", "--out", str(out), "--frames", "40"]) == 0
+    printed = capsys.readouterr().out
+    for line in ("findings:", "report:", "html:", "recording:", "dataset:"):
+        assert line in printed
+    summary = json.loads((out / "demo.json").read_text())
+    assert summary["status"] == "complete" and summary["episodes"] == 20
+    assert set(summary["exports"]) == {"full", "no_future", "no_vision", "no_future_no_vision", "no_world"}
+    verdicts = [c["verdict"] for c in summary["orderings"]]
+    assert len(verdicts) == 4 and all(v.split(" ")[0] in ("reproduces", "opposite", "not") for v in verdicts)
+    # Every claim had an interval to judge (no 'n/a' row): the comparison covers z of full and no_future.
+    assert all(c["stats"] is not None and c["stats"]["n"] >= 5 for c in summary["orderings"])
+    findings = (out / "FINDINGS.md").read_text()
+    assert "Do the trained policies act?" in findings and "chunk MSE (held-out)" in findings
+    report = (out / "report" / "REPORT.md").read_text()
+    for section in ("Temporal stability", "Perturbation–temporal geometry", "Action probes", "Nuisance probe",
+                    "Representation similarity", "Attention focus", "Patch masking", "Per task"):
+        assert section in report
+    assert (out / "attention.rrd").stat().st_size > 0
+    # A second run into the same folder replaces the first; a foreign non-empty folder is refused.
+    (tmp_path / "busy").mkdir()
+    (tmp_path / "busy" / "x").write_text("x")
+    assert main(["demo", "--out", str(tmp_path / "busy")]) == 2
+    assert "is not empty and holds no earlier demo" in capsys.readouterr().err
