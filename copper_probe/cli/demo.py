@@ -17,7 +17,8 @@ def register(sub: Any) -> None:
     )
     p.add_argument("--out", default="copper-probe-demo", help="output folder (default ./copper-probe-demo)")
     p.add_argument("--seed", type=int, default=0, help="seed of the scenes, splits and baselines (default 0)")
-    p.add_argument("--episodes-per-task", type=int, default=5, help="episodes in each of 4 tasks (default 5)")
+    p.add_argument("--episodes-per-task", type=int, default=None,
+                   help="episodes in each of 4 tasks (default 10; synthetic 5)")
     p.add_argument("--frames", type=int, default=None, help="frames per episode (default 64; synthetic 48)")
     p.add_argument("--no-recording", action="store_true", help="skip the Rerun recording")
     p.add_argument("--variants", default=None, help=argparse.SUPPRESS)
@@ -30,7 +31,7 @@ def run(args: argparse.Namespace) -> int:
     if args.synthetic:
         from copper_probe.reports.demo import run_synthetic_demo
 
-        result = run_synthetic_demo(args.out, seed=args.seed, episodes_per_task=args.episodes_per_task,
+        result = run_synthetic_demo(args.out, seed=args.seed, episodes_per_task=args.episodes_per_task or 5,
                                     frames=args.frames or 48, show_progress=progress)  # fmt: skip
         print(f"report: {result['report']}")
         for variant, docs in result["documents"].items():
@@ -38,7 +39,7 @@ def run(args: argparse.Namespace) -> int:
         return 0
     from copper_probe.reports.trained_demo import DemoConfig, run_demo
 
-    cfg = DemoConfig(seed=args.seed, episodes_per_task=args.episodes_per_task, frames=args.frames or 64,
+    cfg = DemoConfig(seed=args.seed, episodes_per_task=args.episodes_per_task or 10, frames=args.frames or 64,
                      recording=not args.no_recording)  # fmt: skip
     summary = run_demo(args.out, cfg, variants=args.variants, show_progress=progress)
     print(f"findings: {summary['findings']}")

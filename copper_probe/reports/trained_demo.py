@@ -63,7 +63,7 @@ class DemoConfig:
     """What the demo makes."""
 
     seed: int = 0  # base seed of the demo's scenes, splits and random baselines
-    episodes_per_task: int = 5  # simulated episodes of each task
+    episodes_per_task: int = 10  # simulated episodes of each task
     frames: int = 64  # frames per episode (>= the action horizon + 2)
     frames_per_episode: int = 16  # sampled frames per episode for geometry and probes
     attention_frames: int = 6  # frames per episode whose attention is kept

@@ -65,7 +65,7 @@ def test_a_healthy_tiny_setup_passes_every_check(setup, capsys):
                         "(32x32 -> 32x32); cam_right_wrist <- cam_right_wrist (32x32 -> 32x32); frame 0 of episode 0 "
                         "decodes")  # fmt: skip
     assert lines[6] == f"ok: export: {s['export']} was extracted from this checkpoint ({s['hash']}; 20 rows, variant full)"
-    assert lines[7].startswith(f"ok: disk: ") and f"free at {s['tmp']}, the export needs about " in lines[7]
+    assert lines[7].startswith("ok: disk: ") and f"free at {s['tmp']}, the export needs about " in lines[7]
 
 
 def test_the_size_estimate_is_close_to_what_extraction_wrote(setup):

@@ -81,7 +81,7 @@ def test_demo_on_the_shipped_variants_end_to_end(tmp_path, capsys):
     from copper_probe.cli import main
 
     out = tmp_path / "demo"
-    assert main(["demo", "--out", str(out), "--frames", "40"]) == 0
+    assert main(["demo", "--out", str(out), "--episodes-per-task", "5", "--frames", "40"]) == 0
     printed = capsys.readouterr().out
     for line in ("findings:", "report:", "html:", "recording:", "dataset:"):
         assert line in printed

@@ -44,6 +44,7 @@ def _files(folder: Path) -> dict[str, bytes]:
 def test_two_runs_give_identical_files(sim_ds, tmp_path):
     a = train(sim_ds, tmp_path / "a", _cfg())
     b = train(sim_ds, tmp_path / "b", _cfg())
+    assert a == b
     assert _files(tmp_path / "a") == _files(tmp_path / "b")
     assert a["complete"] and a["steps_done"] == 6 and [e["step"] for e in a["log"]] == [2, 4, 6]
     assert set(a["log"][0]) == {"step", "lr", "action", "prediction", "total"}
