@@ -173,7 +173,25 @@ def findings_markdown(checks: list[dict[str, Any]], evaluation: dict[str, Any] |
                   f"successes of {cfg['rollouts']} rollouts per task (10-step decoder, {cfg['execute']} actions "
                   f"executed per chunk, at most {cfg['max_frames']} frames, scene seed {cfg['scene_seed']}).",
                   "", "```", format_table(evaluation), "```", ""]  # fmt: skip
+        lines += [_acting_summary(evaluation), ""]
     return "\n".join(lines)
+
+
+def _acting_summary(evaluation: dict[str, Any]) -> str:
+    """One honest sentence on whether the variants act, from the evaluation's numbers."""
+    rows = evaluation["variants"]
+    rates = {n: v["closed_loop"]["rate"] for n, v in rows.items() if "closed_loop" in v}
+    below = [n for n, v in rows.items()
+             if v["chunk_error"]["policy"]["mean"] < min(v["chunk_error"]["mean"]["mean"], v["chunk_error"]["hold_state"]["mean"])]
+    text = (f"Open loop, {len(below)} of {len(rows)} variants decode held-out chunks with less error than both "
+            "references. ")  # fmt: skip
+    if rates:
+        best = max(rates.values())
+        text += (f"Closed loop, the best variant completes {best:.0%} of its rollouts"
+                 + (": at this scale the variants do **not** act reliably, so the representation findings above "
+                    "describe policies that have learned the demonstrations' action statistics without mastering "
+                    "the tasks." if best < 0.5 else "."))  # fmt: skip
+    return text
 
 
 def run_demo(out: str | os.PathLike[str], cfg: DemoConfig = DemoConfig(), *, variants: str | None = None,
