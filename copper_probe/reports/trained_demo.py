@@ -278,14 +278,18 @@ def run_demo(out: str | os.PathLike[str], cfg: DemoConfig = DemoConfig(), *, var
 
 
 def _record(exports: dict[str, Path], ds: Path, out: Path, per_task: int) -> str:
-    """full beside no_future on the first episode of each task (the dataset is task-major)."""
+    """full beside no_future on the first episode of each task (the dataset is task-major), with the
+    segmentation masks and the attention-focus series."""
+    from copper_probe.data.masks import open_masks
+    from copper_probe.viz.focus import FocusConfig
     from copper_probe.viz.recording import AttentionRecordingConfig, load_attention_export, write_attention_recording
 
     names = ["full", "no_future"] if "no_future" in exports else ["full"]
     sources = [load_attention_export(exports[n]) for n in names]
     with_maps = [e for e in sorted(sources[0].episodes) if sources[0].attention_frames(e)]
     episodes = tuple(with_maps[::per_task])
-    write_attention_recording(sources, out, AttentionRecordingConfig(episodes=episodes), datasets=[ds])
+    write_attention_recording(sources, out, AttentionRecordingConfig(episodes=episodes), datasets=[ds],
+                              masks=[open_masks(ds / "masks")], focus=FocusConfig())  # fmt: skip
     return str(out)
 
 

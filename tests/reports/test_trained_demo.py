@@ -98,7 +98,13 @@ def test_demo_on_the_shipped_variants_end_to_end(tmp_path, capsys):
     for section in ("Temporal stability", "Perturbation–temporal geometry", "Action probes", "Nuisance probe",
                     "Representation similarity", "Attention focus", "Patch masking", "Per task"):
         assert section in report
-    assert (out / "attention.rrd").stat().st_size > 0
+    # The recording holds both variants' overlays, the masks and the focus series.
+    from rerun.chunk import RrdReader
+
+    paths = {str(ch.entity_path) for ch in RrdReader(str(out / "attention.rrd")).store().stream().to_chunks()}
+    assert any("full" in p and "attention_z" in p for p in paths)
+    assert any("no_future" in p and "attention_z" in p for p in paths)
+    assert any("/focus/" in p for p in paths) and any(p.endswith("/mask") for p in paths)
     # A second run into the same folder replaces the first; a foreign non-empty folder is refused.
     (tmp_path / "busy").mkdir()
     (tmp_path / "busy" / "x").write_text("x")
