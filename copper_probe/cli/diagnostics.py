@@ -104,7 +104,8 @@ def _load(args: argparse.Namespace):
     return load_representations(args.input)
 
 
-def _emit(doc: dict, table_text: str, args: argparse.Namespace) -> int:
+def emit(doc: dict, table_text: str, args: argparse.Namespace) -> int:
+    """Print the table; with ``--json`` also write the document (``-``: JSON on stdout, the table on stderr)."""
     from copper_probe.reports.documents import write_json
 
     if args.json:
@@ -130,7 +131,7 @@ def run_temporal(args: argparse.Namespace) -> int:
             atomic_write_text(Path(args.csv), temporal_csv(doc, doc["settings"]["reps"][0], variant))
         except OSError as exc:
             raise UserInputError(f"cannot write {args.csv}: {exc.strerror}; choose a writable --csv path") from exc
-    return _emit(doc, temporal_table(doc), args)
+    return emit(doc, temporal_table(doc), args)
 
 
 def run_geometry(args: argparse.Namespace) -> int:
@@ -161,7 +162,7 @@ def run_geometry(args: argparse.Namespace) -> int:
         rep = doc["settings"]["reps"][0]
         bases = surgery_bases(table, rep, cfg)
         doc["bases"] = save_bases(bases, args.export_bases, rep=rep)
-    return _emit(doc, geometry_table(doc), args)
+    return emit(doc, geometry_table(doc), args)
 
 
 def run_paired(args: argparse.Namespace) -> int:
@@ -170,7 +171,7 @@ def run_paired(args: argparse.Namespace) -> int:
 
     table = _load(args)
     doc = paired_document(table, args.rep, args.variant)
-    return _emit(doc, paired_table(doc), args)
+    return emit(doc, paired_table(doc), args)
 
 
 def run_probe(args: argparse.Namespace) -> int:
@@ -181,4 +182,4 @@ def run_probe(args: argparse.Namespace) -> int:
     cfg = ProbeConfig(n_splits=args.splits, test_fraction=args.test_fraction, seed=args.seed, cv_folds=args.cv_folds)
     table = _load(args)
     doc = probe_document(table, args.target, cfg, args.rep, args.variant)
-    return _emit(doc, probe_table(doc), args)
+    return emit(doc, probe_table(doc), args)

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 from typing import Any
 
@@ -67,7 +66,6 @@ def _source(path: Path, args: argparse.Namespace) -> Any:
 
 def run_focus(args: argparse.Namespace) -> int:
     from copper_probe.data.masks import open_masks
-    from copper_probe.reports.documents import write_json
     from copper_probe.viz.focus import FocusConfig, focus_document, focus_table
 
     cfg = FocusConfig(q=args.q, smooth=args.smooth, relevant=args.relevant,
@@ -78,11 +76,6 @@ def run_focus(args: argparse.Namespace) -> int:
     sources = [_source(s, args) for s in args.sources]
     doc = focus_document(sources, cfg, masks=masks, datasets=args.dataset)
     table = focus_table(doc)
-    if args.json:
-        text = write_json(doc, args.json)
-        if args.json == "-":
-            sys.stdout.write(text)
-            print(table, file=sys.stderr)
-            return 0
-    print(table)
-    return 0
+    from copper_probe.cli.diagnostics import emit
+
+    return emit(doc, table, args)

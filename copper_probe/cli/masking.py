@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import sys
 from typing import Any
 
 from copper_probe.cli.extract import _list
@@ -92,17 +91,11 @@ def config_from_args(args: argparse.Namespace) -> Any:
 
 def run_masking(args: argparse.Namespace) -> int:
     from copper_probe.extractors.masking import mask_patches_document
-    from copper_probe.reports.documents import write_json
     from copper_probe.reports.masking import masking_table
 
     cfg = config_from_args(args)
     doc = mask_patches_document(args.checkpoints, args.dataset, cfg, masks=args.masks, names=args.names)
     table = masking_table(doc)
-    if args.json:
-        text = write_json(doc, args.json)
-        if args.json == "-":
-            sys.stdout.write(text)
-            print(table, file=sys.stderr)
-            return 0
-    print(table)
-    return 0
+    from copper_probe.cli.diagnostics import emit
+
+    return emit(doc, table, args)

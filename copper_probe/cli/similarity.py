@@ -9,7 +9,6 @@ stdout) writes the result document (``copper_probe.reports.similarity``).
 from __future__ import annotations
 
 import argparse
-import sys
 from typing import Any
 
 
@@ -41,7 +40,6 @@ def register(sub: Any) -> None:
 def run_similarity(args: argparse.Namespace) -> int:
     from copper_probe.io import load_representations
     from copper_probe.metrics.similarity import SimilarityConfig
-    from copper_probe.reports.documents import write_json
     from copper_probe.reports.similarity import similarity_document, similarity_table
 
     cfg = SimilarityConfig(space=args.space, route=args.route, chunk_rows=args.chunk_rows,
@@ -50,11 +48,6 @@ def run_similarity(args: argparse.Namespace) -> int:
     b = load_representations(args.input_b)
     doc = similarity_document(a, b, args.rep, cfg)
     table = similarity_table(doc)
-    if args.json:
-        text = write_json(doc, args.json)
-        if args.json == "-":
-            sys.stdout.write(text)
-            print(table, file=sys.stderr)
-            return 0
-    print(table)
-    return 0
+    from copper_probe.cli.diagnostics import emit
+
+    return emit(doc, table, args)
