@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import json
 import logging
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -150,6 +150,30 @@ def chunk_error(runner: PolicyRunner, dataset: str | Path | None, ecfg: EvalConf
             **{k: {**_ci(v), "per_episode": v} for k, v in per_ep.items()}}  # fmt: skip
 
 
+def rollout(env: Any, act: Callable[..., tuple[np.ndarray, Any]], ecfg: EvalConfig, noise_seed: int = 0
+            ) -> dict[str, Any]:  # fmt: skip
+    """One closed-loop episode: decode a chunk from the current frames and state, execute its first
+    ``ecfg.execute`` actions, repeat until the task succeeds or ``ecfg.max_frames`` frames pass.
+
+    ``act(images {key: uint8 [1, h, w, 3]}, state [1, P], instruction, seed=...)`` returns
+    (actions [1, H, A], anything); chunk k is decoded with seed ``noise_seed + k``.
+    """
+    success, frames, chunk = False, 0, 0
+    while frames < ecfg.max_frames and not success:
+        images = {f"observation.images.{c}": img[None] for c, img in env.render().items()}
+        actions, _ = act(images, env.state()[None], env.instruction, seed=noise_seed + chunk)
+        chunk += 1
+        for a in actions[0, : ecfg.execute]:
+            env.step(a)
+            frames += 1
+            if env.success():
+                success = True
+                break
+            if frames >= ecfg.max_frames:
+                break
+    return {"success": success, "frames": frames, "chunks": chunk}
+
+
 def closed_loop(runner: PolicyRunner, ecfg: EvalConfig, show_progress: bool = False) -> dict[str, Any]:
     """Success of ``ecfg.rollouts`` rollouts per task from fixed scene seeds."""
     from tqdm import tqdm
@@ -174,20 +198,8 @@ def closed_loop(runner: PolicyRunner, ecfg: EvalConfig, show_progress: bool = Fa
     for task, i in bar:
         seed = episode_seed(ecfg.scene_seed, task, i)
         with make_env(task, layout, seed, image_sizes=sizes) as env:
-            success, frames, chunk = False, 0, 0
-            while frames < ecfg.max_frames and not success:
-                images = {f"observation.images.{c}": img[None] for c, img in env.render().items()}
-                actions, _ = runner.act(images, env.state()[None], env.instruction, seed=ecfg.seed + 7919 * i + chunk)
-                chunk += 1
-                for a in actions[0, : ecfg.execute]:
-                    env.step(a)
-                    frames += 1
-                    if env.success():
-                        success = True
-                        break
-                    if frames >= ecfg.max_frames:
-                        break
-        results[task].append({"seed": seed, "success": success, "frames": frames})
+            run = rollout(env, runner.act, ecfg, noise_seed=ecfg.seed + 7919 * i)
+        results[task].append({"seed": seed, **run})
     total = 0
     for task, rows in results.items():
         wins = sum(r["success"] for r in rows)

@@ -60,9 +60,24 @@ def test_closed_loop_runs_fixed_scenes(trained):
     for task, entry in res["tasks"].items():
         (run,) = entry["runs"]
         assert run["seed"] == episode_seed(123, task, 0)
-        assert 1 <= run["frames"] <= 10
+        assert 1 <= run["frames"] <= 10 and run["chunks"] == -(-run["frames"] // 4)
         assert entry["rate"] == float(run["success"])
     assert closed_loop(runner, cfg) == res
+
+
+@pytest.mark.parametrize("task", ["push_red_left", "lift_cube", "stack_red_on_blue", "touch_green"])
+def test_the_harness_lets_the_scripted_expert_succeed(task):
+    """A known answer for the rollout loop: the expert, replanning every frame through it, succeeds."""
+    from copper_probe.data.sim.env import make_env
+    from copper_probe.data.sim.expert import expert
+    from copper_probe.training.evaluate import rollout
+
+    sizes = {c: (h, w) for c, h, w in SIZES}
+    with make_env(task, "robotwin", 77, image_sizes=sizes) as env:
+        policy = expert(env)
+        run = rollout(env, lambda images, state, instruction, seed: (policy.act()[None, None], None),
+                      EvalConfig(execute=1, max_frames=96))  # fmt: skip
+    assert run["success"] and run["frames"] == run["chunks"] <= 96
 
 
 def test_cli_prints_the_table_and_writes_json(trained, tmp_path, capsys):
