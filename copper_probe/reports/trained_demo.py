@@ -104,8 +104,34 @@ def _verdict(d: dict[str, Any] | None, expect: str) -> str:
     return "not resolved (the 95% interval contains 0)"
 
 
-def paper_orderings(comparison: dict[str, Any], documents: dict[str, dict[str, Any]]) -> list[dict[str, Any]]:
-    """The paper's two predictions as checks on the comparison (differences: variant − full)."""
+def _focus_check(focus: dict[str, Any] | None) -> dict[str, Any]:
+    """The paper's qualitative claim, measured: z_t's attention mass on the task-relevant pixels of the
+    first view, paired over episodes (no_future − full)."""
+    from copper_probe.reports.report import diff_stats
+
+    claim = "joint-embedding prediction keeps z_t's attention on the task-relevant pixels (m^Z mass"
+    stats, view = None, None
+    res = (focus or {}).get("results", {})
+    if "full" in res and "no_future" in res and res["full"]:
+        view = next(iter(res["full"]))
+        try:
+            a = res["no_future"][view]["attention_z"]["task_relevant"]["per_episode"]
+            b = res["full"][view]["attention_z"]["task_relevant"]["per_episode"]
+        except KeyError:
+            a = b = None
+        if a and b:
+            ma, mb = dict(zip(a["episode"], a["mass"], strict=True)), dict(zip(b["episode"], b["mass"], strict=True))
+            both = sorted(set(ma) & set(mb))
+            if both:
+                stats = {**diff_stats([ma[e] - mb[e] for e in both]), "unit": "episodes"}
+    return {"claim": f"{claim}, {view or 'first view'})", "difference": "no_future − full", "expect": "<",
+            "stats": stats}  # fmt: skip
+
+
+def paper_orderings(comparison: dict[str, Any], documents: dict[str, dict[str, Any]],
+                    focus: dict[str, Any] | None = None) -> list[dict[str, Any]]:  # fmt: skip
+    """The paper's two predictions (and, with ``focus``, its attention claim) as checks on the
+    comparison (differences: variant − full)."""
     from copper_probe.reports.report import diff_stats
 
     checks: list[dict[str, Any]] = []
@@ -129,12 +155,15 @@ def paper_orderings(comparison: dict[str, Any], documents: dict[str, dict[str, A
         r2 = {"z": sum(zs) / len(zs), "v": sum(vs) / len(vs)}
     checks.append({"claim": "v_t carries more linearly decodable action information than z_t (full)",
                    "difference": "R²(v) − R²(z)", "expect": ">", "stats": stats, "r2": r2})  # fmt: skip
+    probe_check = checks[-1]
+    if focus is not None:
+        checks.append(_focus_check(focus))
     for c in checks:
         c["verdict"] = _verdict(c["stats"], c["expect"])
     if r2 and max(r2.values()) <= 0:
         # Both probes do worse than the training mean on held-out episodes: there is no decodable
         # action information to rank, whatever the sign of the difference.
-        checks[-1]["verdict"] = (f"not resolved (held-out R² is below 0 for both: z {r2['z']:+.3f}, v {r2['v']:+.3f}; "
+        probe_check["verdict"] = (f"not resolved (held-out R² is below 0 for both: z {r2['z']:+.3f}, v {r2['v']:+.3f}; "
                                  "neither predicts the chunk linearly here)")
     return checks
 
@@ -251,7 +280,8 @@ def run_demo(out: str | os.PathLike[str], cfg: DemoConfig = DemoConfig(), *, var
     comparison = json.loads(Path(report["comparison"]).read_text(encoding="utf-8"))
     documents = {label: {c: json.loads(Path(p).read_text(encoding="utf-8")) for c, p in docs.items()}
                  for label, docs in report["documents"].items()}  # fmt: skip
-    checks = paper_orderings(comparison, documents)
+    focus = json.loads(Path(report["focus"]).read_text(encoding="utf-8")) if report.get("focus") else None
+    checks = paper_orderings(comparison, documents, focus)
     eval_file = Path(found["full"]).parent / "evaluation.json"
     evaluation = json.loads(eval_file.read_text(encoding="utf-8")) if eval_file.is_file() else None
     training = json.loads((found["full"] / "training.json").read_text(encoding="utf-8"))

@@ -49,6 +49,22 @@ def test_paper_orderings_read_the_comparison():
     assert all(c["verdict"].startswith("not resolved") for c in empty)
 
 
+def test_the_focus_check_pairs_episodes():
+    from copper_probe.reports.trained_demo import _focus_check
+
+    def doc(masses):
+        return {"cam": {"attention_z": {"task_relevant": {"per_episode": {"episode": [0, 1, 2, 3], "mass": masses}}}}}
+
+    focus = {"results": {"full": doc([0.5, 0.6, 0.4, 0.5]), "no_future": doc([0.2, 0.4, 0.1, 0.3])}}
+    check = _focus_check(focus)
+    assert check["claim"].endswith("(m^Z mass, cam)") and check["stats"]["n"] == 4
+    assert check["stats"]["mean"] == pytest.approx(-0.25)
+    assert _verdict(check["stats"], check["expect"]) == "reproduces"
+    checks = paper_orderings({"settings": {"main_horizon": 8, "rank": 8}, "differences": {}}, {}, focus)
+    assert len(checks) == 5 and checks[4]["verdict"] == "reproduces"
+    assert _focus_check({"results": {"full": doc([0.5] * 4)}})["stats"] is None
+
+
 def test_demo_config_and_variant_errors(tmp_path):
     with pytest.raises(UserInputError, match="--seed 7 is the training dataset's scene seed"):
         DemoConfig(seed=7)
@@ -89,7 +105,7 @@ def test_demo_on_the_shipped_variants_end_to_end(tmp_path, capsys):
     assert summary["status"] == "complete" and summary["episodes"] == 20
     assert set(summary["exports"]) == {"full", "no_future", "no_vision", "no_future_no_vision", "no_world"}
     verdicts = [c["verdict"] for c in summary["orderings"]]
-    assert len(verdicts) == 4 and all(v.split(" ")[0] in ("reproduces", "opposite", "not") for v in verdicts)
+    assert len(verdicts) == 5 and all(v.split(" ")[0] in ("reproduces", "opposite", "not") for v in verdicts)
     # Every claim had an interval to judge (no 'n/a' row): the comparison covers z of full and no_future.
     assert all(c["stats"] is not None and c["stats"]["n"] >= 5 for c in summary["orderings"])
     findings = (out / "FINDINGS.md").read_text()
