@@ -22,3 +22,4 @@ for v in full no_future no_vision no_future_no_vision no_world; do
   cp "$work/$v"/{config.json,model.safetensors,text_embeddings.safetensors,training.json} "$dest/$v/"
 done
 cp "$work/evaluation.json" "$dest/evaluation.json"
+python "$(dirname "$0")/variants_build_md.py"
