@@ -129,3 +129,14 @@ def write_json(path: str | os.PathLike[str], obj: Any) -> None:
     from copper_probe._atomic import atomic_write_text
 
     atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=True) + "\n")
+
+
+def finish(results: dict[str, Any], failures: list[str], json_path: str | os.PathLike[str] | None) -> int:
+    """Record the failures and the end-of-run machine state, write the JSON, report; the exit status."""
+    results["failures"] = failures
+    results["machine_end"] = machine_line("end")
+    if json_path:
+        write_json(json_path, results)
+    for f in failures:
+        print(f"!!! ACCURACY FAILURE: {f}", file=sys.stderr)
+    return 1 if failures else 0

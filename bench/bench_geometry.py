@@ -38,6 +38,7 @@ from typing import Any
 # (a test running it in-process) it may not be, and _common lives beside it.
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import (
+    finish,
     fix_threads,
     machine_line,
     mem_available_bytes,
@@ -45,7 +46,6 @@ from _common import (
     rss_mb,
     run_child,
     timed,
-    write_json,
 )
 
 THREADS = fix_threads(sys.argv)
@@ -348,13 +348,7 @@ def main(argv: list[str] | None = None) -> int:
         if "wide" in parts:
             run_wide_part(WIDE_QUICK if args.quick else WIDE_PAPER, args.seed, results, failures, tmp)
 
-    results["failures"] = failures
-    results["machine_end"] = machine_line("end")
-    if args.json:
-        write_json(args.json, results)
-    for f in failures:
-        print(f"!!! ACCURACY FAILURE: {f}", file=sys.stderr)
-    return 1 if failures else 0
+    return finish(results, failures, args.json)
 
 
 if __name__ == "__main__":

@@ -31,13 +31,13 @@ from typing import Any
 # (a test running it in-process) it may not be, and _common lives beside it.
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import (
+    finish,
     fix_threads,
     machine_line,
     print_table,
     rss_mb,
     run_child,
     timed,
-    write_json,
 )
 
 THREADS = fix_threads(sys.argv)
@@ -209,13 +209,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{rep}: action_probe / one ridge_path on split 0 = {full[rep]['action_probe_s'] / results['compare'][rep]['ridge_path_s']:.1f} "
               f"(30 ridge_path calls: 25 CV folds + 5 final fits; {per_fit:.3g} s each on average)")
 
-    results["failures"] = failures
-    results["machine_end"] = machine_line("end")
-    if args.json:
-        write_json(args.json, results)
-    for f in failures:
-        print(f"!!! ACCURACY FAILURE: {f}", file=sys.stderr)
-    return 1 if failures else 0
+    return finish(results, failures, args.json)
 
 
 if __name__ == "__main__":

@@ -21,7 +21,6 @@ from __future__ import annotations
 import json
 import logging
 import os
-import shutil
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -321,14 +320,3 @@ def _record(exports: dict[str, Path], ds: Path, out: Path, per_task: int) -> str
     write_attention_recording(sources, out, AttentionRecordingConfig(episodes=episodes), datasets=[ds],
                               masks=[open_masks(ds / "masks")], focus=FocusConfig())  # fmt: skip
     return str(out)
-
-
-def copy_report(summary: dict[str, Any], dest: str | os.PathLike[str]) -> Path:
-    """Copy what a reader needs (FINDINGS.md, the report without its JSON documents' bulk) to ``dest``."""
-    dest = Path(dest)
-    if dest.exists():
-        shutil.rmtree(dest)
-    dest.mkdir(parents=True)
-    shutil.copy2(summary["findings"], dest / "FINDINGS.md")
-    shutil.copytree(Path(summary["report"]).parent, dest / "report")
-    return dest

@@ -76,7 +76,8 @@ class PolicyRunner:
         self.policy, self.cfg = loaded.policy, loaded.config
         if loaded.normalization is None:
             raise UserInputError(f"{self.path} has no normalisation statistics; it was not written by the trainer")
-        self.norm = {k: NormalizationStats.from_dict(v) for k, v in loaded.normalization.items()}
+        self.norm_entries = dict(loaded.normalization)  # {"action", "proprio"}: {"mode", "center", "scale"}
+        self.norm = {k: NormalizationStats.from_dict(v) for k, v in self.norm_entries.items()}
         self.decoder = FlowActionDecoder(ActionDecoderParts.from_policy(self.policy), decoder_layout(self.cfg),
                                          FlowConfig(num_steps=self.cfg.flow_steps))  # fmt: skip
         self.world = pixel_world_encoder(self.cfg) if self.cfg.use_world else None
@@ -102,14 +103,10 @@ class PolicyRunner:
         got = self.text.encode([instruction] * b)
         enc = self.policy.encode(views if cfg.use_vision else None, world, got.embeddings.float(), got.mask,
                                  return_attn=False)  # fmt: skip
-        q = torch.from_numpy(apply_zscore(state, self.record_norm("proprio")))
+        q = torch.from_numpy(apply_zscore(state, self.norm_entries["proprio"]))
         out = self.decoder.sample(enc.z, enc.v, got.embeddings.float(), got.mask, q, seed=seed,
                                   normalization=self.norm["action"])  # fmt: skip
         return out.actions.numpy(), out.normalized.numpy()
-
-    def record_norm(self, name: str) -> dict[str, Any]:
-        s = self.norm[name]
-        return {"center": list(s.center), "scale": list(s.scale)}
 
 
 def _ci(values: Sequence[float]) -> dict[str, Any]:
@@ -132,7 +129,7 @@ def chunk_error(runner: PolicyRunner, dataset: str | Path | None, ecfg: EvalConf
     keys = map_cameras(list(ds.cameras), [v.key for v in runner.cfg.views])
     horizon = runner.cfg.action_horizon
     per_ep: dict[str, list[float]] = {"policy": [], "mean": [], "hold_state": []}
-    a_norm = runner.record_norm("action")
+    a_norm = runner.norm_entries["action"]
     for e in held:
         info = ds.episode(e)
         table = ds.table(e, [ds.state_key, ds.action_key])

@@ -142,7 +142,8 @@ def holdout_episodes(ds: Any, per_task: int, seed: int) -> tuple[list[int], list
         order = torch.randperm(len(eps), generator=torch.Generator().manual_seed(seed * 1009 + k)).tolist()
         held.extend(eps[i] for i in order[:per_task])
     held = sorted(held)
-    train = sorted(e.episode_index for e in ds.episodes if e.episode_index not in set(held))
+    held_set = set(held)
+    train = sorted(e.episode_index for e in ds.episodes if e.episode_index not in held_set)
     return train, held
 
 

@@ -3,9 +3,8 @@
 from __future__ import annotations
 
 import json
-import sys
 
-from copper_ckpt_helpers import write_tiny_released
+from copper_ckpt_helpers import forget_reference, write_reference, write_tiny_released
 
 from copper_probe.cli import main
 
@@ -101,85 +100,13 @@ def test_inspect_reports_the_separately_shipped_encoders(tmp_path, capsys):
     assert "world encoder (V-JEPA 2.1 ViT-L): found at" in out and "text encoder (umT5 + tokenizer): not found" in out
 
 
-# A stand-in for the released package: the toolkit's own modules behind the released
-# constructor keywords and call signatures. It checks verify's plumbing (keywords,
-# strict weight transfer, the attention capture), not parity: the differences must be 0.
-_STAND_IN_CCL = '''
-import torch
-from torch import nn
-from copper_probe.models.compactor import Compactor, ReadBlock
-from copper_probe.models.config import PolicyConfig, ViewSpec, get_preset
-
-
-def _cfg(kw):
-    views = tuple(ViewSpec(f"v{i}", 16 * h, 16 * w) for i, (h, w) in enumerate(kw["per_view_grid_sizes"]))
-    return get_preset("tiny-robotwin").replace(
-        views=views, world_dim=kw["input_dim"], compact_dim=kw["output_dim"], compact_depth=kw["depth"],
-        compact_heads=kw["num_heads"], compact_head_dim=kw["head_dim"], compact_mlp_ratio=int(kw["mlp_ratio"]),
-        text_dim=kw["conditioning_dim"], band_rows=kw["spatial_band_rows"], band_cols=kw["spatial_band_cols"],
-        view_layout={"horizontal": "horizontal", "robotwin_tshape": "tshape"}[kw["view_rope_layout"]])
-
-
-class _Block(ReadBlock):
-    def forward(self, query_tokens, *, key_tokens, value_tokens, attn_bias=None, return_attn=False):
-        q, attn = super().forward(query_tokens, key_tokens, value_tokens, attn_bias, return_attn)
-        return (q, attn) if return_attn else q
-
-
-class CompactControlLatent(Compactor):
-    def __init__(self, **kw):
-        cfg = _cfg(kw)
-        assert kw["num_tokens"] == cfg.num_queries
-        super().__init__(cfg)
-        self.conditioning_read_blocks = nn.ModuleList(
-            _Block(cfg.compact_dim, cfg.compact_heads, cfg.compact_head_dim, cfg.compact_mlp_ratio, cfg.eps)
-            for _ in range(cfg.compact_depth))
-
-    def forward(self, tokens, conditioning_context=None, conditioning_mask=None):
-        x = self.conditioning_patch_proj(tokens)
-        m = self.conditioning_motivation_proj(conditioning_context)
-        bias = torch.zeros(conditioning_mask.shape).masked_fill(~conditioning_mask, float("-inf"))[:, None, None]
-        c, _ = self.conditioning_patch_to_motivation(x, m, m, bias)
-        keys = self.conditioning_key_mlp(torch.cat([x, c, x * c], dim=-1))
-        values = self.conditioning_value_proj(x)
-        q = self.queries(x.dtype, x.device).expand(x.shape[0], -1, -1)
-        for block in self.conditioning_read_blocks:
-            q = block(q, key_tokens=keys, value_tokens=values, attn_bias=self.band_bias(x.dtype, x.device))
-        return self.norm_output(q)
-'''
-_STAND_IN_CSM = '''
-from copper_probe.models.config import ViewSpec, get_preset
-from copper_probe.models.sampler import GridSampler
-
-
-class AbstractConditionedGridSampler(GridSampler):
-    def __init__(self, **kw):
-        views = tuple(ViewSpec(f"v{i}", 16 * h, 16 * w) for i, (h, w) in enumerate(kw["per_view_grid_sizes"]))
-        base = get_preset("tiny-robotwin")
-        super().__init__(base.replace(views=views, hidden_dim=kw["hidden_dim"], sampler_tokens=kw["num_tokens"],
-                                      sampler_global_canvas=kw["global_canvas"]))
-
-    def forward(self, spatial_tokens):
-        out = super().forward(spatial_tokens)
-        return out.tokens, out.coords
-'''
-
-
 def test_verify_runs_both_implementations(tmp_path, capsys):
-    modules = tmp_path / "ref" / "wan_va" / "modules"
-    modules.mkdir(parents=True)
-    (tmp_path / "ref" / "wan_va" / "__init__.py").write_text("")
-    (modules / "__init__.py").write_text("")
-    (modules / "compact_control_latent.py").write_text(_STAND_IN_CCL)
-    (modules / "compact_semantic_mot_model.py").write_text(_STAND_IN_CSM)
+    ref = write_reference(tmp_path / "ref")
     path, _ = write_tiny_released(tmp_path / "policy.pt", "tiny-robotwin")
     try:
-        assert main(["verify", str(path), "--reference", str(tmp_path / "ref"), "--preset", "tiny-robotwin",
-                     "--json"]) == 0  # fmt: skip
+        assert main(["verify", str(path), "--reference", str(ref), "--preset", "tiny-robotwin", "--json"]) == 0
     finally:
-        # Later tests must not see the stand-in package.
-        for name in [m for m in sys.modules if m == "wan_va" or m.startswith("wan_va.")]:
-            del sys.modules[name]
+        forget_reference()
     result = json.loads(capsys.readouterr().out)
     for key in ("z_max_abs_diff", "attn_max_abs_diff", "v_max_abs_diff", "coords_max_abs_diff"):
         assert result[key] == 0.0, key

@@ -16,6 +16,8 @@ import pytest
 import torch
 from safetensors.torch import save_file
 
+from umt5_helpers import write_umt5_tree
+
 from copper_probe.errors import UserInputError
 from copper_probe.models.pretrained import find_text_encoder
 from copper_probe.models.text_encoder import (
@@ -67,31 +69,7 @@ WORDS = [
 
 def _build_text_tree(root: Path) -> Path:
     """Release layout: text_encoder/wan22_ti2v_5b/{tokenizer,text_encoder}."""
-    from tokenizers import Tokenizer, models, normalizers, pre_tokenizers, processors
-    from transformers import PreTrainedTokenizerFast, UMT5Config, UMT5EncoderModel
-
-    vocab = {"<pad>": 0, "</s>": 1, "<unk>": 2}
-    for word in WORDS:
-        vocab.setdefault(word, len(vocab))
-    tok = Tokenizer(models.WordLevel(vocab=vocab, unk_token="<unk>"))
-    tok.normalizer = normalizers.Lowercase()
-    tok.pre_tokenizer = pre_tokenizers.WhitespaceSplit()
-    tok.post_processor = processors.TemplateProcessing(single="$A </s>", special_tokens=[("</s>", 1)])
-    fast = PreTrainedTokenizerFast(tokenizer_object=tok, pad_token="<pad>", eos_token="</s>", unk_token="<unk>")
-    base = root / "text_encoder" / "wan22_ti2v_5b"
-    fast.save_pretrained(str(base / "tokenizer"))
-    config = UMT5Config(
-        vocab_size=len(vocab),
-        d_model=WIDTH,
-        d_kv=4,
-        num_heads=4,
-        d_ff=32,
-        num_layers=2,
-        relative_attention_num_buckets=8,
-        relative_attention_max_distance=16,
-    )
-    torch.manual_seed(0)
-    UMT5EncoderModel(config).save_pretrained(str(base / "text_encoder"))
+    write_umt5_tree(root, WORDS, WIDTH, heads=4, d_ff=32, layers=2)
     return root
 
 

@@ -12,12 +12,14 @@ amount.
 from __future__ import annotations
 
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+
+from copper_ckpt_helpers import forget_reference, write_reference
+from umt5_helpers import write_umt5_tree
 
 from copper_probe.cli import main
 from copper_probe.data.lerobot_write import write_dataset
@@ -31,101 +33,10 @@ TASKS = ("stack the blocks", "open the drawer")
 CAMERAS = {"cam_high": (32, 48), "cam_left_wrist": (32, 32), "cam_right_wrist": (32, 32)}
 LENGTH = 6  # frames per episode
 
-_STAND_IN_CCL = '''
-import torch
-from torch import nn
-from copper_probe.models.compactor import Compactor, ReadBlock
-from copper_probe.models.config import ViewSpec, get_preset
-
-DUMP = @DUMP@
-OFFSET = @OFFSET@
-
-
-def _cfg(kw):
-    views = tuple(ViewSpec(f"v{i}", 16 * h, 16 * w) for i, (h, w) in enumerate(kw["per_view_grid_sizes"]))
-    return get_preset("tiny-robotwin").replace(
-        views=views, world_dim=kw["input_dim"], compact_dim=kw["output_dim"], compact_depth=kw["depth"],
-        compact_heads=kw["num_heads"], compact_head_dim=kw["head_dim"], compact_mlp_ratio=int(kw["mlp_ratio"]),
-        text_dim=kw["conditioning_dim"], band_rows=kw["spatial_band_rows"], band_cols=kw["spatial_band_cols"],
-        view_layout={"horizontal": "horizontal", "robotwin_tshape": "tshape"}[kw["view_rope_layout"]])
-
-
-class _Block(ReadBlock):
-    def forward(self, query_tokens, *, key_tokens, value_tokens, attn_bias=None, return_attn=False):
-        q, attn = super().forward(query_tokens, key_tokens, value_tokens, attn_bias, return_attn)
-        return (q, attn) if return_attn else q
-
-
-class CompactControlLatent(Compactor):
-    def __init__(self, **kw):
-        cfg = _cfg(kw)
-        assert kw["num_tokens"] == cfg.num_queries
-        super().__init__(cfg)
-        self.conditioning_read_blocks = nn.ModuleList(
-            _Block(cfg.compact_dim, cfg.compact_heads, cfg.compact_head_dim, cfg.compact_mlp_ratio, cfg.eps)
-            for _ in range(cfg.compact_depth))
-
-    def forward(self, tokens, conditioning_context=None, conditioning_mask=None):
-        torch.save({"tokens": tokens, "context": conditioning_context, "mask": conditioning_mask},
-                   DUMP + "/compactor.pt")
-        x = self.conditioning_patch_proj(tokens)
-        m = self.conditioning_motivation_proj(conditioning_context)
-        bias = torch.zeros(conditioning_mask.shape, dtype=x.dtype).masked_fill(~conditioning_mask, float("-inf"))
-        c, _ = self.conditioning_patch_to_motivation(x, m, m, bias[:, None, None])
-        keys = self.conditioning_key_mlp(torch.cat([x, c, x * c], dim=-1))
-        values = self.conditioning_value_proj(x)
-        q = self.queries(x.dtype, x.device).expand(x.shape[0], -1, -1)
-        for block in self.conditioning_read_blocks:
-            q = block(q, key_tokens=keys, value_tokens=values, attn_bias=self.band_bias(x.dtype, x.device))
-        return self.norm_output(q) + OFFSET
-'''
-_STAND_IN_CSM = '''
-import torch
-from copper_probe.models.config import ViewSpec, get_preset
-from copper_probe.models.sampler import GridSampler
-
-DUMP = @DUMP@
-DROP_LAST = @DROP_LAST@
-
-
-class AbstractConditionedGridSampler(GridSampler):
-    def __init__(self, **kw):
-        views = tuple(ViewSpec(f"v{i}", 16 * h, 16 * w) for i, (h, w) in enumerate(kw["per_view_grid_sizes"]))
-        base = get_preset("tiny-robotwin")
-        super().__init__(base.replace(views=views, hidden_dim=kw["hidden_dim"], sampler_tokens=kw["num_tokens"],
-                                      sampler_global_canvas=kw["global_canvas"]))
-
-    def forward(self, spatial_tokens):
-        torch.save({"patches": spatial_tokens}, DUMP + "/sampler.pt")
-        out = super().forward(spatial_tokens)
-        tokens = out.tokens[:, :-1] if DROP_LAST else out.tokens
-        return tokens, out.coords
-'''
-
-
-def _reference(root: Path, offset: float = 0.0, drop_last: bool = False) -> Path:
-    """A stand-in released checkout at ``root``; it saves its inputs under ``root/dump``."""
-    modules = root / "wan_va" / "modules"
-    modules.mkdir(parents=True)
-    (root / "dump").mkdir()
-    (root / "wan_va" / "__init__.py").write_text("")
-    (modules / "__init__.py").write_text("")
-    dump = repr(str(root / "dump"))
-    (modules / "compact_control_latent.py").write_text(
-        _STAND_IN_CCL.replace("@DUMP@", dump).replace("@OFFSET@", repr(offset))
-    )
-    (modules / "compact_semantic_mot_model.py").write_text(
-        _STAND_IN_CSM.replace("@DUMP@", dump).replace("@DROP_LAST@", repr(drop_last))
-    )
-    return root
-
-
 @pytest.fixture(autouse=True)
 def _forget_reference():
     yield
-    # Later tests must not see a stand-in package.
-    for name in [m for m in sys.modules if m == "wan_va" or m.startswith("wan_va.")]:
-        del sys.modules[name]
+    forget_reference()
 
 
 def _frames(seed: int, height: int, width: int) -> np.ndarray:
@@ -160,7 +71,7 @@ def _verify(world, ref, *extra):
 
 
 def test_dataset_inputs_reach_both_sides(world, tmp_path, capsys):
-    ref = _reference(tmp_path / "ref")
+    ref = write_reference(tmp_path / "ref")
     assert _verify(world, ref, "--episode", "1", "--seed", "7", "--json") == 0
     result = json.loads(capsys.readouterr().out)
     assert result["inputs"] == "dataset" and result["dtype"] == "float32" and result["batch"] == 4
@@ -192,7 +103,7 @@ def test_dataset_inputs_reach_both_sides(world, tmp_path, capsys):
 
 
 def test_a_reference_that_differs_is_reported_by_how_much(world, tmp_path, capsys):
-    assert _verify(world, _reference(tmp_path / "ref", offset=0.5), "--frames", "2", "--json") == 0
+    assert _verify(world, write_reference(tmp_path / "ref", offset=0.5), "--frames", "2", "--json") == 0
     result = json.loads(capsys.readouterr().out)
     assert result["z_max_abs_diff"] == pytest.approx(0.5, abs=1e-6)
     assert result["attn_max_abs_diff"] == 0.0 and result["v_max_abs_diff"] == 0.0
@@ -200,14 +111,14 @@ def test_a_reference_that_differs_is_reported_by_how_much(world, tmp_path, capsy
 
 
 def test_text_output_names_the_inputs(world, tmp_path, capsys):
-    assert _verify(world, _reference(tmp_path / "ref"), "--frames", "1", "--dtype", "bfloat16") == 0
+    assert _verify(world, write_reference(tmp_path / "ref"), "--frames", "1", "--dtype", "bfloat16") == 0
     out = capsys.readouterr().out
     assert "inputs: dataset   dtype: bfloat16   batch: 1" in out
     assert '"kind": "pixels"' in out and "z_max_abs_diff: 0.000e+00" in out and "dino: the checkpoint's" in out
 
 
 def test_random_mode_says_so(world, tmp_path, capsys):
-    assert main(["verify", str(world["ck"]), "--reference", str(_reference(tmp_path / "ref")), "--json"]) == 0
+    assert main(["verify", str(world["ck"]), "--reference", str(write_reference(tmp_path / "ref")), "--json"]) == 0
     result = json.loads(capsys.readouterr().out)
     assert result["inputs"] == "seeded-random" and result["seed"] == 0 and "dataset" not in result
     assert result["v_max_abs_diff"] == 0.0
@@ -215,7 +126,7 @@ def test_random_mode_says_so(world, tmp_path, capsys):
 
 def test_shape_disagreement_is_an_error(world, tmp_path):
     with pytest.raises(UserInputError, match=r"returns v_t of shape \[4, 7, 32\], this toolkit \[4, 8, 32\]"):
-        verify_against_reference(world["ck"], _reference(tmp_path / "ref", drop_last=True), dataset=world["ds"],
+        verify_against_reference(world["ck"], write_reference(tmp_path / "ref", drop_last=True), dataset=world["ds"],
                                  world_encoder="pixels", text_embeddings=world["text"])  # fmt: skip
 
 
@@ -237,17 +148,17 @@ def _library(world, ref, **changes):
 )
 def test_bad_dataset_options(world, tmp_path, changes, message):
     with pytest.raises(UserInputError, match=message):
-        _library(world, _reference(tmp_path / "ref"), **changes)
+        _library(world, write_reference(tmp_path / "ref"), **changes)
 
 
 def test_cli_errors_are_one_line(world, tmp_path, capsys):
-    assert _verify(world, _reference(tmp_path / "ref"), "--frames", "7") == 2
+    assert _verify(world, write_reference(tmp_path / "ref"), "--frames", "7") == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "fewer than --frames 7" in err
 
 
 def test_encoder_errors(world, tmp_path):
-    ref = _reference(tmp_path / "ref")
+    ref = write_reference(tmp_path / "ref")
     with pytest.raises(UserInputError, match=r"world encoder vjepa2_1_vitl_dist_vitG_384\.pt not found"):
         _library(world, ref, world_encoder=None)
     with pytest.raises(UserInputError, match=r"searched: .*absent\.pt.*pass --world-encoder PATH"):
@@ -265,7 +176,7 @@ def test_encoder_errors(world, tmp_path):
 
 
 def test_dataset_options_need_a_dataset(world, tmp_path, capsys):
-    ref = _reference(tmp_path / "ref")
+    ref = write_reference(tmp_path / "ref")
     args = ["verify", str(world["ck"]), "--reference", str(ref), "--frames", "2", "--world-encoder", "pixels"]
     assert main(args) == 2
     assert "--world-encoder, --frames only shape dataset inputs, but no --dataset was given" in capsys.readouterr().err
@@ -276,7 +187,7 @@ def test_dataset_options_need_a_dataset(world, tmp_path, capsys):
 def test_views_the_dataset_lacks(world, tmp_path):
     assert main(["init", str(tmp_path / "lib"), "--preset", "tiny-libero"]) == 0
     with pytest.raises(UserInputError, match=r"checkpoint's views are observation\.images\.image, .*pass --cameras"):
-        verify_against_reference(tmp_path / "lib", _reference(tmp_path / "ref"), dataset=world["ds"],
+        verify_against_reference(tmp_path / "lib", write_reference(tmp_path / "ref"), dataset=world["ds"],
                                  world_encoder="pixels", text_embeddings=world["text"])  # fmt: skip
 
 
@@ -284,38 +195,15 @@ def test_a_user_module_world_encoder_cannot_be_rebuilt(world, tmp_path):
     raw = read_checkpoint(world["ck"])
     write_toolkit(tmp_path / "mod", raw.config.replace(world_encoder="module"), raw.tensors)
     with pytest.raises(UserInputError, match=r"world encoder is a user module, which verify cannot build"):
-        verify_against_reference(tmp_path / "mod", _reference(tmp_path / "ref"), dataset=world["ds"],
+        verify_against_reference(tmp_path / "mod", write_reference(tmp_path / "ref"), dataset=world["ds"],
                                  text_embeddings=world["text"])  # fmt: skip
 
 
 def test_a_stale_reference_import_is_refused(world, tmp_path):
-    first = _reference(tmp_path / "a")
+    first = write_reference(tmp_path / "a")
     verify_against_reference(world["ck"], first)
     with pytest.raises(UserInputError, match=r"already imported from .*/a/wan_va.*run verify in a fresh Python"):
-        verify_against_reference(world["ck"], _reference(tmp_path / "b"))
-
-
-def _umt5_tree(root: Path, width: int, words: list[str]) -> Path:
-    """A tiny umT5 (random weights) and WordLevel tokenizer in the release's text_encoder/ layout."""
-    from tokenizers import Tokenizer, models, normalizers, pre_tokenizers, processors
-    from transformers import PreTrainedTokenizerFast, UMT5Config, UMT5EncoderModel
-
-    vocab = {"<pad>": 0, "</s>": 1, "<unk>": 2}
-    for word in words:
-        vocab.setdefault(word, len(vocab))
-    tok = Tokenizer(models.WordLevel(vocab=vocab, unk_token="<unk>"))
-    tok.normalizer = normalizers.Lowercase()
-    tok.pre_tokenizer = pre_tokenizers.WhitespaceSplit()
-    tok.post_processor = processors.TemplateProcessing(single="$A </s>", special_tokens=[("</s>", 1)])
-    fast = PreTrainedTokenizerFast(tokenizer_object=tok, pad_token="<pad>", eos_token="</s>", unk_token="<unk>")
-    base = root / "text_encoder" / "wan22_ti2v_5b"
-    fast.save_pretrained(str(base / "tokenizer"))
-    config = UMT5Config(vocab_size=len(vocab), d_model=width, d_kv=4, num_heads=2, d_ff=16, num_layers=1,
-                        relative_attention_num_buckets=8, relative_attention_max_distance=16)  # fmt: skip
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(0)
-        UMT5EncoderModel(config).save_pretrained(str(base / "text_encoder"))
-    return base
+        verify_against_reference(world["ck"], write_reference(tmp_path / "b"))
 
 
 LIBERO_TASK = "put the bowl on the plate"
@@ -335,7 +223,7 @@ def libero(tmp_path_factory):
     root = base / "pretrained_weights"
     ck = root / "copper_policy" / "libero"
     assert main(["init", str(ck), "--preset", "tiny-libero", "--dataset", str(ds)]) == 0
-    text_dir = _umt5_tree(root, 24, build_prompt(LIBERO_TASK).lower().split())
+    text_dir = write_umt5_tree(root, build_prompt(LIBERO_TASK).lower().split(), 24, heads=2, d_ff=16, layers=1)
     return {"ds": ds, "ck": ck, "text_dir": text_dir, "episode": episode}
 
 
@@ -344,7 +232,7 @@ def test_libero_clips_and_the_umt5_found_beside_the_checkpoint(libero, tmp_path,
 
     from copper_probe.models.text_encoder import build_prompt
 
-    text_dir, ref = libero["text_dir"], _reference(tmp_path / "ref")
+    text_dir, ref = libero["text_dir"], write_reference(tmp_path / "ref")
     assert main(["verify", str(libero["ck"]), "--reference", str(ref), "--dataset", str(libero["ds"]),
                  "--world-encoder", "pixels", "--json"]) == 0  # fmt: skip
     result = json.loads(capsys.readouterr().out)
@@ -372,7 +260,7 @@ def test_libero_vjepa_reads_previous_and_current_frames(libero, tmp_path, monkey
     # The golden tiny V-JEPA 2.1 (width 32 = the tiny policy's world width) stands in for ViT-L.
     tiny = VJEPA21Architecture(embed_dim=32, depth=12, num_heads=2, mlp_ratio=1.0)
     monkeypatch.setattr(world_encoder, "VIT_LARGE", tiny)
-    ref = _reference(tmp_path / "ref")
+    ref = write_reference(tmp_path / "ref")
     result = verify_against_reference(libero["ck"], ref, dataset=libero["ds"], world_encoder=GOLDEN_VJEPA,
                                       frames=3)  # fmt: skip
     assert result["world_encoder"] == {"kind": "vjepa2_1", "path": str(GOLDEN_VJEPA), "precision": "float32"}

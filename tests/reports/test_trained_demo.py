@@ -74,6 +74,11 @@ def test_demo_config_and_variant_errors(tmp_path):
         DemoConfig(frames=20)
     with pytest.raises(UserInputError, match="no trained variants in .*tools/train_variants.sh"):
         shipped_variants(tmp_path)
+    from copper_probe.reports.trained_demo import _check_out
+
+    (tmp_path / "f").write_text("x")
+    with pytest.raises(UserInputError, match="is a file; give a folder"):
+        _check_out(tmp_path / "f")
 
 
 def test_the_shipped_variants_are_complete():

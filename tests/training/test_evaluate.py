@@ -101,3 +101,17 @@ def test_bad_inputs(trained, tmp_path, capsys):
     assert main(["evaluate", str(tmp_path / "missing")]) == 2
     assert capsys.readouterr().err.count("\n") == 1
     assert evaluate_many([trained[0]], EvalConfig(rollouts=0))["variants"]["full"].get("closed_loop") is None
+
+
+def test_rollouts_need_a_simulated_task_and_layout(trained):
+    from types import SimpleNamespace
+
+    runner = PolicyRunner(trained[0])
+    real_data = SimpleNamespace(path=runner.path, variant="full", cfg=runner.cfg,
+                                record={**runner.record, "instructions": ["fold the towel"]})  # fmt: skip
+    with pytest.raises(UserInputError, match="was not trained on simulated tasks"):
+        closed_loop(real_data, EvalConfig(rollouts=1))
+    other_cams = SimpleNamespace(path=runner.path, variant="full", record=runner.record,
+                                 cfg=runner.cfg.replace(views=runner.cfg.views[:2]))  # fmt: skip
+    with pytest.raises(UserInputError, match=r"views \['cam_high', 'cam_left_wrist'\] match no simulated camera layout"):
+        closed_loop(other_cams, EvalConfig(rollouts=1))

@@ -106,6 +106,20 @@ def test_heldout_episodes_are_kept_out(sim_ds, tmp_path):
     assert rec["frames"] == 4 * 36
 
 
+def test_training_data_checks_the_model_fits_the_dataset(sim_ds):
+    from copper_probe.data.lerobot import open_dataset
+    from copper_probe.training.data import load_training_data
+    from copper_probe.training.trainer import dataset_cameras, model_config
+
+    ds = open_dataset(sim_ds)
+    cfg = model_config(ds, dataset_cameras(ds), TrainConfig()).replace(action_dim=7)
+    keys = [v.key for v in cfg.views]
+    with pytest.raises(UserInputError, match=r"has state \[5\] and action \[5\], the model takes \[5\] and \[7\]"):
+        load_training_data(ds, cfg, keys, [0], None)
+    with pytest.raises(UserInputError, match="expected at least one episode"):
+        load_training_data(ds, cfg, keys, [], None)
+
+
 def test_ema_update_closed_form():
     a, b = torch.nn.Linear(3, 2), torch.nn.Linear(3, 2)
     before = a.weight.detach().clone()
@@ -191,6 +205,10 @@ def test_bad_inputs(sim_ds, tmp_path):
         TrainConfig(steps=0)
     with pytest.raises(UserInputError, match=r"--ema-decay must lie in \[0, 1\)"):
         TrainConfig(ema_decay=1.0)
+    with pytest.raises(UserInputError, match="--lr must be > 0, got 0"):
+        TrainConfig(lr=0)
+    with pytest.raises(UserInputError, match="--holdout-per-task, --warmup, --seed and --future-weight must be >= 0"):
+        TrainConfig(seed=-1)
 
 
 def test_cli_train_and_its_errors(sim_ds, tmp_path, capsys):
