@@ -49,3 +49,19 @@ def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> None:
 def atomic_write_text(path: str | os.PathLike[str], text: str) -> None:
     """Write ``text`` (UTF-8) to ``path`` atomically."""
     atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def check_writable(path: str | os.PathLike[str], flag: str = "--json") -> None:
+    """A one-line error now, before any work, when ``path`` cannot be written as a file."""
+    from copper_probe.errors import UserInputError
+
+    target = Path(path)
+    if target.is_dir():
+        raise UserInputError(f"{flag} {target} is a directory; give a file path")
+    try:
+        target.parent.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".probe", dir=target.parent)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise UserInputError(f"{flag} {target} cannot be written ({exc.strerror or exc}); choose a writable place") from None

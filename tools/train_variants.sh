@@ -1,25 +1,39 @@
 #!/usr/bin/env bash
-# Rebuild the shipped variants: the training dataset, five trained checkpoints and their evaluation.
-# Usage: tools/train_variants.sh [WORK_DIR]   (about 45 min on 2 CPU cores; deterministic at --threads 1)
+# Rebuild the shipped variants from nothing: the training dataset, the five trained variants,
+# the state-only reference, and their evaluation.
+# Usage: tools/train_variants.sh [WORK_DIR]        (STEPS=8000 by default; deterministic at --threads 1)
+# Every step is resumable: rerun the script after an interruption and each run continues from
+# its last checkpoint (simulation is skipped once the dataset exists).
 set -euo pipefail
+export MUJOCO_GL="${MUJOCO_GL:-egl}"
 work="${1:-variants-build}"
-steps="${STEPS:-4000}"
+steps="${STEPS:-8000}"
+here="$(cd "$(dirname "$0")" && pwd)"
 mkdir -p "$work"
-copper-probe simulate "$work/train_ds" --tasks push_red_left lift_cube stack_red_on_blue touch_green \
-  --episodes-per-task 20 --seed 7 --image-size cam_left_wrist=32x48 --image-size cam_right_wrist=32x48 \
-  --masks --overwrite
-train() { copper-probe train "$work/train_ds" --out "$work/$1" --variant "$1" --steps "$steps" --seed 0 --threads 1; }
+if [ ! -f "$work/train_ds/simulation.json" ]; then
+  # 100 episodes per task; the arm executes the expert's commands plus seeded 1 cm offsets
+  # (noise injection) while the recorded actions stay the expert's, so the data show how to
+  # recover from states a policy's own errors lead to. Lossless PNG frames, so training sees
+  # exactly what the closed loop renders.
+  copper-probe simulate "$work/train_ds" --episodes-per-task 100 --seed 7 \
+    --image-size cam_high=112x128 --image-size cam_left_wrist=48x64 --image-size cam_right_wrist=48x64 \
+    --image --action-noise 0.01 --workers 2 --masks --overwrite
+fi
+train() {
+  copper-probe train "$work/train_ds" --out "$work/$1" --variant "$1" --steps "$steps" --seed 0 --threads 1 \
+    --checkpoint-every 500 >> "$work/$1.log" 2>&1
+}
 # Two lanes, one core each.
-(train full && train no_vision && train no_world) &
-(train no_future && train no_future_no_vision) &
+(train full && train no_vision) &
+(train no_future && train no_future_no_vision && train no_world && train state_only) &
 wait
-copper-probe evaluate "$work"/{full,no_future,no_vision,no_future_no_vision,no_world} --rollouts 10 \
-  --json "$work/evaluation.json"
+copper-probe evaluate "$work"/{full,no_future,no_vision,no_future_no_vision,no_world,state_only} --rollouts 10 \
+  --dataset "$work/train_ds" --json "$work/evaluation.json"
 # Ship what extraction needs (not the optimizer state under resume/).
-dest="$(dirname "$0")/../copper_probe/assets/variants"
-for v in full no_future no_vision no_future_no_vision no_world; do
+dest="$here/../copper_probe/assets/variants"
+for v in full no_future no_vision no_future_no_vision no_world state_only; do
   mkdir -p "$dest/$v"
   cp "$work/$v"/{config.json,model.safetensors,text_embeddings.safetensors,training.json} "$dest/$v/"
 done
 cp "$work/evaluation.json" "$dest/evaluation.json"
-python "$(dirname "$0")/variants_build_md.py"
+python "$here/variants_build_md.py"

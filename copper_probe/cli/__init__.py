@@ -16,6 +16,7 @@ import importlib
 import logging
 import sys
 from collections.abc import Sequence
+from pathlib import Path
 
 from copper_probe import __version__
 from copper_probe.errors import UserInputError
@@ -36,6 +37,21 @@ COMMAND_MODULES: tuple[str, ...] = (
     "copper_probe.cli.train",
     "copper_probe.cli.masking",
 )
+
+
+# Arguments that take a checkpoint: a shipped variant's name is accepted there too.
+CHECKPOINT_ARGS: tuple[str, ...] = ("checkpoint", "checkpoints", "input")
+
+
+def _shipped_or_given(value: object) -> object:
+    """A shipped variant's folder for its bare name when no such path exists; anything else as given."""
+    from copper_probe.models.shipped import shipped_names, variants_root
+
+    if isinstance(value, list):
+        return [_shipped_or_given(v) for v in value]
+    if isinstance(value, str) and value in shipped_names() and not Path(value).exists():
+        return str(variants_root() / value)
+    return value
 
 
 class _OneLineParser(argparse.ArgumentParser):
@@ -67,6 +83,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         if not getattr(args, "func", None):
             parser.print_help(sys.stderr)
             return 2
+        for name in CHECKPOINT_ARGS:
+            if getattr(args, name, None) is not None:
+                setattr(args, name, _shipped_or_given(getattr(args, name)))
         level = logging.WARNING - 10 * min(args.verbose, 2)
         logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
         return int(args.func(args) or 0)

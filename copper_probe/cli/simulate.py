@@ -28,12 +28,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description=(
             "Roll out scripted experts in a small MuJoCo tabletop world (one Cartesian arm with a "
             "two-finger gripper) and write the episodes as a LeRobot v3.0 dataset. Tasks: "
-            "push_red_left, lift_cube, stack_red_on_blue, touch_green. Deterministic for a seed."
+            "push_red_left, lift_cube, stack_red_on_blue, touch_green (all four unless --tasks names some; "
+            "--list-tasks prints them with their instructions). Deterministic for a seed."
         ),
     )
-    p.add_argument("out", metavar="OUT", help="output folder (new or empty, or an old dataset with --overwrite)")
-    p.add_argument("--tasks", nargs="+", required=True, metavar="TASK", help="task names, in episode order")
-    p.add_argument("--episodes-per-task", type=int, required=True, metavar="N", help="episodes of each task (>= 1)")
+    p.add_argument("out", metavar="OUT", nargs="?", help="output folder (new or empty, or an old dataset with --overwrite)")
+    p.add_argument("--list-tasks", action="store_true", help="print the task names with their instructions and exit")
+    p.add_argument("--tasks", nargs="+", default=None, metavar="TASK",
+                   help="task names, in episode order (default: all four tasks)")  # fmt: skip
+    p.add_argument("--episodes-per-task", type=int, default=10, metavar="N",
+                   help="episodes of each task (>= 1, default 10)")  # fmt: skip
     p.add_argument(
         "--layout",
         default="robotwin",
@@ -50,6 +54,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="override one camera's image size, e.g. cam_high=128x160 (repeatable)",
     )
     p.add_argument("--masks", action="store_true", help="also write segmentation masks to OUT/masks/")
+    p.add_argument("--action-noise", type=float, default=0.0, metavar="SD",
+                   help="sd in m of seeded offsets added to the executed actions while the recorded actions stay "
+                   "the expert's (noise injection, DART; default 0)")  # fmt: skip
+    p.add_argument("--workers", type=int, default=1, metavar="N",
+                   help="processes that roll episodes out (default 1; the dataset is the same for any N)")  # fmt: skip
     storage = p.add_mutually_exclusive_group()
     storage.add_argument("--video", dest="video", action="store_true", default=True, help="store cameras as mp4 (default)")
     storage.add_argument("--image", dest="video", action="store_false", help="store cameras as PNG images in the parquet")
@@ -61,11 +70,21 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     """Build the configuration, simulate, write, print a one-line summary."""
     from copper_probe.data.sim.generate import SimulateConfig, write_simulated_dataset
+    from copper_probe.data.sim.scene import TASKS
 
+    if args.list_tasks:
+        width = max(len(t) for t in TASKS)
+        for task, instruction in TASKS.items():
+            print(f"{task.ljust(width)}  {instruction}")
+        return 0
+    if args.out is None:
+        raise UserInputError("simulate: expected an output folder OUT, got none; e.g. copper-probe simulate sim_ds/")
+    if not 1 <= args.workers <= 64:
+        raise UserInputError(f"--workers: expected an integer from 1 to 64, got {args.workers}")
     if args.layout not in _LAYOUTS:
         raise UserInputError(f"unknown layout {args.layout!r}: expected one of {', '.join(_LAYOUTS)}")
     config = SimulateConfig(
-        tasks=tuple(args.tasks),
+        tasks=tuple(args.tasks) if args.tasks is not None else tuple(TASKS),
         episodes_per_task=args.episodes_per_task,
         layout=args.layout,
         seed=args.seed,
@@ -73,9 +92,11 @@ def run(args: argparse.Namespace) -> int:
         fps=args.fps,
         image_sizes=tuple(_image_size(text) for text in args.image_size),
         masks=args.masks,
+        action_noise=args.action_noise,
     )
     summary = write_simulated_dataset(
-        args.out, config, video=args.video, codec=args.codec, overwrite=args.overwrite, progress=sys.stderr.isatty()
+        args.out, config, video=args.video, codec=args.codec, overwrite=args.overwrite, progress=sys.stderr.isatty(),
+        workers=args.workers,
     )
     done = sum(ep["expert_success"] for ep in summary["episodes"])
     print(

@@ -8,7 +8,7 @@ import sys
 from typing import Any
 
 # Kept in step with copper_probe.training.trainer.VARIANTS; repeated so --help imports no torch.
-_VARIANTS = ("full", "no_future", "no_vision", "no_future_no_vision", "no_world")
+_VARIANTS = ("full", "no_future", "no_vision", "no_future_no_vision", "no_world", "state_only")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -25,7 +25,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("dataset", metavar="DS", help="LeRobot dataset folder (cameras multiples of 16 px)")
     p.add_argument("--out", required=True, help="checkpoint folder (written in the toolkit format)")
-    p.add_argument("--variant", default="full", choices=_VARIANTS, help="ablation variant (default full)")
+    p.add_argument("--variant", default="full", choices=_VARIANTS, help="ablation variant (default full); state_only is the reference that sees no image")
     p.add_argument("--steps", type=int, default=3000, help="optimizer steps (default 3000)")
     p.add_argument("--batch-size", type=int, default=32, help="frames per step (default 32)")
     p.add_argument("--lr", type=float, default=1e-3, help="peak learning rate (default 1e-3)")
@@ -50,8 +50,22 @@ def register(sub: argparse._SubParsersAction) -> None:
             "world from fixed scene seeds."
         ),
     )
-    e.add_argument("checkpoints", nargs="+", metavar="CKPT", help="checkpoint folders written by `copper-probe train`")
-    e.add_argument("--dataset", default=None, help="dataset of the held-out episodes (default: the training dataset)")
+    e.add_argument("checkpoints", nargs="+", metavar="CKPT",
+                   help="checkpoint folders written by `copper-probe train`, or a shipped variant's name")  # fmt: skip
+    e.add_argument("--dataset", default=None,
+                   help="dataset of the held-out episodes (default: remake the recorded training episodes from "
+                   "their recipe and check their fingerprint)")  # fmt: skip
+    e.add_argument("--closed-loop-only", action="store_true",
+                   help="skip the held-out chunk error (needs no dataset)")  # fmt: skip
+    e.add_argument("--perturbations", nargs="*", default=None, metavar="COND",
+                   help="also run every rollout under these conditions (alone: all of camera_shift, illumination, "
+                   "color_cast, sensor_noise, blur, moved_camera, relit)")  # fmt: skip
+    e.add_argument("--perturbation-seed", type=int, default=0, help="seed of sensor_noise's draws (default 0)")
+    e.add_argument("--surgery", default=None, metavar="BASES.npz",
+                   help="project a subspace out of z in every decoded chunk (bases from geometry --export-bases)")
+    e.add_argument("--surgery-mode", default="nuisance", choices=("nuisance", "temporal", "random"),
+                   help="which basis --surgery removes (default nuisance)")  # fmt: skip
+    e.add_argument("--surgery-rank", type=int, default=8, help="leading directions removed (default 8; 0: none)")
     e.add_argument("--rollouts", type=int, default=10, help="closed-loop rollouts per task (default 10; 0 skips)")
     e.add_argument("--scene-seed", type=int, default=1000, help="base seed of the rollout scenes (default 1000)")
     e.add_argument("--max-frames", type=int, default=96, help="frame budget of a rollout (default 96)")
@@ -85,14 +99,26 @@ def run_train(args: argparse.Namespace) -> int:
 def run_evaluate(args: argparse.Namespace) -> int:
     import torch
 
-    from copper_probe._atomic import atomic_write_text
+    from copper_probe._atomic import atomic_write_text, check_writable
     from copper_probe.training.evaluate import EvalConfig, evaluate_many, format_table
 
     torch.set_num_threads(max(1, args.threads))
+    from copper_probe.models.shipped import resolve_checkpoint
+    from copper_probe.training.evaluate import CONDITIONS
+
+    perturbations: tuple[str, ...] = ()
+    if args.perturbations is not None:
+        perturbations = tuple(args.perturbations) if args.perturbations else CONDITIONS[1:]
     ecfg = EvalConfig(rollouts=args.rollouts, scene_seed=args.scene_seed, max_frames=args.max_frames,
-                      execute=args.execute, chunk_stride=args.chunk_stride, seed=args.seed)  # fmt: skip
-    result: dict[str, Any] = evaluate_many(args.checkpoints, ecfg, dataset=args.dataset,
-                                           show_progress=sys.stderr.isatty())  # fmt: skip
+                      execute=args.execute, chunk_stride=args.chunk_stride, seed=args.seed,
+                      perturbations=perturbations, perturbation_seed=args.perturbation_seed,
+                      surgery=args.surgery, surgery_mode=args.surgery_mode, surgery_rank=args.surgery_rank)  # fmt: skip
+    if args.json_out:
+        check_writable(args.json_out)
+    checkpoints = [resolve_checkpoint(c) for c in args.checkpoints]
+    result: dict[str, Any] = evaluate_many(checkpoints, ecfg, dataset=args.dataset,
+                                           show_progress=sys.stderr.isatty(),
+                                           chunks=not args.closed_loop_only)  # fmt: skip
     print(format_table(result))
     if args.json_out:
         atomic_write_text(args.json_out, json.dumps(result, indent=2, sort_keys=True) + "\n")

@@ -182,11 +182,14 @@ def _world_encoder(cfg: Any, opts: ExtractOptions, checkpoint: Path, dtype: torc
     if choice == "pixels":
         seed = int(cfg.init_seed or 0)
         wcfg = WorldEncoderConfig(kind="pixels", pixel_projection="orthogonal", out_dim=cfg.world_dim, seed=seed,
+                                  pixel_position_dims=cfg.world_position_dims,
                                   patch_size=cfg.image_patch_size)  # fmt: skip
         reason = ("requested" if opts.world_encoder == "pixels"
                   else f"world width {cfg.world_dim} is not V-JEPA 2.1 ViT-L's {VIT_LARGE.embed_dim}")  # fmt: skip
         record = {"kind": "pixels", "projection": "orthogonal", "out_dim": cfg.world_dim, "seed": seed,
                   "patch_size": cfg.image_patch_size, "reason": reason}  # fmt: skip
+        if cfg.world_position_dims:
+            record["position_dims"] = cfg.world_position_dims
         logger.info("world encoder: pixel patches, orthogonal projection to %d (%s)", cfg.world_dim, reason)
     else:
         from copper_probe.io.features import file_sha256

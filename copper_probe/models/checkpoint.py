@@ -672,8 +672,34 @@ def init_checkpoint(preset: str, out: str | Path, seed: int = 0, dataset: str | 
         model = CopperPolicy(cfg)
     tensors = {k: v.to(dtype) if v.is_floating_point() else v for k, v in model.state_dict().items()}
     out = write_toolkit(out, cfg, tensors)
+    if preset.startswith("tiny-"):
+        # A tiny model has no umT5 to run: write seeded word-table instruction embeddings beside it
+        # (the dataset's instructions, else the simulated tasks'), so extraction works at once.
+        from copper_probe.models.text_encoder import TEXT_EMBEDDINGS_FILE
+        from copper_probe.training.text import write_word_table
+
+        write_word_table(Path(out) / TEXT_EMBEDDINGS_FILE, _instructions(dataset), cfg.text_max_tokens, cfg.text_dim,
+                         seed=int(seed))  # fmt: skip
     logger.info("wrote untrained %s checkpoint (seed %d) to %s", cfg.preset, seed, out)
     return out
+
+
+def _instructions(dataset: str | Path | None) -> list[str]:
+    """The distinct instructions of a dataset (sorted), or of the simulated tasks without one."""
+    if dataset is None:
+        from copper_probe.data.sim.scene import TASKS
+
+        return sorted(TASKS.values())
+    from copper_probe.data.lerobot import open_dataset
+    from copper_probe.data.sim.scene import TASKS
+
+    try:
+        tasks = sorted({e.task for e in open_dataset(dataset).episodes})
+    except UserInputError as exc:
+        logger.warning("the instructions of %s cannot be read (%s); the text embeddings cover the simulated tasks",
+                       dataset, exc)  # fmt: skip
+        return sorted(TASKS.values())
+    return tasks or sorted(TASKS.values())
 
 
 def _reference_modules(reference: Path) -> tuple[Any, Any]:
@@ -776,9 +802,12 @@ def _verify_world_encoder(cfg: PolicyConfig, entry: Mapping[str, Any], seed: int
 
     if entry["kind"] == "pixels":
         wcfg = WorldEncoderConfig(kind="pixels", pixel_projection="orthogonal", out_dim=cfg.world_dim, seed=seed,
+                                  pixel_position_dims=cfg.world_position_dims,
                                   patch_size=cfg.image_patch_size)  # fmt: skip
         record = {"kind": "pixels", "projection": "orthogonal", "out_dim": cfg.world_dim, "seed": seed,
                   "patch_size": cfg.image_patch_size}  # fmt: skip
+        if cfg.world_position_dims:
+            record["position_dims"] = cfg.world_position_dims
         return build_world_encoder(wcfg), record
     if cfg.world_dim != VIT_LARGE.embed_dim:
         raise UserInputError(

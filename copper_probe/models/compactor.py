@@ -211,8 +211,8 @@ class Compactor(nn.Module):
         self.conditioning_patch_proj = nn.Linear(cfg.world_dim, d)
         self.conditioning_motivation_proj = nn.Linear(cfg.text_dim, d)
         self.conditioning_patch_to_motivation = CrossAttention(d, d, cfg.compact_heads, cfg.compact_head_dim, cfg.eps)
-        # The released comparator width is max(4d, 1536).
-        comparator = max(4 * d, 1536)
+        # The released comparator width is max(4d, 1536); small trained variants may set their own.
+        comparator = cfg.compact_comparator_dim or max(4 * d, 1536)
         self.conditioning_key_mlp = nn.Sequential(nn.Linear(3 * d, comparator), nn.GELU(), nn.Linear(comparator, d))
         self.conditioning_value_proj = nn.Linear(d, d)
         self.conditioning_read_blocks = nn.ModuleList(

@@ -94,6 +94,7 @@ class PolicyConfig:
     world_encoder: str = "vjepa2_1"  # source S: "vjepa2_1" (released), "pixels" or "module" (WorldEncoderConfig.kind)
     world_dim: int = 1024  # width of the world-encoder tokens (teacher_dim)
     image_patch_size: int = 16  # world-encoder patch size; fixes the compactor grid
+    world_position_dims: int = 0  # pixels world source: channels of its fixed 2-D position code (0: none)
     text_dim: int = 4096  # width of the text embeddings (umT5-XXL)
     hidden_dim: int = 1280  # MoT width, also d_v
     num_layers: int = 30  # MoT depth
@@ -107,6 +108,7 @@ class PolicyConfig:
     compact_heads: int = 6  # compactor heads
     compact_head_dim: int = 64  # compactor head width
     compact_mlp_ratio: int = 4  # compactor FFN width / compact_dim
+    compact_comparator_dim: int | None = None  # key-MLP width; None: the release's max(4d, 1536)
     band_rows: int = 2  # patch rows one H query reads
     band_cols: int = 2  # patch columns one V query reads
     sampler_coord_hidden: int = 512  # coordinate-head hidden width
@@ -157,6 +159,11 @@ class PolicyConfig:
                 f"PolicyConfig: compact_heads*compact_head_dim={self.compact_heads * self.compact_head_dim} "
                 f"must equal compact_dim={self.compact_dim}"
             )
+        if self.compact_comparator_dim is not None and (
+            isinstance(self.compact_comparator_dim, bool) or not isinstance(self.compact_comparator_dim, int)
+            or self.compact_comparator_dim <= 0
+        ):
+            raise ValueError(f"PolicyConfig.compact_comparator_dim={self.compact_comparator_dim!r} must be a positive int")
         for v in self.views:
             if v.height % self.image_patch_size or v.width % self.image_patch_size:
                 raise ValueError(
@@ -284,6 +291,11 @@ class PolicyConfig:
         """A JSON-ready dict; ``PolicyConfig.from_dict`` inverts it exactly."""
         out = dataclasses.asdict(self)
         out["views"] = [dataclasses.asdict(v) for v in self.views]
+        # Fields at their release default are left out, so configs written before they existed stay as they were.
+        if out["compact_comparator_dim"] is None:
+            del out["compact_comparator_dim"]
+        if out["world_position_dims"] == 0:
+            del out["world_position_dims"]
         return out
 
     @classmethod

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import logging
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -496,6 +497,7 @@ class FlowActionDecoder:
         normalization: NormalizationStats | None = None,
         gripper: str = "none",
         use_cache: bool = True,
+        row_seeds: Sequence[int] | None = None,
     ) -> ActionSample:
         """Decode one action chunk per sample.
 
@@ -510,6 +512,8 @@ class FlowActionDecoder:
             gripper: ``"none"`` or ``"libero"`` (see :func:`postprocess_actions`).
             use_cache: prefill the video stream once (the released path); False recomputes both
                 streams at every step, for checking the cache.
+            row_seeds: one start-noise seed per sample (instead of ``seed`` for the whole batch), so
+                that a sample's noise does not depend on the batch it is decoded in.
 
         Returns:
             :class:`ActionSample` with ``normalized`` and ``actions`` of shape ``[B, horizon, A]``.
@@ -534,8 +538,16 @@ class FlowActionDecoder:
         )
         cache = parts.mot.prefill_video(video, mask[:sv, :sv]) if use_cache else None
 
-        generator = torch.Generator(device=device).manual_seed(seed)
-        x = torch.randn(batch, lay.horizon, lay.action_dim, generator=generator, device=device, dtype=dtype)
+        if row_seeds is None:
+            generator = torch.Generator(device=device).manual_seed(seed)
+            x = torch.randn(batch, lay.horizon, lay.action_dim, generator=generator, device=device, dtype=dtype)
+        else:
+            # One generator per row: row i's start noise is what seed=row_seeds[i] gives a batch of one.
+            if len(row_seeds) != batch:
+                raise UserInputError(f"row_seeds: expected {batch} seeds, one per sample, got {len(row_seeds)}")
+            x = torch.cat([torch.randn(1, lay.horizon, lay.action_dim, device=device, dtype=dtype,
+                                       generator=torch.Generator(device=device).manual_seed(int(s)))
+                           for s in row_seeds])  # fmt: skip
         timesteps, deltas = inference_schedule(self.flow, dtype)
         for t_i, d_i in zip(timesteps.to(device), deltas.to(device)):
             action = self._action_stream(x, t_i.expand(batch, lay.horizon), action_ctx, action_ctx_mask)

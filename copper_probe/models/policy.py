@@ -232,7 +232,8 @@ def decoder_layout(cfg: PolicyConfig) -> TokenLayout:
     """The action decoder's ``TokenLayout`` for this config (the token budget's three groups)."""
     from copper_probe.models.flow import TokenLayout
 
-    future_frames = tuple(k * cfg.action_per_frame for k in range(cfg.num_future_steps)) or None
+    # RoPE frame of future step k is (k + 1) * a, as in the release and TokenLayout.frames: a, 2a, ..., N_f * a.
+    future_frames = tuple(k * cfg.action_per_frame for k in range(1, cfg.num_future_steps + 1)) or None
     return TokenLayout(
         action_dim=cfg.action_dim,
         z_positions=z_rope_positions(cfg) if cfg.use_world else (),

@@ -130,6 +130,7 @@ class WorldEncoderConfig:
     pixel_projection: str = "none"  # pixels: "none" (raw 3*p*p values) or "orthogonal" (fixed seeded map)
     out_dim: int | None = None  # pixels+orthogonal: projected width; module: the width it declares
     seed: int = 0  # pixels+orthogonal: seed of the fixed projection (recorded with the output)
+    pixel_position_dims: int = 0  # pixels+orthogonal: last channels hold a fixed 2-D sin-cos code of the patch
     module: str | None = None  # module: "package.module:factory", called with no arguments
 
     def __post_init__(self) -> None:
@@ -153,6 +154,14 @@ class WorldEncoderConfig:
             raise UserInputError(f"WorldEncoderConfig.out_dim must be a positive int or None, got {self.out_dim!r}")
         if not isinstance(self.seed, int) or isinstance(self.seed, bool) or self.seed < 0:
             raise UserInputError(f"WorldEncoderConfig.seed must be a non-negative int, got {self.seed!r}")
+        pos = self.pixel_position_dims
+        if not isinstance(pos, int) or isinstance(pos, bool) or pos < 0 or pos % 4:
+            raise UserInputError(f"WorldEncoderConfig.pixel_position_dims must be a multiple of 4 >= 0, got {pos!r}")
+        if pos and (self.kind != "pixels" or self.pixel_projection != "orthogonal" or (self.out_dim or 0) <= pos):
+            raise UserInputError(
+                "WorldEncoderConfig.pixel_position_dims needs kind='pixels', pixel_projection='orthogonal' and "
+                f"out_dim > pixel_position_dims, got kind={self.kind!r}, out_dim={self.out_dim}, dims={pos}"
+            )
         # A field that only another kind reads is most likely a typo of the kind.
         if self.kind != "module" and self.module is not None:
             raise UserInputError(
@@ -549,16 +558,37 @@ class PixelPatchEncoder(nn.Module):
     ``out_dim`` by a fixed semi-orthogonal matrix drawn from ``seed``: an isometry
     when out_dim >= 3 p^2 (distances between patches are kept exactly), else a
     projection onto a random out_dim-dimensional subspace.
+
+    With ``position_dims`` > 0 the projection keeps ``out_dim - position_dims``
+    channels and the last ``position_dims`` hold where the patch lies in its view,
+    as a pretrained ViT's tokens carry it: for the patch centre u = (row + 1/2) / rows
+    and w = (col + 1/2) / cols, the values sin(pi 2^k u), cos(pi 2^k u), sin(pi 2^k w),
+    cos(pi 2^k w) for k = 0 .. position_dims / 4 - 1. Without it a compactor reading
+    raw patches (which carry no position) could tell which band, not where in it.
     """
 
-    def __init__(self, patch_size: int, projection: str = "none", out_dim: int | None = None, seed: int = 0) -> None:
+    def __init__(self, patch_size: int, projection: str = "none", out_dim: int | None = None, seed: int = 0,
+                 position_dims: int = 0) -> None:  # fmt: skip
         super().__init__()
         self.patch_size = patch_size
         raw = 3 * patch_size * patch_size
         self.out_dim = raw if projection == "none" else int(out_dim)  # type: ignore[arg-type]
-        matrix = _semi_orthogonal(self.out_dim, raw, seed) if projection == "orthogonal" else None
+        self.position_dims = int(position_dims)
+        width = self.out_dim - self.position_dims
+        matrix = _semi_orthogonal(width, raw, seed) if projection == "orthogonal" else None
         # Rebuilt from the seed, never loaded: non-persistent.
         self.register_buffer("projection", matrix, persistent=False)
+
+    def position_code(self, gh: int, gw: int) -> torch.Tensor:
+        """[gh * gw, position_dims] float32, row-major over the patch grid."""
+        k = torch.arange(self.position_dims // 4, dtype=torch.float64)
+        freqs = math.pi * 2.0**k  # (F,)
+        u = (torch.arange(gh, dtype=torch.float64) + 0.5) / gh
+        w = (torch.arange(gw, dtype=torch.float64) + 0.5) / gw
+        rows = torch.cat([torch.sin(u[:, None] * freqs), torch.cos(u[:, None] * freqs)], dim=1)  # (gh, 2F)
+        cols = torch.cat([torch.sin(w[:, None] * freqs), torch.cos(w[:, None] * freqs)], dim=1)  # (gw, 2F)
+        code = torch.cat([rows[:, None, :].expand(gh, gw, -1), cols[None, :, :].expand(gh, gw, -1)], dim=-1)
+        return code.reshape(gh * gw, self.position_dims).to(torch.float32)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """[B, 3, T, H, W] normalised -> [B, (H/p)(W/p), out_dim]."""
@@ -569,7 +599,11 @@ class PixelPatchEncoder(nn.Module):
         patches = patches.reshape(b, (h // p) * (w // p), c * p * p)  # (B, N, 3*p*p)
         if self.projection is None:
             return patches
-        return patches @ self.projection.T
+        out = patches @ self.projection.T
+        if not self.position_dims:
+            return out
+        code = self.position_code(h // p, w // p).to(out.dtype).expand(b, -1, -1)
+        return torch.cat([out, code], dim=-1)
 
 
 class FrozenEncoder(Protocol):
@@ -789,7 +823,8 @@ def build_world_encoder(config: WorldEncoderConfig) -> WorldEncoder:
             )
         backbone: nn.Module = load_vjepa2_1(config.weights, config.vjepa, config.checkpoint_key)
     elif config.kind == "pixels":
-        backbone = PixelPatchEncoder(config.patch_size, config.pixel_projection, config.out_dim, config.seed)
+        backbone = PixelPatchEncoder(config.patch_size, config.pixel_projection, config.out_dim, config.seed,
+                                     config.pixel_position_dims)
     else:
         backbone = _build_user_module(config)
     return WorldEncoder(config, backbone)

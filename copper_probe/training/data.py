@@ -39,7 +39,7 @@ class TrainingData:
     Frame ``i`` belongs to episode ``episode[i]`` at index ``frame[i]``.
     """
 
-    views: list[torch.Tensor]  # one float32 [F, 3, h_v, w_v] per model view, in [-1, 1]
+    views: list[torch.Tensor]  # one uint8 [F, 3, h_v, w_v] per model view (model_views() gives [-1, 1])
     world: torch.Tensor | None  # S float32 [F, N, C] (None without world input)
     state: torch.Tensor  # float32 [F, P] normalised
     chunks: torch.Tensor  # float32 [F, H, A] normalised action chunks
@@ -53,6 +53,11 @@ class TrainingData:
     @property
     def num_frames(self) -> int:
         return int(self.frame.shape[0])
+
+    def model_views(self, rows: torch.Tensor) -> list[torch.Tensor]:
+        """The views of frames ``rows`` as the model reads them: float32 [B, 3, h, w] in [-1, 1]
+        (x·2/255 − 1, exactly what ``to_model_range`` gives)."""
+        return [v[rows].to(torch.float32) * (2.0 / 255.0) - 1.0 for v in self.views]
 
 
 def zscore_entry(x: np.ndarray) -> dict[str, Any]:
@@ -126,9 +131,15 @@ def load_training_data(
         length = info.length
         table = ds.table(e, [ds.state_key, ds.action_key])
         decoded = ds.frames(e, list(range(length)), list(cameras))
-        per_view = preprocess_views(decoded, list(cameras), sizes)  # [T, 3, h, w] each
-        for i, v in enumerate(per_view):
-            views[i].append(v)
+        for cam, size in zip(cameras, sizes, strict=True):
+            if tuple(decoded[cam].shape[1:3]) != tuple(size):
+                raise UserInputError(
+                    f"{ds.root}: camera {cam} is {decoded[cam].shape[1]}x{decoded[cam].shape[2]}, the model reads "
+                    f"{size[0]}x{size[1]}; build the model from this dataset"
+                )
+        per_view = preprocess_views(decoded, list(cameras), sizes)  # [T, 3, h, w] each, in [-1, 1]
+        for i, cam in enumerate(cameras):
+            views[i].append(torch.from_numpy(np.ascontiguousarray(decoded[cam])).movedim(-1, -3).contiguous())
         if world_encoder is not None:
             with torch.inference_mode():
                 world.append(torch.cat([world_encoder([v[j : j + 64].unsqueeze(2) for v in per_view])

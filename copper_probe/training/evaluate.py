@@ -26,9 +26,20 @@ from typing import Any
 import numpy as np
 import torch
 
+from copper_probe.data.perturbations import PERTURBATION_NAMES
 from copper_probe.errors import UserInputError
 
 logger = logging.getLogger(__name__)
+
+
+# Conditions of the closed-loop study: the clean scene, the five image perturbations of
+# PROTOCOL.md section 3 (applied to every observation the policy sees, at the protocol's
+# strengths, by the same function extraction applies) and two physical shifts of the
+# world (data/sim/physical.py: every camera moved 2 cm to its right; the lights dimmed
+# to 0.65 and tinted warm).
+PHYSICAL_CONDITIONS = ("moved_camera", "relit")
+CONDITIONS = ("clean", *PERTURBATION_NAMES, *PHYSICAL_CONDITIONS)
+SURGERY_MODES = ("nuisance", "temporal", "random")
 
 
 @dataclass(frozen=True)
@@ -41,19 +52,42 @@ class EvalConfig:
     execute: int = 8  # actions executed from each decoded chunk
     chunk_stride: int = 4  # held-out frames between scored chunks
     seed: int = 0  # base seed of the decoder's start noise
+    perturbations: tuple[str, ...] = ()  # conditions beside "clean" (names from CONDITIONS)
+    perturbation_seed: int = 0  # base seed of sensor_noise's draws
+    surgery: str | None = None  # bases .npz (geometry --export-bases) projected out of z in the loop
+    surgery_mode: str = "nuisance"  # which basis: nuisance, temporal or random
+    surgery_rank: int = 8  # leading directions removed (0: none)
 
     def __post_init__(self) -> None:
         for name in ("max_frames", "execute", "chunk_stride"):
             if getattr(self, name) < 1:
                 raise UserInputError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
-        if self.rollouts < 0 or self.scene_seed < 0 or self.seed < 0:
-            raise UserInputError("--rollouts, --scene-seed and --seed must be >= 0")
+        if self.rollouts < 0 or self.scene_seed < 0 or self.seed < 0 or self.perturbation_seed < 0:
+            raise UserInputError("--rollouts, --scene-seed, --seed and --perturbation-seed must be >= 0")
+        object.__setattr__(self, "perturbations", tuple(self.perturbations))
+        unknown = [p for p in self.perturbations if p not in CONDITIONS or p == "clean"]
+        if unknown:
+            raise UserInputError(
+                f"--perturbations: unknown condition {unknown[0]!r}; expected some of {', '.join(CONDITIONS[1:])}"
+            )
+        if len(set(self.perturbations)) != len(self.perturbations):
+            raise UserInputError(f"--perturbations: each condition once, got {list(self.perturbations)}")
+        if self.surgery_mode not in SURGERY_MODES:
+            raise UserInputError(f"--surgery-mode must be one of {', '.join(SURGERY_MODES)}, got {self.surgery_mode!r}")
+        if isinstance(self.surgery_rank, bool) or not isinstance(self.surgery_rank, int) or self.surgery_rank < 0:
+            raise UserInputError(f"--surgery-rank must be an integer >= 0, got {self.surgery_rank!r}")
+
+    @property
+    def conditions(self) -> tuple[str, ...]:
+        """"clean" then the perturbations, in CONDITIONS order."""
+        return ("clean", *(c for c in CONDITIONS if c in self.perturbations))
 
 
 class PolicyRunner:
     """A trained checkpoint with its frozen encoders: frames + state -> action chunk."""
 
-    def __init__(self, checkpoint: str | Path) -> None:
+    def __init__(self, checkpoint: str | Path, surgery: str | Path | None = None, surgery_mode: str = "nuisance",
+                 surgery_rank: int = 8) -> None:  # fmt: skip
         from copper_probe.models.checkpoint import load_policy
         from copper_probe.models.flow import (
             ActionDecoderParts,
@@ -63,7 +97,7 @@ class PolicyRunner:
         )
         from copper_probe.models.policy import decoder_layout
         from copper_probe.models.text_encoder import TEXT_EMBEDDINGS_FILE, PrecomputedTextEmbeddings, TextEncoderConfig
-        from copper_probe.training.trainer import TRAINING_FILE, pixel_world_encoder
+        from copper_probe.training.trainer import BLIND_VARIANTS, TRAINING_FILE, pixel_world_encoder
 
         self.path = Path(checkpoint)
         record_file = self.path / TRAINING_FILE
@@ -72,6 +106,7 @@ class PolicyRunner:
                 f"{self.path} has no {TRAINING_FILE}; evaluate takes checkpoints written by `copper-probe train`"
             )
         self.record = json.loads(record_file.read_text(encoding="utf-8"))
+        self.blind = (self.record.get("train_config") or {}).get("variant") in BLIND_VARIANTS
         loaded = load_policy(self.path, task="all", dtype=torch.float32)
         self.policy, self.cfg = loaded.policy, loaded.config
         if loaded.normalization is None:
@@ -83,14 +118,31 @@ class PolicyRunner:
         self.world = pixel_world_encoder(self.cfg) if self.cfg.use_world else None
         tcfg = TextEncoderConfig(max_length=self.cfg.text_max_tokens, embed_dim=self.cfg.text_dim)
         self.text = PrecomputedTextEmbeddings(self.path / TEXT_EMBEDDINGS_FILE, tcfg)
+        self.bases: dict[str, torch.Tensor] | None = None
+        self.surgery_mode, self.surgery_rank = surgery_mode, surgery_rank
+        self.surgery_record: dict[str, Any] | None = None
+        if surgery is not None:
+            self.bases = load_surgery(self.path, self.cfg, surgery, surgery_mode, surgery_rank)
+            from copper_probe.io.features import file_sha256
+
+            self.surgery_record = {"file": Path(surgery).name, "sha256": file_sha256(surgery), "mode": surgery_mode,
+                                   "rank": surgery_rank, "applied_to": "z, channel axis, every decoded chunk"}  # fmt: skip
+
+    def edit_z(self, z: torch.Tensor | None) -> torch.Tensor | None:
+        """z_t as the decoder gets it: with the surgery's subspace projected out (rank 0: unchanged)."""
+        if z is None or self.bases is None or self.surgery_rank == 0:
+            return z
+        from copper_probe.metrics.surgery import apply_surgery
+
+        return apply_surgery(z.double(), self.bases, self.surgery_mode, self.surgery_rank).to(z.dtype)
 
     @property
     def variant(self) -> str:
         return str(self.cfg.variant)
 
     @torch.inference_mode()
-    def act(self, images: dict[str, np.ndarray], state: np.ndarray, instruction: str, seed: int
-            ) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    def act(self, images: dict[str, np.ndarray], state: np.ndarray, instruction: str, seed: int,
+            row_seeds: Sequence[int] | None = None) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
         """(physical actions [B, H, A], normalised chunk [B, H, A]) for frames {key: uint8 [B, h, w, 3]}, state [B, P]."""
         from copper_probe.data.episodes import preprocess_views
         from copper_probe.training.data import apply_zscore
@@ -98,14 +150,17 @@ class PolicyRunner:
         cfg = self.cfg
         keys = [v.key for v in cfg.views]
         views = preprocess_views(images, keys, [(v.height, v.width) for v in cfg.views])
+        if self.blind:
+            views = [torch.zeros_like(x) for x in views]
         b = views[0].shape[0]
         world = self.world([v.unsqueeze(2) for v in views]) if self.world is not None else None
         got = self.text.encode([instruction] * b)
         enc = self.policy.encode(views if cfg.use_vision else None, world, got.embeddings.float(), got.mask,
                                  return_attn=False)  # fmt: skip
+        z = self.edit_z(enc.z)
         q = torch.from_numpy(apply_zscore(state, self.norm_entries["proprio"]))
-        out = self.decoder.sample(enc.z, enc.v, got.embeddings.float(), got.mask, q, seed=seed,
-                                  normalization=self.norm["action"])  # fmt: skip
+        out = self.decoder.sample(z, enc.v, got.embeddings.float(), got.mask, q, seed=seed,
+                                  normalization=self.norm["action"], row_seeds=row_seeds)  # fmt: skip
         return out.actions.numpy(), out.normalized.numpy()
 
 
@@ -116,63 +171,182 @@ def _ci(values: Sequence[float]) -> dict[str, Any]:
     return {**summarize(values), "ci95": ci95_halfwidth(values)}
 
 
-def chunk_error(runner: PolicyRunner, dataset: str | Path | None, ecfg: EvalConfig) -> dict[str, Any]:
-    """Held-out action-chunk MSE (normalised units) with the two references."""
-    from copper_probe.data.episodes import map_cameras
-    from copper_probe.data.lerobot import open_dataset
+def chunk_error(runner: PolicyRunner, dataset: str | Path | None, ecfg: EvalConfig,
+                work_dir: str | Path | None = None) -> dict[str, Any]:  # fmt: skip
+    """Held-out action-chunk MSE (normalised units) with the two references.
+
+    The held-out episodes come from ``dataset`` when given; otherwise they are remade from
+    the recorded recipe (simulation is deterministic) and checked against the SHA-256 of
+    their content recorded at training time.
+    """
     from copper_probe.training.data import apply_zscore, chunk_indices
 
-    ds = open_dataset(dataset if dataset is not None else runner.record["dataset"]["path"])
     held = runner.record["heldout_episodes"]
     if not held:
         raise UserInputError(f"{runner.path} was trained with no held-out episodes; retrain with --holdout-per-task 2")
-    keys = map_cameras(list(ds.cameras), [v.key for v in runner.cfg.views])
     horizon = runner.cfg.action_horizon
     per_ep: dict[str, list[float]] = {"policy": [], "mean": [], "hold_state": []}
     a_norm = runner.norm_entries["action"]
-    for e in held:
-        info = ds.episode(e)
-        table = ds.table(e, [ds.state_key, ds.action_key])
-        actions, states = table[ds.action_key], table[ds.state_key]
-        ids = list(range(0, info.length, ecfg.chunk_stride))
-        frames = ds.frames(e, ids, keys)
-        images = {k_model.key: frames[k] for k, k_model in zip(keys, runner.cfg.views, strict=True)}
-        truth = apply_zscore(actions, a_norm)[chunk_indices(info.length, horizon)[ids]]  # (n, H, A)
-        _, pred = runner.act(images, states[ids], info.task, seed=ecfg.seed + e)
+    source = "dataset" if dataset is not None else "remade from the recorded recipe"
+    for e, (task, length, images_all, states, actions) in zip(held, heldout_episodes(runner, dataset), strict=True):
+        ids = list(range(0, length, ecfg.chunk_stride))
+        images = {k: v[ids] for k, v in images_all.items()}
+        truth = apply_zscore(actions, a_norm)[chunk_indices(length, horizon)[ids]]  # (n, H, A)
+        _, pred = runner.act(images, states[ids], task, seed=ecfg.seed + e)
         hold = apply_zscore(np.repeat(states[ids][:, None, :], horizon, axis=1), a_norm)
         per_ep["policy"].append(float(np.mean((pred - truth) ** 2)))
         per_ep["mean"].append(float(np.mean(truth**2)))
         per_ep["hold_state"].append(float(np.mean((hold - truth) ** 2)))
-    return {"episodes": held, "frames_per_episode_stride": ecfg.chunk_stride,
+    return {"episodes": held, "frames_per_episode_stride": ecfg.chunk_stride, "source": source,
             **{k: {**_ci(v), "per_episode": v} for k, v in per_ep.items()}}  # fmt: skip
+
+
+def heldout_episodes(runner: PolicyRunner, dataset: str | Path | None) -> Any:
+    """Yield (instruction, length, {model camera key: uint8 [T, H, W, 3]}, state [T, P], action [T, A])
+    for each held-out episode, from ``dataset`` or remade from the training record's recipe."""
+    from copper_probe.data.episodes import map_cameras
+    from copper_probe.data.lerobot import open_dataset
+
+    held = runner.record["heldout_episodes"]
+    if dataset is not None:
+        ds = open_dataset(dataset)
+        keys = map_cameras(list(ds.cameras), [v.key for v in runner.cfg.views])
+        for e in held:
+            info = ds.episode(e)
+            table = ds.table(e, [ds.state_key, ds.action_key])
+            frames = ds.frames(e, list(range(info.length)), keys)
+            images = {k_model.key: frames[k] for k, k_model in zip(keys, runner.cfg.views, strict=True)}
+            yield info.task, info.length, images, table[ds.state_key], table[ds.action_key]
+        return
+    from copper_probe.data.sim.generate import episode_seed, simulate_episode
+    from copper_probe.training.trainer import content_sha256
+
+    record = runner.record.get("dataset") or {}
+    recipe = record.get("recipe")
+    expected = record.get("heldout_sha256") or {}
+    if not recipe or not expected:
+        raise UserInputError(
+            f"{runner.path} records no recipe for its training dataset, so its held-out episodes cannot be "
+            "remade; pass the dataset with --dataset DS, or --closed-loop-only"
+        )
+    sim = recipe["simulate"]
+    if (recipe.get("storage") or {}).get("video"):
+        raise UserInputError(
+            f"{runner.path} was trained on video-encoded frames, which a re-simulation does not reproduce bit for "
+            f"bit; make the dataset with `{recipe['command']}` and pass it with --dataset, or --closed-loop-only"
+        )
+    sizes = {c: (h, w) for c, h, w in sim.get("image_sizes") or ()}
+    for e in held:
+        task = sim["tasks"][e // sim["episodes_per_task"]]
+        i = e % sim["episodes_per_task"]
+        ep = simulate_episode(task, sim["layout"], episode_seed(sim["seed"], task, i), frames=sim["frames"],
+                              fps=sim["fps"], image_sizes=sizes, action_noise=float(sim.get("action_noise", 0.0)))
+        keys = [v.key for v in runner.cfg.views]
+        images = {k: ep.episode[k] for k in keys}
+        state, action = ep.episode["observation.state"], ep.episode["action"]
+        got = content_sha256([images[k] for k in keys], state, action)
+        if got != expected.get(str(e)):
+            raise UserInputError(
+                f"held-out episode {e} remade from the recipe differs from the one {runner.path} was trained "
+                f"beside (content SHA-256 {got[:12]} vs {str(expected.get(str(e)))[:12]}: another MuJoCo or "
+                f"toolkit version); make the dataset with `{recipe['command']}` and pass --dataset, or "
+                "--closed-loop-only"
+            )
+        yield ep.episode["task"], int(state.shape[0]), images, state, action
+
+
+def observe(env: Any, condition: str, *, seed: int = 0, episode: int = 0, frame: int = 0) -> dict[str, np.ndarray]:
+    """What the policy sees under ``condition``: camera -> uint8 [H, W, 3].
+
+    Image perturbations go through ``apply_to_views`` (the function extraction applies,
+    PROTOCOL.md section 3's default strengths; sensor noise keyed by (seed, episode,
+    frame, view)); the physical conditions re-render the scene.
+    """
+    from copper_probe.data.perturbations import apply_to_views
+
+    if condition == "clean":
+        return env.render()
+    if condition in PERTURBATION_NAMES:
+        clean = env.render()
+        cams = list(clean)
+        views = apply_to_views(condition, [clean[c] for c in cams], seed=seed, episode=episode, frame=frame)
+        return dict(zip(cams, views, strict=True))
+    from copper_probe.data.sim.physical import render_moved_camera, render_relit
+
+    if condition == "moved_camera":
+        return render_moved_camera(env, (0.02, 0.0, 0.0))
+    if condition == "relit":
+        return render_relit(env, 0.65, (1.0, 0.85, 0.7))
+    raise UserInputError(f"unknown condition {condition!r}; expected one of {', '.join(CONDITIONS)}")
+
+
+def rollout_batch(envs: Sequence[Any], act: Callable[..., tuple[np.ndarray, Any]], ecfg: EvalConfig,
+                  noise_seeds: Sequence[int], condition: str = "clean", episodes: Sequence[int] | None = None
+                  ) -> list[dict[str, Any]]:  # fmt: skip
+    """Closed-loop episodes of several scenes of one task in lockstep: every scene still running
+    gets its observation (under ``condition``) and state, one batched decode gives each its chunk,
+    and each executes the chunk's first ``ecfg.execute`` actions, until its task succeeds or
+    ``ecfg.max_frames`` frames pass.
+
+    ``act(images {key: uint8 [B, h, w, 3]}, state [B, P], instruction, seed=..., row_seeds=[...])``
+    returns (actions [B, H, A], anything); scene i's chunk k is decoded with start-noise seed
+    ``noise_seeds[i] + k``, whatever else is in the batch.
+    """
+    n = len(envs)
+    episodes = list(episodes) if episodes is not None else list(range(n))
+    success, done = [False] * n, [False] * n
+    frames, chunks = [0] * n, [0] * n
+    while not all(done):
+        active = [i for i in range(n) if not done[i]]
+        seen = [observe(envs[i], condition, seed=ecfg.perturbation_seed, episode=episodes[i], frame=frames[i])
+                for i in active]  # fmt: skip
+        images = {f"observation.images.{c}": np.stack([o[c] for o in seen]) for c in seen[0]}
+        state = np.stack([envs[i].state() for i in active])
+        seeds = [noise_seeds[i] + chunks[i] for i in active]
+        actions, _ = act(images, state, envs[active[0]].instruction, seed=seeds[0], row_seeds=seeds)
+        for j, i in enumerate(active):
+            chunks[i] += 1
+            for a in actions[j, : ecfg.execute]:
+                envs[i].step(a)
+                frames[i] += 1
+                if envs[i].success():
+                    success[i] = True
+                    break
+                if frames[i] >= ecfg.max_frames:
+                    break
+            done[i] = success[i] or frames[i] >= ecfg.max_frames
+    return [{"success": success[i], "frames": frames[i], "chunks": chunks[i]} for i in range(n)]
 
 
 def rollout(env: Any, act: Callable[..., tuple[np.ndarray, Any]], ecfg: EvalConfig, noise_seed: int = 0
             ) -> dict[str, Any]:  # fmt: skip
-    """One closed-loop episode: decode a chunk from the current frames and state, execute its first
-    ``ecfg.execute`` actions, repeat until the task succeeds or ``ecfg.max_frames`` frames pass.
+    """One closed-loop episode (a batch of one scene); ``act(images, state, instruction, seed=...)``."""
 
-    ``act(images {key: uint8 [1, h, w, 3]}, state [1, P], instruction, seed=...)`` returns
-    (actions [1, H, A], anything); chunk k is decoded with seed ``noise_seed + k``.
-    """
-    success, frames, chunk = False, 0, 0
-    while frames < ecfg.max_frames and not success:
-        images = {f"observation.images.{c}": img[None] for c, img in env.render().items()}
-        actions, _ = act(images, env.state()[None], env.instruction, seed=noise_seed + chunk)
-        chunk += 1
-        for a in actions[0, : ecfg.execute]:
-            env.step(a)
-            frames += 1
-            if env.success():
-                success = True
-                break
-            if frames >= ecfg.max_frames:
-                break
-    return {"success": success, "frames": frames, "chunks": chunk}
+    def one(images: Any, state: Any, instruction: str, seed: int, row_seeds: Any = None) -> tuple[np.ndarray, Any]:
+        return act(images, state, instruction, seed=seed)
+
+    return rollout_batch([env], one, ecfg, [noise_seed])[0]
+
+
+def wilson_interval(successes: int, n: int) -> list[float] | None:
+    """95% Wilson score interval of a success rate (None for n = 0)."""
+    if n == 0:
+        return None
+    z = 1.959963984540054
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return [float(max(centre - half, 0.0)), float(min(centre + half, 1.0))]
+
+
+def _paired_drop(clean: Sequence[bool], other: Sequence[bool]) -> dict[str, Any]:
+    """clean − condition success over the same scenes: mean, Student-t 95% half-width, n."""
+    diffs = [float(a) - float(b) for a, b in zip(clean, other, strict=True)]
+    return _ci(diffs)
 
 
 def closed_loop(runner: PolicyRunner, ecfg: EvalConfig, show_progress: bool = False) -> dict[str, Any]:
-    """Success of ``ecfg.rollouts`` rollouts per task from fixed scene seeds."""
+    """Success of ``ecfg.rollouts`` rollouts per task from fixed scene seeds, in every condition."""
     from tqdm import tqdm
 
     from copper_probe.data.sim.env import make_env
@@ -188,34 +362,88 @@ def closed_loop(runner: PolicyRunner, ecfg: EvalConfig, show_progress: bool = Fa
     if layout is None:
         raise UserInputError(f"{runner.path} views {cams} match no simulated camera layout")
     sizes = {c: (v.height, v.width) for c, v in zip(cams, runner.cfg.views, strict=True)}
-    out: dict[str, Any] = {"layout": layout, "scene_seed": ecfg.scene_seed, "tasks": {}}
-    jobs = [(t, i) for t in tasks for i in range(ecfg.rollouts)]
-    bar = tqdm(jobs, desc=f"rollouts {runner.variant}", unit="rollout", disable=not show_progress)
-    results: dict[str, list[dict[str, Any]]] = {t: [] for t in tasks}
-    for task, i in bar:
-        seed = episode_seed(ecfg.scene_seed, task, i)
-        with make_env(task, layout, seed, image_sizes=sizes) as env:
-            run = rollout(env, runner.act, ecfg, noise_seed=ecfg.seed + 7919 * i)
-        results[task].append({"seed": seed, **run})
-    total = 0
-    for task, rows in results.items():
-        wins = sum(r["success"] for r in rows)
-        total += wins
-        out["tasks"][task] = {"successes": wins, "rollouts": len(rows), "rate": wins / max(len(rows), 1), "runs": rows}
-    out["successes"], out["rollouts"] = total, len(jobs)
-    out["rate"] = total / max(len(jobs), 1)
+    jobs = [(cond, t) for cond in ecfg.conditions for t in tasks]
+    bar = tqdm(total=len(jobs) * ecfg.rollouts, desc=f"rollouts {runner.variant}", unit="rollout",
+               disable=not show_progress)  # fmt: skip
+    results: dict[str, dict[str, list[dict[str, Any]]]] = {c: {} for c in ecfg.conditions}
+    for cond, task in jobs:
+        seeds = [episode_seed(ecfg.scene_seed, task, i) for i in range(ecfg.rollouts)]
+        envs = [make_env(task, layout, seed, image_sizes=sizes) for seed in seeds]
+        try:
+            runs = rollout_batch(envs, runner.act, ecfg, [ecfg.seed + 7919 * i for i in range(ecfg.rollouts)],
+                                 condition=cond, episodes=list(range(ecfg.rollouts)))  # fmt: skip
+        finally:
+            for env in envs:
+                env.close()
+        results[cond][task] = [{"seed": seed, **run} for seed, run in zip(seeds, runs, strict=True)]
+        bar.update(ecfg.rollouts)
+    bar.close()
+
+    def summary(rows_by_task: dict[str, list[dict[str, Any]]], clean: dict[str, list[dict[str, Any]]] | None
+                ) -> dict[str, Any]:  # fmt: skip
+        out: dict[str, Any] = {"tasks": {}}
+        total = n = 0
+        all_ok, all_clean = [], []
+        for task, rows in rows_by_task.items():
+            wins = sum(r["success"] for r in rows)
+            total, n = total + wins, n + len(rows)
+            out["tasks"][task] = {"successes": wins, "rollouts": len(rows), "rate": wins / max(len(rows), 1),
+                                  "runs": rows}  # fmt: skip
+            all_ok += [r["success"] for r in rows]
+            if clean is not None:
+                all_clean += [r["success"] for r in clean[task]]
+        out.update({"successes": total, "rollouts": n, "rate": total / max(n, 1), "rate_ci95": wilson_interval(total, n)})
+        if clean is not None:
+            out["drop_from_clean"] = _paired_drop(all_clean, all_ok)
+        return out
+
+    out: dict[str, Any] = {"layout": layout, "scene_seed": ecfg.scene_seed, **summary(results["clean"], None)}
+    if len(ecfg.conditions) > 1:
+        out["conditions"] = {c: summary(results[c], results["clean"] if c != "clean" else None)
+                             for c in ecfg.conditions}  # fmt: skip
+    if runner.surgery_record is not None:
+        out["surgery"] = runner.surgery_record
     return out
 
 
+def load_surgery(path: Path, cfg: Any, surgery: str | Path, mode: str, rank: int) -> dict[str, torch.Tensor]:
+    """The bases for surgery in the loop, checked against the policy (z present, width, rank)."""
+    from copper_probe.metrics.surgery import load_bases
+
+    if not cfg.use_world:
+        raise UserInputError(f"--surgery edits z, which variant {cfg.variant!r} ({path}) does not have")
+    bases = load_bases(surgery)
+    if bases["mean"].shape[0] != cfg.compact_dim:
+        raise UserInputError(
+            f"surgery bases {surgery} are {bases['mean'].shape[0]} wide; z of {path} has {cfg.compact_dim} channels; "
+            "fit them with geometry --export-bases on this variant's own export"
+        )
+    if rank > bases[f"{mode}_basis"].shape[1]:
+        raise UserInputError(
+            f"--surgery-rank {rank} exceeds the rank {bases[f'{mode}_basis'].shape[1]} of {surgery}; "
+            "pass a smaller rank or refit the bases with a larger --rank"
+        )
+    return bases
+
+
 def evaluate_many(checkpoints: Sequence[str | Path], ecfg: EvalConfig, dataset: str | Path | None = None,
-                  show_progress: bool = False) -> dict[str, Any]:  # fmt: skip
-    """Both measurements for every checkpoint; keyed by variant name (the folder name on a clash)."""
-    out: dict[str, Any] = {"config": asdict(ecfg), "variants": {}}
-    for ckpt in checkpoints:
-        runner = PolicyRunner(ckpt)
+                  show_progress: bool = False, chunks: bool = True, work_dir: str | Path | None = None
+                  ) -> dict[str, Any]:  # fmt: skip
+    """Both measurements for every checkpoint; keyed by variant name (the folder name on a clash).
+
+    ``chunks=False`` skips the held-out chunk error (closed loop only: no dataset needed).
+    Every checkpoint is opened (and the surgery bases checked) before any rollout runs.
+    """
+    config = {k: v for k, v in asdict(ecfg).items() if k != "surgery"}
+    config["perturbations"] = list(ecfg.perturbations)
+    config["surgery"] = Path(ecfg.surgery).name if ecfg.surgery is not None else None
+    out: dict[str, Any] = {"config": config, "conditions": list(ecfg.conditions), "variants": {}}
+    runners = [PolicyRunner(c, ecfg.surgery, ecfg.surgery_mode, ecfg.surgery_rank) for c in checkpoints]
+    for ckpt, runner in zip(checkpoints, runners, strict=True):
         name = runner.variant if runner.variant not in out["variants"] else Path(ckpt).name
-        entry = {"checkpoint": str(ckpt), "steps": runner.record["steps_done"],
-                 "chunk_error": chunk_error(runner, dataset, ecfg)}  # fmt: skip
+        entry: dict[str, Any] = {"checkpoint": _portable(ckpt), "steps": runner.record["steps_done"]}
+        if chunks:
+            entry["chunk_error"] = chunk_error(runner, dataset, ecfg, work_dir=work_dir)
         if ecfg.rollouts:
             entry["closed_loop"] = closed_loop(runner, ecfg, show_progress)
         out["variants"][name] = entry
@@ -223,8 +451,15 @@ def evaluate_many(checkpoints: Sequence[str | Path], ecfg: EvalConfig, dataset: 
     return out
 
 
+def _portable(path: str | Path) -> str:
+    """A checkpoint as users name it: a shipped variant by its name, else the path as given."""
+    from copper_probe.models.shipped import shipped_name
+
+    return shipped_name(path) or str(path)
+
+
 def format_table(result: dict[str, Any]) -> str:
-    """The evaluation as a text table (one row per variant)."""
+    """The evaluation as text tables: one row per variant; with conditions, success per condition."""
     rows = []
     tasks: list[str] = []
     for v in result["variants"].values():
@@ -233,16 +468,45 @@ def format_table(result: dict[str, Any]) -> str:
                 tasks.append(t)
     header = ["variant", "steps", "chunk MSE (held-out)", "ref: mean", "ref: hold state", *tasks, "success"]
     for name, v in result["variants"].items():
-        ce = v["chunk_error"]
-        half = ce["policy"]["ci95"]
-        cells = [name, str(v["steps"]), f"{ce['policy']['mean']:.3f}" + (f" ± {half:.3f}" if half is not None else ""),
-                 f"{ce['mean']['mean']:.3f}", f"{ce['hold_state']['mean']:.3f}"]  # fmt: skip
+        ce = v.get("chunk_error")
+        cells = [name, str(v["steps"])]
+        if ce is not None:
+            half = ce["policy"]["ci95"]
+            cells += [f"{ce['policy']['mean']:.3f}" + (f" ± {half:.3f}" if half is not None else ""),
+                      f"{ce['mean']['mean']:.3f}", f"{ce['hold_state']['mean']:.3f}"]  # fmt: skip
+        else:
+            cells += ["-", "-", "-"]
         cl = v.get("closed_loop")
         for t in tasks:
             r = cl["tasks"].get(t) if cl else None
             cells.append(f"{r['successes']}/{r['rollouts']}" if r else "-")
         cells.append(f"{cl['successes']}/{cl['rollouts']}" if cl else "-")
         rows.append(cells)
+    text = _table(header, rows)
+    conditions = result.get("conditions") or ["clean"]
+    if len(conditions) > 1:
+        header = ["variant", *conditions]
+        rows = []
+        for name, v in result["variants"].items():
+            cl = v.get("closed_loop") or {}
+            cells = [name]
+            for c in conditions:
+                r = (cl.get("conditions") or {}).get(c)
+                if r is None:
+                    cells.append("-")
+                    continue
+                lo, hi = r["rate_ci95"]
+                cell = f"{r['rate']:.2f} [{lo:.2f}, {hi:.2f}]"
+                if "drop_from_clean" in r:
+                    cell += f" drop {r['drop_from_clean']['mean']:+.2f}"
+                cells.append(cell)
+            rows.append(cells)
+        text += "\n\nsuccess rate [95% Wilson interval] per condition; drop = clean − condition on the same scenes\n"
+        text += _table(header, rows)
+    return text
+
+
+def _table(header: list[str], rows: list[list[str]]) -> str:
     widths = [max(len(h), *(len(r[i]) for r in rows)) for i, h in enumerate(header)]
     lines = ["  ".join(h.ljust(w) for h, w in zip(header, widths)), "  ".join("-" * w for w in widths)]
     lines += ["  ".join(c.ljust(w) for c, w in zip(r, widths)) for r in rows]

@@ -43,13 +43,18 @@ from typing import Any
 import torch
 
 from copper_probe._atomic import atomic_path, atomic_write_text
+from copper_probe.data.sim.recipe import dataset_record
 from copper_probe.errors import UserInputError
 
 logger = logging.getLogger(__name__)
 
 TRAINING_FILE = "training.json"
 RESUME_DIR = "resume"
-VARIANTS = ("full", "no_future", "no_vision", "no_future_no_vision", "no_world")
+SPEED_FILE = "speed.json"  # wall-clock steps/s of the last call (not shipped: it differs run to run)
+VARIANTS = ("full", "no_future", "no_vision", "no_future_no_vision", "no_world", "state_only")
+# Reference policies that see no image: the model of no_world fed blank (all-zero) views
+# in training and in closed loop, so only the state and the instruction reach it.
+BLIND_VARIANTS = ("state_only",)
 PIXEL_SEED = 0  # seed of the frozen pixel projection; extraction rebuilds it from the config
 
 
@@ -72,13 +77,20 @@ class TrainConfig:
     seed: int = 0
     checkpoint_every: int = 500
     log_every: int = 50
-    world_dim: int = 64  # width of the frozen pixel projection (the compactor's input)
+    world_dim: int = 128  # width of the frozen pixel source (the compactor's input), position code included
+    world_position_dims: int = 32  # of which channels hold the fixed 2-D position code of each patch
     text_seed: int = 0  # seed of the word table
+    # Model widths (applied to the tiny preset's structure; recorded with the run).
+    compact_dim: int = 64  # d: width of z_t (compact_heads x 16)
+    hidden_dim: int = 64  # MoT width d_v (num_heads x 16)
+    dino_dim: int = 32  # current-frame encoder width
+    ffn_mult: int = 2  # MoT FFN width / hidden_dim
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
             raise UserInputError(f"unknown variant {self.variant!r}; expected one of {', '.join(VARIANTS)}")
-        for name in ("steps", "batch_size", "checkpoint_every", "log_every", "world_dim"):
+        for name in ("steps", "batch_size", "checkpoint_every", "log_every", "world_dim", "compact_dim", "hidden_dim",
+                     "dino_dim", "ffn_mult"):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
                 raise UserInputError(f"--{name.replace('_', '-')} must be an integer >= 1, got {value!r}")
@@ -87,6 +99,9 @@ class TrainConfig:
                 raise UserInputError(f"--{name.replace('_', '-')} must be > 0, got {getattr(self, name)!r}")
         if not 0.0 <= self.ema_decay < 1.0:
             raise UserInputError(f"--ema-decay must lie in [0, 1), got {self.ema_decay!r}")
+        for name in ("compact_dim", "hidden_dim", "dino_dim"):
+            if getattr(self, name) % 16:
+                raise UserInputError(f"--{name.replace('_', '-')} must be a multiple of 16, got {getattr(self, name)}")
         if self.holdout_per_task < 0 or self.warmup < 0 or self.seed < 0 or self.future_weight < 0:
             raise UserInputError("--holdout-per-task, --warmup, --seed and --future-weight must be >= 0")
 
@@ -102,8 +117,26 @@ def model_config(ds: Any, cams: list[tuple[str, int, int]], tcfg: TrainConfig) -
     action_dim = int(ds.action_shape[0]) if ds.action_shape else None
     state_dim = int(ds.state_shape[0]) if ds.state_shape else None
     cfg = tiny_preset(kind, cams, action_dim, state_dim)
-    cfg = cfg.replace(world_encoder="pixels", world_dim=tcfg.world_dim, dataset_path=str(Path(ds.root).resolve()))
+    cfg = cfg.replace(world_encoder="pixels", world_dim=tcfg.world_dim, dataset_path=None, **model_widths(tcfg))
+    if tcfg.variant in BLIND_VARIANTS:
+        return cfg.with_variant("no_world").replace(variant=tcfg.variant)
     return cfg.with_variant(tcfg.variant)
+
+
+def model_widths(tcfg: TrainConfig) -> dict[str, Any]:
+    """PolicyConfig fields set by the run's width settings (heads of 16 channels everywhere)."""
+    from copper_probe.models.config import DinoConfig
+
+    d, h = tcfg.compact_dim, tcfg.hidden_dim
+    return {
+        "world_position_dims": tcfg.world_position_dims,
+        "compact_dim": d, "compact_heads": d // 16, "compact_head_dim": 16, "compact_comparator_dim": 4 * d,
+        "hidden_dim": h, "num_heads": h // 16, "head_dim": 16,
+        "video_ffn_dim": tcfg.ffn_mult * h, "action_ffn_dim": tcfg.ffn_mult * h,
+        "sampler_coord_hidden": 2 * h, "sampler_coord_embed_hidden": h,
+        "dino": DinoConfig(hidden_size=tcfg.dino_dim, num_layers=2, num_heads=tcfg.dino_dim // 16, patch_size=14,
+                           num_registers=4, image_size=56),
+    }  # fmt: skip
 
 
 def pixel_world_encoder(cfg: Any) -> Any:
@@ -111,6 +144,7 @@ def pixel_world_encoder(cfg: Any) -> Any:
     from copper_probe.models.world_encoder import WorldEncoderConfig, build_world_encoder
 
     return build_world_encoder(WorldEncoderConfig(kind="pixels", pixel_projection="orthogonal", out_dim=cfg.world_dim,
+                                                  pixel_position_dims=cfg.world_position_dims,
                                                   seed=PIXEL_SEED, patch_size=cfg.image_patch_size))  # fmt: skip
 
 
@@ -147,6 +181,28 @@ def holdout_episodes(ds: Any, per_task: int, seed: int) -> tuple[list[int], list
     return train, held
 
 
+def episode_sha256(ds: Any, episode: int, cameras: list[str]) -> str:
+    """SHA-256 of one episode's decoded content: every camera's uint8 frames, then state and action (float32)."""
+    length = ds.episode(episode).length
+    frames = ds.frames(episode, list(range(length)), list(cameras))
+    table = ds.table(episode, [ds.state_key, ds.action_key])
+    return content_sha256([frames[c] for c in cameras], table[ds.state_key], table[ds.action_key])
+
+
+def content_sha256(images: list[Any], state: Any, action: Any) -> str:
+    """SHA-256 of images (uint8 [T, H, W, 3] each), state and action ([T, *] as float32), in that order."""
+    import hashlib
+
+    import numpy as np
+
+    h = hashlib.sha256()
+    for arr in images:
+        h.update(np.ascontiguousarray(np.asarray(arr, dtype=np.uint8)).tobytes())
+    for arr in (state, action):
+        h.update(np.ascontiguousarray(np.asarray(arr, dtype=np.float32)).tobytes())
+    return h.hexdigest()
+
+
 def build_policy(cfg: Any, seed: int) -> Any:
     """A freshly initialised policy; the EMA compactor starts as a copy of the online one."""
     from copper_probe.models.policy import CopperPolicy
@@ -179,7 +235,10 @@ def training_loss(policy: Any, decoder: Any, data: Any, rows: torch.Tensor, text
     if cfg.use_world:
         z, _ = policy.compactor(policy.normalize_world(data.world[rows]), emb, mask)  # (B, K, d)
     if cfg.use_vision:
-        v = policy.abstract_grid_sampler(policy.current_spatial_dino_encoder([x[rows] for x in data.views])).tokens
+        views = data.model_views(rows)
+        if tcfg.variant in BLIND_VARIANTS:
+            views = [torch.zeros_like(x) for x in views]
+        v = policy.abstract_grid_sampler(policy.current_spatial_dino_encoder(views)).tokens
     clean = data.chunks[rows]  # (B, H, A)
     noise = torch.randn(clean.shape, generator=gen)
     sigma = shifted(torch.rand(b, generator=gen), tcfg.time_shift)
@@ -393,13 +452,14 @@ def train(dataset: str | Path, out: str | Path, tcfg: TrainConfig, *, resume: bo
     record = {
         "format": "copper_probe.training",
         "train_config": dataclasses.asdict(tcfg),
-        "dataset": {"path": str(Path(ds.root).resolve()), "episodes": len(ds.episodes), "cameras": keys},
+        "dataset": {**dataset_record(ds.root), "episodes": len(ds.episodes), "cameras": keys,
+                    "heldout_sha256": {str(e): episode_sha256(ds, e, keys) for e in held}},  # fmt: skip
         "train_episodes": train_eps,
         "heldout_episodes": held,
         "instructions": all_instructions,
         "text_encoder": {"kind": "word-table", "seed": tcfg.text_seed, "file": TEXT_EMBEDDINGS_FILE},
         "world_encoder": {"kind": "pixels", "projection": "orthogonal", "out_dim": cfg.world_dim, "seed": PIXEL_SEED,
-                          "patch_size": cfg.image_patch_size},  # fmt: skip
+                          "patch_size": cfg.image_patch_size, "position_dims": cfg.world_position_dims},  # fmt: skip
         "frames": n,
         "steps_done": step,
         "complete": step >= tcfg.steps,
@@ -409,7 +469,14 @@ def train(dataset: str | Path, out: str | Path, tcfg: TrainConfig, *, resume: bo
         "log": log,
     }
     atomic_write_text(out / TRAINING_FILE, json.dumps(record, indent=2, sort_keys=True) + "\n")
-    logger.info("trained %s to step %d in %.1f s (this call)", tcfg.variant, step, time.perf_counter() - t0)
+    elapsed = time.perf_counter() - t0
+    logger.info("trained %s to step %d in %.1f s (this call, %.2f steps/s)", tcfg.variant, step, elapsed,
+                done_here / max(elapsed, 1e-9))  # fmt: skip
+    if done_here:
+        # Wall-clock speed of this call, beside (not inside) the deterministic record.
+        speed = {"steps": done_here, "seconds": round(elapsed, 1), "steps_per_second": round(done_here / elapsed, 3),
+                 "torch_threads": torch.get_num_threads(), "frames": n}  # fmt: skip
+        atomic_write_text(out / SPEED_FILE, json.dumps(speed, sort_keys=True) + "\n")
     return record
 
 

@@ -54,6 +54,12 @@ _TIMESTEP = 0.002
 _AREA_X = (-0.13, 0.13)
 _AREA_Y = (-0.10, 0.10)
 _MIN_GAP = 0.095
+# Object yaws are uniform in +-30 degrees. A cube looks the same every quarter turn, so a
+# range reaching +-45 degrees would put the wrap point of the grasp yaw inside the
+# distribution: two nearly identical images would ask for grasps 90 degrees apart,
+# which no regression on images can learn. Within +-30 degrees the grasp yaw is a
+# continuous function of what the cameras show.
+YAW_RANGE = math.pi / 6
 _MOVABLE = ("red_block", "blue_block", "cube")
 _PLACED = ("red_block", "blue_block", "cube", "target_pad")
 
@@ -122,7 +128,7 @@ class SimEnv:
         mujoco.mj_resetData(m, d)
         positions = self._sample_positions(rng)
         for body, (x, y) in positions.items():
-            yaw = float(rng.uniform(-math.pi / 4, math.pi / 4))
+            yaw = float(rng.uniform(-YAW_RANGE, YAW_RANGE))
             if body == "target_pad":
                 m.body_pos[self._body[body]] = (x, y, 0.0012)
                 continue

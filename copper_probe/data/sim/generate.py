@@ -53,6 +53,7 @@ class SimulateConfig:
     fps: int = 10  # frames per second of the dataset and the control loop
     image_sizes: tuple[tuple[str, int, int], ...] = field(default=())  # (camera, height, width) overrides
     masks: bool = False  # also render segmentation masks
+    action_noise: float = 0.0  # sd (m) of the seeded offsets added to the executed actions (labels stay clean)
 
     def __post_init__(self) -> None:
         if not self.tasks:
@@ -73,6 +74,11 @@ class SimulateConfig:
             raise UserInputError(f"frames: expected an integer from 2 to 10000, got {self.frames!r}")
         if not isinstance(self.fps, int) or not 1 <= self.fps <= 50:
             raise UserInputError(f"fps: expected an integer from 1 to 50, got {self.fps!r}")
+        if not isinstance(self.action_noise, (int, float)) or not 0.0 <= self.action_noise <= 0.05:
+            raise UserInputError(
+                f"action noise: expected a standard deviation from 0 to 0.05 m, got {self.action_noise!r}; "
+                "pass e.g. --action-noise 0.01"
+            )
         make_layout(self.layout, self.sizes())
 
     def sizes(self) -> dict[str, tuple[int, int]]:
@@ -88,6 +94,9 @@ class SimulatedEpisode:
     masks: dict[str, np.ndarray] | None  # camera -> uint8 [T, H, W], or None without masks
     seed: int  # the episode's seed
     success: bool  # whether the task's goal held at the last frame
+
+
+NOISE_SEGMENT = 8  # frames between two draws of the executed-action offset
 
 
 def episode_seed(seed: int, task: str, episode: int) -> int:
@@ -106,8 +115,17 @@ def simulate_episode(
     fps: int = 10,
     image_sizes: dict[str, tuple[int, int]] | None = None,
     masks: bool = False,
+    action_noise: float = 0.0,
 ) -> SimulatedEpisode:
     """Roll out the scripted expert for ``frames`` frames.
+
+    With ``action_noise`` > 0 the arm executes the expert's command plus a seeded offset
+    (noise injection into the demonstrator, as in DART): every ``NOISE_SEGMENT`` frames
+    an offset is drawn, zero with probability 1/2, else normal with sd ``action_noise``
+    in x and y and half that in z; yaw and gripper are never perturbed. The recorded
+    action is the expert's clean command, so the data label how to recover from states
+    the expert alone would not visit. The offsets come from a generator seeded by the
+    episode's seed, so the episode stays deterministic.
 
     The episode dict holds ``observation.images.<cam>`` uint8 [T, H, W, 3],
     ``observation.state`` float32 [T, 5], ``action`` float32 [T, 5] and ``task``.
@@ -120,7 +138,13 @@ def simulate_episode(
         images: dict[str, list[np.ndarray]] = {cam: [] for cam in env.cameras}
         seg: dict[str, list[np.ndarray]] = {cam: [] for cam in env.cameras}
         states, actions = [], []
-        for _ in range(frames):
+        noise_rng = np.random.Generator(np.random.PCG64(np.random.SeedSequence([seed, 0xDA27])))
+        offset = np.zeros(5)
+        for t in range(frames):
+            if action_noise > 0 and t % NOISE_SEGMENT == 0:
+                draw = noise_rng.normal(0.0, action_noise, size=3) * (1.0, 1.0, 0.5)
+                keep = noise_rng.random() < 0.5
+                offset[:3] = draw if keep else 0.0
             for cam, img in env.render().items():
                 images[cam].append(img)
             if masks:
@@ -129,7 +153,7 @@ def simulate_episode(
             states.append(env.state())
             action = policy.act()
             actions.append(action)
-            env.step(action)
+            env.step(action + offset.astype(np.float32) if action_noise > 0 else action)
         episode: dict[str, Any] = {"task": env.instruction}
         for cam in env.cameras:
             episode[f"observation.images.{cam}"] = np.stack(images[cam])  # [T, H, W, 3]
@@ -143,23 +167,45 @@ def simulate_episode(
         )
 
 
-def simulate_episodes(config: SimulateConfig, *, progress: bool = True) -> Iterator[SimulatedEpisode]:
-    """Yield every episode of ``config`` in task-major order, with a progress bar on stderr."""
+def _simulate_job(job: tuple[SimulateConfig, str, int]) -> SimulatedEpisode:
+    config, task, i = job
+    return simulate_episode(
+        task,
+        config.layout,
+        episode_seed(config.seed, task, i),
+        frames=config.frames,
+        fps=config.fps,
+        image_sizes=config.sizes(),
+        masks=config.masks,
+        action_noise=config.action_noise,
+    )
+
+
+def simulate_episodes(config: SimulateConfig, *, progress: bool = True, workers: int = 1) -> Iterator[SimulatedEpisode]:
+    """Yield every episode of ``config`` in task-major order, with a progress bar on stderr.
+
+    ``workers`` > 1 rolls episodes out in that many processes (spawned, so each has its
+    own MuJoCo and GL context); every episode depends on its own seed only, so the
+    result is the same for any number of workers.
+    """
     from tqdm import tqdm
 
-    jobs = [(task, i) for task in config.tasks for i in range(config.episodes_per_task)]
-    bar = tqdm(jobs, desc="simulate", unit="episode", disable=not progress)
-    for task, i in bar:
-        bar.set_postfix_str(task)
-        yield simulate_episode(
-            task,
-            config.layout,
-            episode_seed(config.seed, task, i),
-            frames=config.frames,
-            fps=config.fps,
-            image_sizes=config.sizes(),
-            masks=config.masks,
-        )
+    jobs = [(config, task, i) for task in config.tasks for i in range(config.episodes_per_task)]
+    bar = tqdm(total=len(jobs), desc="simulate", unit="episode", disable=not progress)
+    if workers <= 1 or len(jobs) < 2:
+        for job in jobs:
+            bar.set_postfix_str(job[1])
+            yield _simulate_job(job)
+            bar.update(1)
+        bar.close()
+        return
+    import multiprocessing
+
+    with multiprocessing.get_context("spawn").Pool(min(workers, len(jobs))) as pool:
+        for episode in pool.imap(_simulate_job, jobs, chunksize=1):
+            yield episode
+            bar.update(1)
+    bar.close()
 
 
 def _check_output(out: Path, overwrite: bool) -> None:
@@ -214,6 +260,7 @@ def write_simulated_dataset(
     codec: str = "h264",
     overwrite: bool = False,
     progress: bool = True,
+    workers: int = 1,
 ) -> dict[str, Any]:
     """Simulate ``config`` and write it to ``out`` as a LeRobot v3.0 dataset.
 
@@ -232,7 +279,7 @@ def write_simulated_dataset(
             raise UserInputError(
                 f"video storage needs even image sizes (yuv420p), got {', '.join(odd)}; pass even sizes or --image"
             )
-    episodes = list(simulate_episodes(config, progress=progress))
+    episodes = list(simulate_episodes(config, progress=progress, workers=workers))
     out.parent.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent))
     try:
