@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import signal
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -54,6 +55,10 @@ def _shipped_or_given(value: object) -> object:
     return value
 
 
+def _terminate(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt
+
+
 class _OneLineParser(argparse.ArgumentParser):
     """An ArgumentParser whose errors are one line, exit code 2."""
 
@@ -86,6 +91,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         for name in CHECKPOINT_ARGS:
             if getattr(args, name, None) is not None:
                 setattr(args, name, _shipped_or_given(getattr(args, name)))
+        # SIGTERM stops a command as Ctrl-C does, so every command's cleanup (servers it started,
+        # temporary files) runs on either signal.
+        signal.signal(signal.SIGTERM, _terminate)
         level = logging.WARNING - 10 * min(args.verbose, 2)
         logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
         return int(args.func(args) or 0)

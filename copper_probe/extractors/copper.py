@@ -38,6 +38,7 @@ from copper_probe.extractors.pipeline import (
     run_extraction,
 )
 from copper_probe.extractors.sampling import SamplingConfig, plan_datasets, shard_groups
+from copper_probe.models.shipped import portable_path
 
 logger = logging.getLogger(__name__)
 
@@ -232,7 +233,7 @@ def _text_source(cfg: Any, opts: ExtractOptions, checkpoint: Path, instructions:
 
         precomputed = PrecomputedTextEmbeddings(embeddings_file, tcfg)
         precomputed.encode(distinct)  # a missing instruction is an error now, not after the model is loaded
-        record = {"source": "precomputed", "path": str(embeddings_file),
+        record = {"source": "precomputed", "path": portable_path(embeddings_file),
                   "sha256": file_sha256(embeddings_file), "encoder": precomputed.encoder}  # fmt: skip
 
         def make() -> Any:
@@ -433,7 +434,7 @@ def _dataset_record(ds: Any) -> dict[str, Any]:
     from copper_probe.io.features import file_sha256
 
     info = Path(ds.root) / "meta" / "info.json"
-    return {"path": str(Path(ds.root).absolute()), "info_sha256": file_sha256(info), "fps": ds.fps,
+    return {"path": str(ds.root), "info_sha256": file_sha256(info), "fps": ds.fps,
             "episodes_total": len(ds.episodes)}  # fmt: skip
 
 
@@ -563,7 +564,7 @@ def extract_checkpoint(checkpoint: str | os.PathLike[str], datasets: Sequence[st
     }
     fp = fingerprint_hash(fingerprint)
     provenance = {
-        "checkpoint": {"path": str(ckpt), "content_hash": content, "preset": cfg.preset, "variant": cfg.variant,
+        "checkpoint": {"path": portable_path(ckpt), "content_hash": content, "preset": cfg.preset, "variant": cfg.variant,
                        "untrained": cfg.untrained, "init_seed": cfg.init_seed,
                        "step": loaded.step if isinstance(loaded.step, (int, float, str, type(None))) else str(loaded.step),
                        "format": loaded.format},  # fmt: skip

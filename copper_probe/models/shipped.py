@@ -27,10 +27,12 @@ def shipped_names() -> tuple[str, ...]:
 
 def resolve_checkpoint(name_or_path: str | os.PathLike[str]) -> Path:
     """A checkpoint folder: the path when it exists, else the shipped variant of that name."""
+    text = str(name_or_path)
+    if text.startswith(SHIPPED_PREFIX):
+        return local_path(text)
     path = Path(name_or_path)
     if path.exists():
         return path
-    text = str(name_or_path)
     if text in shipped_names():
         return variants_root() / text
     if os.sep not in text and "/" not in text:
@@ -51,3 +53,22 @@ def shipped_name(path: str | os.PathLike[str]) -> str | None:
     if resolved.parent == base and resolved.name in SHIPPED_ORDER:
         return resolved.name
     return None
+
+
+SHIPPED_PREFIX = "shipped:"
+
+
+def portable_path(path: str | os.PathLike[str]) -> str:
+    """How a document records a path: ``shipped:<name>[/file]`` inside the shipped variants, else as given."""
+    try:
+        rel = Path(path).resolve().relative_to(variants_root().resolve())
+    except (OSError, ValueError):
+        return str(path)
+    return SHIPPED_PREFIX + rel.as_posix()
+
+
+def local_path(recorded: str) -> Path:
+    """The file a recorded path names on this machine (``shipped:`` paths in this installation)."""
+    if recorded.startswith(SHIPPED_PREFIX):
+        return variants_root() / recorded[len(SHIPPED_PREFIX) :]
+    return Path(recorded)

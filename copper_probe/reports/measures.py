@@ -187,7 +187,9 @@ def masking_job(label: str, table: RepresentationTable, base: Any) -> tuple[Path
             f"--patch-masking runs each input's checkpoint, but {where} records none (a feature file or a foreign "
             "export); pass exports written by 'copper-probe extract' or drop --patch-masking"
         )
-    path = Path(ck["path"])
+    from copper_probe.models.shipped import local_path
+
+    path = local_path(str(ck["path"]))
     if not path.exists():
         raise UserInputError(
             f"{where} was extracted from {path}, which is not here; put the checkpoint back or drop --patch-masking"
@@ -215,7 +217,8 @@ def masking_job(label: str, table: RepresentationTable, base: Any) -> tuple[Path
         dtype=ext.get("dtype") or base.dtype,
         world_encoder=str(world.get("path")) if world.get("kind") == "vjepa2_1" and world.get("path") else
         ("pixels" if world.get("kind") == "pixels" else base.world_encoder),
-        text_embeddings=str(text["path"]) if text.get("source") == "precomputed" and text.get("path") else None,
+        text_embeddings=str(local_path(str(text["path"]))) if text.get("source") == "precomputed" and text.get("path")
+        else None,
         text_encoder=str(text["path"]) if text.get("source") == "umt5" and text.get("path") else None,
     )  # fmt: skip
     return path, datasets, cfg

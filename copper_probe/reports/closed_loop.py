@@ -1,0 +1,174 @@
+"""The closed-loop study rendered: success per variant x condition, the paired drops, surgery in the loop.
+
+Reads an ``evaluate`` document (``copper_probe/assets/variants/evaluation.json`` or any
+``copper-probe evaluate --perturbations --json`` output) and writes Markdown tables and
+a plot of success against condition, one line per variant, with 95% Wilson intervals.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+from copper_probe.reports.plots import DPI, _save, variant_styles
+
+LABELS = {"clean": "clean", "camera_shift": "camera\nshift", "illumination": "illum.", "color_cast": "colour\ncast",
+          "sensor_noise": "sensor\nnoise", "blur": "blur", "moved_camera": "moved\ncamera", "relit": "relit"}  # fmt: skip
+
+
+def _conditions(doc: Mapping[str, Any]) -> list[str]:
+    return list(doc.get("conditions") or ["clean"])
+
+
+def _cell(r: Mapping[str, Any] | None, drop: bool = True) -> str:
+    if r is None:
+        return "–"
+    lo, hi = r["rate_ci95"]
+    text = f"{r['successes']}/{r['rollouts']} ({r['rate']:.2f} [{lo:.2f}, {hi:.2f}])"
+    d = r.get("drop_from_clean")
+    if drop and d is not None:
+        half = d.get("ci95")
+        text += f", drop {d['mean']:+.2f}" + (f" ± {half:.2f}" if half is not None else "")
+    return text
+
+
+def _per_condition(cl: Mapping[str, Any], cond: str) -> Mapping[str, Any] | None:
+    conds = cl.get("conditions")
+    if conds is None:
+        return cl if cond == "clean" else None
+    return conds.get(cond)
+
+
+def closed_loop_markdown(doc: Mapping[str, Any]) -> str:
+    """Markdown: one table of success per variant x condition, then the surgery table when present."""
+    conds = _conditions(doc)
+    lines = ["| variant | " + " | ".join(conds) + " |", "|---" * (len(conds) + 1) + "|"]
+    for name, v in doc["variants"].items():
+        cl = v.get("closed_loop")
+        if cl is None:
+            continue
+        lines.append(f"| `{name}` | " + " | ".join(_cell(_per_condition(cl, c)) for c in conds) + " |")
+    out = ["Successes / rollouts (rate [95% Wilson interval]); drop = clean − condition on the same scene seeds, "
+           "mean ± Student-t 95% half-width over scenes.", "", *lines]  # fmt: skip
+    surgery = doc.get("surgery")
+    if surgery:
+        modes = [m for m in ("none", "nuisance", "temporal", "random") if m in surgery]
+        out += ["", f"Surgery in the loop on `{surgery['variant']}`: the leading {surgery['rank']} directions of "
+                "each basis projected out of z_t in every decoded chunk (bases: " + surgery["bases"]["fitted_on"] + ").",
+                "", "| removed | " + " | ".join(conds) + " |", "|---" * (len(conds) + 1) + "|"]  # fmt: skip
+        for m in modes:
+            out.append(f"| {m} | " + " | ".join(_cell(_per_condition(surgery[m], c)) for c in conds) + " |")
+    return "\n".join(out) + "\n"
+
+
+def closed_loop_plot(doc: Mapping[str, Any], path: str | os.PathLike[str]) -> Path | None:
+    """Success rate against condition, one line per variant (and per surgery mode), 95% Wilson bars."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    conds = _conditions(doc)
+    series: dict[str, Mapping[str, Any]] = {n: v["closed_loop"] for n, v in doc["variants"].items()
+                                             if v.get("closed_loop")}  # fmt: skip
+    if not series:
+        return None
+    surgery = doc.get("surgery")
+    panels = 2 if surgery else 1
+    fig = Figure(figsize=(11.2, 4.0), dpi=DPI)
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(1, panels, squeeze=False)[0]
+    styles = variant_styles(list(series))
+    x = list(range(len(conds)))
+
+    def draw(ax: Any, name: str, cl: Mapping[str, Any], style: Mapping[str, Any], offset: float) -> None:
+        ys, lo, hi = [], [], []
+        for c in conds:
+            r = _per_condition(cl, c)
+            ys.append(float("nan") if r is None else r["rate"])
+            lo.append(0.0 if r is None else r["rate"] - r["rate_ci95"][0])
+            hi.append(0.0 if r is None else r["rate_ci95"][1] - r["rate"])
+        ax.errorbar([i + offset for i in x], ys, yerr=[lo, hi], label=name, capsize=2, linewidth=1.4,
+                    markersize=4, **style)  # fmt: skip
+
+    n = len(series)
+    for k, (name, cl) in enumerate(series.items()):
+        draw(axes[0], name, cl, styles[name], (k - (n - 1) / 2) * 0.06)
+    axes[0].set_title("closed-loop success per condition (95% Wilson intervals)", fontsize=10)
+    if surgery:
+        modes = [m for m in ("none", "nuisance", "temporal", "random") if m in surgery]
+        colours = {"none": "#1976bc", "nuisance": "#c2185b", "temporal": "#18a66b", "random": "#616161"}
+        for k, m in enumerate(modes):
+            draw(axes[1], f"{m} removed" if m != "none" else "no surgery", surgery[m],
+                 {"color": colours[m], "marker": "o", "linestyle": "-"}, (k - (len(modes) - 1) / 2) * 0.06)
+        axes[1].set_title(f"{surgery['variant']}: rank-{surgery['rank']} subspace removed from z_t", fontsize=10)
+    for ax in axes:
+        ax.set_xticks(x)
+        ax.set_xticklabels([LABELS.get(c, c) for c in conds], fontsize=8)
+        ax.set_ylim(-0.03, 1.03)
+        ax.set_ylabel("success rate")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, loc="lower left", framealpha=0.8)
+    fig.tight_layout()
+    return _save(fig, Path(path))
+
+
+def _outcomes(cl: Mapping[str, Any], cond: str) -> dict[tuple[str, int], float]:
+    """(task, scene seed) -> 1.0 / 0.0 success under ``cond``."""
+    r = _per_condition(cl, cond)
+    if r is None:
+        return {}
+    return {(task, run["seed"]): float(run["success"]) for task, t in r["tasks"].items() for run in t["runs"]}
+
+
+def _paired(a: Mapping[str, Any], b: Mapping[str, Any], conds: list[str], drop: bool) -> dict[str, Any] | None:
+    """Paired over (condition, task, scene): success(a) − success(b), or with ``drop`` the drop of b
+    minus the drop of a (clean − condition), so that a positive value favours ``a`` either way."""
+    from copper_probe.reports.report import diff_stats
+
+    diffs: list[float] = []
+    clean_a, clean_b = _outcomes(a, "clean"), _outcomes(b, "clean")
+    for c in conds:
+        oa, ob = _outcomes(a, c), _outcomes(b, c)
+        for key in sorted(set(oa) & set(ob)):
+            if drop:
+                if key in clean_a and key in clean_b:
+                    diffs.append((clean_b[key] - ob[key]) - (clean_a[key] - oa[key]))
+            else:
+                diffs.append(oa[key] - ob[key])
+    if not diffs:
+        return None
+    return {**diff_stats(diffs), "unit": "scene × condition pairs"}
+
+
+def closed_loop_checks(doc: Mapping[str, Any]) -> list[dict[str, Any]]:
+    """The paper's robustness claim and the surgery experiment as checks (claim, difference, expect, stats).
+
+    * joint-embedding prediction makes the policy robust: the success drop under the shifts of
+      ``no_future`` exceeds that of ``full`` (paired over condition, task and scene);
+    * the perturbation subspace of z_t carries the nuisance: removing it (rank R) costs less
+      success under shift than removing a random subspace of the same rank.
+    """
+    checks: list[dict[str, Any]] = []
+    shifted = [c for c in _conditions(doc) if c != "clean"]
+    variants = doc.get("variants", {})
+    cl = {n: v.get("closed_loop") for n, v in variants.items() if v.get("closed_loop")}
+    if shifted and "full" in cl and "no_future" in cl:
+        checks.append({"claim": "joint-embedding prediction makes closed-loop success robust to the shifts "
+                                f"({', '.join(shifted)})",
+                       "difference": "drop(no_future) − drop(full)", "expect": ">",
+                       "stats": _paired(cl["full"], cl["no_future"], shifted, drop=True)})  # fmt: skip
+    surgery = doc.get("surgery")
+    if surgery and shifted and "nuisance" in surgery and "random" in surgery:
+        rank = surgery["rank"]
+        checks.append({"claim": f"removing z_t's rank-{rank} perturbation subspace keeps more success under the "
+                                "shifts than removing a random one",
+                       "difference": "success(nuisance removed) − success(random removed)", "expect": ">",
+                       "stats": _paired(surgery["nuisance"], surgery["random"], shifted, drop=False)})  # fmt: skip
+        if "temporal" in surgery:
+            checks.append({"claim": f"removing z_t's rank-{rank} temporal subspace costs more success than "
+                                    "removing its perturbation subspace",
+                           "difference": "success(nuisance removed) − success(temporal removed)", "expect": ">",
+                           "stats": _paired(surgery["nuisance"], surgery["temporal"], ["clean", *shifted],
+                                            drop=False)})  # fmt: skip
+    return checks

@@ -1,0 +1,122 @@
+"""The closed-loop study of the shipped variants: success under every condition, and surgery in the loop.
+
+Runs, with the toolkit's own commands (each printed before it runs):
+
+1. ``copper-probe evaluate`` of every shipped variant and the state-only reference with
+   ``--perturbations`` (the five image perturbations and the two physical shifts), the
+   held-out chunk error from the recorded recipe;
+2. for every variant with z: a fresh dataset (scene seed 2000, disjoint from training's 7
+   and the rollouts' 1000), its export, and ``geometry --export-bases`` (rank 8);
+3. ``evaluate --surgery BASES --surgery-mode M --surgery-rank 8`` of ``full`` for the
+   nuisance, temporal and random bases, under every condition;
+
+then writes ``copper_probe/assets/variants/evaluation.json`` (the evaluation, plus
+``surgery`` with one closed-loop result per mode and the bases' provenance) and the
+plot ``reports/demo/closed_loop.png`` (success against condition, one line per variant).
+
+Usage: python tools/closed_loop_study.py WORK_DIR [--rollouts 10] [--jobs 2]
+Deterministic: the same inputs give the same JSON. Each step is skipped when its output exists.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shlex
+import subprocess
+import sys
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+ASSETS = ROOT / "copper_probe" / "assets" / "variants"
+VARIANTS = ("full", "no_future", "no_vision", "no_future_no_vision", "no_world", "state_only")
+WITH_Z = ("full", "no_future", "no_vision", "no_future_no_vision")
+SURGERY_VARIANT = "full"
+MODES = ("nuisance", "temporal", "random")
+RANK = 8
+BASES_SEED = 2000
+
+
+def run(args: list[str]) -> None:
+    print("+", shlex.join(args), flush=True)
+    subprocess.run(args, check=True, env={**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")})
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("work", type=Path)
+    p.add_argument("--rollouts", type=int, default=10)
+    p.add_argument("--jobs", type=int, default=2, help="commands run at once (one core each)")
+    a = p.parse_args()
+    work = a.work.resolve()
+    work.mkdir(parents=True, exist_ok=True)
+    ev = ["--rollouts", str(a.rollouts), "--perturbations", "--threads", "1"]
+
+    def evaluate(variant: str) -> None:
+        out = work / f"evaluate_{variant}.json"
+        if not out.is_file():
+            run(["copper-probe", "evaluate", variant, *ev, "--json", str(out)])
+
+    def bases(variant: str) -> None:
+        out = work / f"bases_{variant}.npz"
+        if out.is_file():
+            return
+        cfg = json.loads((ASSETS / variant / "config.json").read_text())["config"]
+        sizes = [f"{v['key'].removeprefix('observation.images.')}={v['height']}x{v['width']}" for v in cfg["views"]]
+        ds = work / "bases_ds"
+        if not (ds / "simulation.json").is_file():
+            run(["copper-probe", "simulate", str(ds), "--episodes-per-task", "10", "--seed", str(BASES_SEED), "--image",
+                 *[x for s in sizes for x in ("--image-size", s)], "--workers", "1"])
+        export = work / f"export_{variant}"
+        if not (export / "manifest.json").is_file():
+            run(["copper-probe", "extract", variant, "--dataset", str(ds), "--out", str(export), "--overwrite"])
+        run(["copper-probe", "geometry", str(export), "--rank", str(RANK), "--export-bases", str(out),
+             "--json", str(work / f"geometry_{variant}.json")])
+
+    def surgery(mode: str) -> None:
+        out = work / f"surgery_{mode}.json"
+        if not out.is_file():
+            run(["copper-probe", "evaluate", SURGERY_VARIANT, *ev, "--closed-loop-only", "--surgery",
+                 str(work / f"bases_{SURGERY_VARIANT}.npz"), "--surgery-mode", mode, "--surgery-rank", str(RANK),
+                 "--json", str(out)])
+
+    bases(SURGERY_VARIANT)  # makes the shared dataset first
+    with ThreadPoolExecutor(max(1, a.jobs)) as pool:
+        jobs = [pool.submit(evaluate, v) for v in VARIANTS if (ASSETS / v / "config.json").is_file()]
+        jobs += [pool.submit(surgery, m) for m in MODES]
+        for j in jobs:
+            j.result()
+
+    merged: dict = {"config": None, "conditions": None, "variants": {}, "surgery": None}
+    for v in VARIANTS:
+        f = work / f"evaluate_{v}.json"
+        if not f.is_file():
+            continue
+        doc = json.loads(f.read_text())
+        merged["config"], merged["conditions"] = doc["config"], doc["conditions"]
+        merged["variants"].update(doc["variants"])
+    geometry = json.loads((work / f"geometry_{SURGERY_VARIANT}.json").read_text())
+    merged["surgery"] = {
+        "variant": SURGERY_VARIANT,
+        "rank": RANK,
+        "bases": {"fitted_on": f"copper-probe simulate --episodes-per-task 10 --seed {BASES_SEED} (the variant's "
+                  "image sizes), copper-probe extract, copper-probe geometry --rank 8 --export-bases",
+                  "sha256": geometry["bases"]["sha256"], "dim": geometry["bases"]["dim"],
+                  "rank": geometry["bases"]["rank"]},
+        "none": merged["variants"][SURGERY_VARIANT]["closed_loop"],
+        **{m: json.loads((work / f"surgery_{m}.json").read_text())["variants"][SURGERY_VARIANT]["closed_loop"]
+           for m in MODES},
+    }
+    merged["regenerate"] = "python tools/closed_loop_study.py WORK_DIR --rollouts %d" % a.rollouts
+    (ASSETS / "evaluation.json").write_text(json.dumps(merged, indent=2, sort_keys=True) + "\n")
+    from copper_probe.reports.closed_loop import closed_loop_plot
+
+    closed_loop_plot(merged, ROOT / "reports" / "demo" / "closed_loop.png")
+    print(f"wrote {ASSETS / 'evaluation.json'} and reports/demo/closed_loop.png")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
