@@ -12,7 +12,7 @@ process so peak memory is that step's alone:
   V-JEPA 2.1 ViT-L in fp32, then the compactor) and the current-frame pathway (DINO
   and the grid sampler), in the checkpoint's bf16 and cast to fp32.
 
-Usage: python bench/bench_models.py [--path /tmp/copper_bench/robotwin_policy.pt] [--rewrite]
+Usage: python bench/bench_models.py [--path $TMPDIR/copper_bench/robotwin_policy.pt] [--rewrite]
 """
 
 from __future__ import annotations
@@ -22,10 +22,11 @@ import json
 import resource
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
-DEFAULT_PATH = Path("/tmp/copper_bench/robotwin_policy.pt")
+DEFAULT_PATH = Path(tempfile.gettempdir()) / "copper_bench" / "robotwin_policy.pt"
 # The released inference/robotwin.json fields the reader maps.
 ROBOTWIN_CONFIG = {
     "action_per_frame": 8, "future_blocks": 4, "future_pool_size": 1, "future_semantic_steps": 4,

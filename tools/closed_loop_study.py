@@ -12,7 +12,7 @@ Runs, with the toolkit's own commands (each printed before it runs):
 
 then writes ``copper_probe/assets/variants/evaluation.json`` (the evaluation, plus
 ``surgery`` with one closed-loop result per mode and the bases' provenance) and the
-plot ``reports/demo/closed_loop.png`` (success against condition, one line per variant).
+plot ``closed_loop.png`` beside it (success against condition, one line per variant).
 
 Usage: python tools/closed_loop_study.py WORK_DIR [--rollouts 10] [--jobs 2]
 Deterministic: the same inputs give the same JSON. Each step is skipped when its output exists.
@@ -49,6 +49,9 @@ def main() -> int:
     p.add_argument("work", type=Path)
     p.add_argument("--rollouts", type=int, default=10)
     p.add_argument("--jobs", type=int, default=2, help="commands run at once (one core each)")
+    p.add_argument("--variants", nargs="+", default=list(VARIANTS), help="shipped variants to evaluate (default all)")
+    p.add_argument("--out", type=Path, default=None, help="where the merged JSON goes (default: the shipped evaluation.json)")
+    p.add_argument("--bases-episodes", type=int, default=10, help="episodes per task of the bases' dataset")
     a = p.parse_args()
     work = a.work.resolve()
     work.mkdir(parents=True, exist_ok=True)
@@ -67,7 +70,7 @@ def main() -> int:
         sizes = [f"{v['key'].removeprefix('observation.images.')}={v['height']}x{v['width']}" for v in cfg["views"]]
         ds = work / "bases_ds"
         if not (ds / "simulation.json").is_file():
-            run(["copper-probe", "simulate", str(ds), "--episodes-per-task", "10", "--seed", str(BASES_SEED), "--image",
+            run(["copper-probe", "simulate", str(ds), "--episodes-per-task", str(a.bases_episodes), "--seed", str(BASES_SEED), "--image",
                  *[x for s in sizes for x in ("--image-size", s)], "--workers", "1"])
         export = work / f"export_{variant}"
         if not (export / "manifest.json").is_file():
@@ -84,13 +87,13 @@ def main() -> int:
 
     bases(SURGERY_VARIANT)  # makes the shared dataset first
     with ThreadPoolExecutor(max(1, a.jobs)) as pool:
-        jobs = [pool.submit(evaluate, v) for v in VARIANTS if (ASSETS / v / "config.json").is_file()]
+        jobs = [pool.submit(evaluate, v) for v in a.variants if (ASSETS / v / "config.json").is_file()]
         jobs += [pool.submit(surgery, m) for m in MODES]
         for j in jobs:
             j.result()
 
     merged: dict = {"config": None, "conditions": None, "variants": {}, "surgery": None}
-    for v in VARIANTS:
+    for v in a.variants:
         f = work / f"evaluate_{v}.json"
         if not f.is_file():
             continue
@@ -101,7 +104,7 @@ def main() -> int:
     merged["surgery"] = {
         "variant": SURGERY_VARIANT,
         "rank": RANK,
-        "bases": {"fitted_on": f"copper-probe simulate --episodes-per-task 10 --seed {BASES_SEED} (the variant's "
+        "bases": {"fitted_on": f"copper-probe simulate --episodes-per-task {a.bases_episodes} --seed {BASES_SEED} (the variant's "
                   "image sizes), copper-probe extract, copper-probe geometry --rank 8 --export-bases",
                   "sha256": geometry["bases"]["sha256"], "dim": geometry["bases"]["dim"],
                   "rank": geometry["bases"]["rank"]},
@@ -110,11 +113,12 @@ def main() -> int:
            for m in MODES},
     }
     merged["regenerate"] = "python tools/closed_loop_study.py WORK_DIR --rollouts %d" % a.rollouts
-    (ASSETS / "evaluation.json").write_text(json.dumps(merged, indent=2, sort_keys=True) + "\n")
+    target = a.out if a.out is not None else ASSETS / "evaluation.json"
+    target.write_text(json.dumps(merged, indent=2, sort_keys=True) + "\n")
     from copper_probe.reports.closed_loop import closed_loop_plot
 
-    closed_loop_plot(merged, ROOT / "reports" / "demo" / "closed_loop.png")
-    print(f"wrote {ASSETS / 'evaluation.json'} and reports/demo/closed_loop.png")
+    closed_loop_plot(merged, target.with_name("closed_loop.png"))
+    print(f"wrote {target} and {target.with_name('closed_loop.png')}")
     return 0
 
 

@@ -4,12 +4,13 @@ The project never depends on ``lerobot``; these fixtures prove compatibility wit
 Run this script with the Python of a scratch virtual environment that has LeRobot,
 outside the repository:
 
-    python -m venv /work/scratch/lerobot044
-    /work/scratch/lerobot044/bin/pip install lerobot==0.4.4
+    SCRATCH=../scratch   # any folder outside the repository
+    python -m venv $SCRATCH/lerobot044
+    $SCRATCH/lerobot044/bin/pip install lerobot==0.4.4
     apt-get install -y libavcodec59 libavformat59 libavutil57 libswscale6 \\
         libswresample4 libavdevice59 libavfilter8   # for torchcodec's decoding
 
-and for v2.1 a second one, ``/work/scratch/lerobot033`` with ``pip install lerobot==0.3.3``.
+and for v2.1 a second one, ``$SCRATCH/lerobot033`` with ``pip install lerobot==0.3.3``.
 
 Versions used for the committed fixtures: lerobot 0.4.4 (codebase v3.0) with torch
 2.10.0 (CUDA build, run on the CPU), datasets 4.8.5, torchcodec 0.10.0, av 15.1.0,
@@ -42,11 +43,11 @@ Commands:
 The committed fixtures were made with::
 
     OUT=tests/fixtures/lerobot
-    /work/scratch/lerobot044/bin/python tools/make_lerobot_fixtures.py write $OUT
-    /work/scratch/lerobot033/bin/python tools/make_lerobot_fixtures.py write-v21 $OUT
+    $SCRATCH/lerobot044/bin/python tools/make_lerobot_fixtures.py write $OUT
+    $SCRATCH/lerobot033/bin/python tools/make_lerobot_fixtures.py write-v21 $OUT
     python tools/make_lerobot_fixtures.py write-copper $OUT
     for d in written_image written_h264; do
-        /work/scratch/lerobot044/bin/python tools/make_lerobot_fixtures.py read $OUT/$d $OUT/${d}_lerobot_read
+        $SCRATCH/lerobot044/bin/python tools/make_lerobot_fixtures.py read $OUT/$d $OUT/${d}_lerobot_read
     done
 
 The frames are synthetic and deterministic (numpy seed 0): a gradient background

@@ -11,15 +11,15 @@ Setup used for the committed fixture (outside the repository):
 
     # facebookresearch/vjepa2 at 204698b45b3712590f06245fbfba32d3be539812
     # ("Fix figure (#143)", after "V-JEPA 2.1 (#130)")
-    git -C <mirror> archive 204698b45b3712590f06245fbfba32d3be539812 | tar -x -C /work/scratch/vjepa2
-    python -m venv --system-site-packages /work/scratch/venv-vjepa
-    /work/scratch/venv-vjepa/bin/pip install --no-deps einops==0.8.2
+    git -C <mirror> archive 204698b45b3712590f06245fbfba32d3be539812 | tar -x -C $SCRATCH/vjepa2
+    python -m venv --system-site-packages $SCRATCH/venv-vjepa
+    $SCRATCH/venv-vjepa/bin/pip install --no-deps einops==0.8.2
     # modules.py imports timm's drop_path, which only runs for drop_path_rate > 0;
     # timm itself needs torchvision, so a one-function stand-in is put on the path:
-    #   /work/scratch/shims/timm/models/layers.py: def drop_path(...): raise NotImplementedError
-    PYTHONPATH=/work/scratch/vjepa2:/work/scratch/shims \\
-        /work/scratch/venv-vjepa/bin/python tools/make_vjepa_golden.py \\
-        --vjepa2 /work/scratch/vjepa2 --out tests/fixtures/vjepa_golden
+    #   $SCRATCH/shims/timm/models/layers.py: def drop_path(...): raise NotImplementedError
+    PYTHONPATH=$SCRATCH/vjepa2:$SCRATCH/shims \\
+        $SCRATCH/venv-vjepa/bin/python tools/make_vjepa_golden.py \\
+        --vjepa2 $SCRATCH/vjepa2 --out tests/fixtures/vjepa_golden
 
 What it writes:
 

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Rebuild the shipped variants from nothing: the training dataset, the five trained variants,
-# the state-only reference, and their evaluation.
+# the state-only reference, and their closed-loop study.
 # Usage: tools/train_variants.sh [WORK_DIR]        (STEPS=8000 by default; deterministic at --threads 1)
 # Every step is resumable: rerun the script after an interruption and each run continues from
 # its last checkpoint (simulation is skipped once the dataset exists).
@@ -27,13 +27,12 @@ train() {
 (train full && train no_vision) &
 (train no_future && train no_future_no_vision && train no_world && train state_only) &
 wait
-copper-probe evaluate "$work"/{full,no_future,no_vision,no_future_no_vision,no_world,state_only} --rollouts 10 \
-  --dataset "$work/train_ds" --json "$work/evaluation.json"
 # Ship what extraction needs (not the optimizer state under resume/).
 dest="$here/../copper_probe/assets/variants"
 for v in full no_future no_vision no_future_no_vision no_world state_only; do
   mkdir -p "$dest/$v"
   cp "$work/$v"/{config.json,model.safetensors,text_embeddings.safetensors,training.json} "$dest/$v/"
 done
-cp "$work/evaluation.json" "$dest/evaluation.json"
-python "$here/variants_build_md.py"
+# The closed-loop study evaluates the shipped variants by name, so it runs after the copy.
+python "$here/closed_loop_study.py" "$work/study" --rollouts 10
+python "$here/variants_build_md.py" "$work"

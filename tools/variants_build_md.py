@@ -1,62 +1,97 @@
 """Write copper_probe/assets/variants/BUILD.md from the shipped variants' training records.
 
-Usage: python tools/variants_build_md.py   (run by tools/train_variants.sh after copying the variants)
+Usage: python tools/variants_build_md.py [BUILD_DIR]   (run by tools/train_variants.sh after copying the variants;
+BUILD_DIR, when given, is where the runs' ``speed.json`` files lie, for the steps/s column)
 """
 
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
 
 from copper_probe.models.config import PolicyConfig
 
 ROOT = Path(__file__).resolve().parents[1] / "copper_probe" / "assets" / "variants"
-VARIANTS = ("full", "no_future", "no_vision", "no_future_no_vision", "no_world")
+VARIANTS = ("full", "no_future", "no_vision", "no_future_no_vision", "no_world", "state_only")
 
 
 def main() -> None:
+    build = Path(sys.argv[1]) if len(sys.argv) > 1 else None
     full = json.loads((ROOT / "full" / "training.json").read_text())
     tc = full["train_config"]
     cfg = PolicyConfig.from_dict(json.loads((ROOT / "full" / "config.json").read_text())["config"])
+    recipe = full["dataset"]["recipe"]
+    sim = recipe["simulate"]
+    views = ", ".join(f"{v.key.removeprefix('observation.images.')} {v.height}x{v.width}" for v in cfg.views)
     rows = []
     for v in VARIANTS:
+        if not (ROOT / v / "training.json").is_file():
+            continue
         t = json.loads((ROOT / v / "training.json").read_text())
         first, last = t["log"][0], t["log"][-1]
         pred = f"{first['prediction']:.3f} → {last['prediction']:.3f}" if "prediction" in last else "—"
-        rows.append(f"| `{v}` | {t['parameters']:,} | {t['steps_done']} | {first['action']:.3f} → {last['action']:.3f} | {pred} |")
+        speed = "—"
+        if build is not None and (build / v / "speed.json").is_file():
+            s = json.loads((build / v / "speed.json").read_text())
+            speed = f"{s['steps_per_second']:.2f}"
+        size = sum(f.stat().st_size for f in (ROOT / v).iterdir()) / 1e6
+        rows.append(f"| `{v}` | {t['parameters']:,} | {size:.1f} MB | {t['steps_done']} | {speed} | "
+                    f"{first['action']:.3f} → {last['action']:.3f} | {pred} |")
     text = f"""# The shipped variants
 
 Five small Copper-Policy variants, named as the paper's figure script names them
 (`full`, `no_future`, `no_vision`, `no_future_no_vision`) plus `no_world` (no world
-input and no future expert), each trained by `copper-probe train` on one simulated
-dataset. Each folder holds a toolkit checkpoint (`config.json` + `model.safetensors`),
-the frozen word-table instruction embeddings (`text_embeddings.safetensors`) and the
-run's record (`training.json`: settings, held-out episodes, loss log).
-`evaluation.json` is `copper-probe evaluate` on all five.
+input and no future expert), and a reference that sees no image (`state_only`: the
+`no_world` model fed blank views in training and in closed loop, so only the state and
+the instruction reach it), each trained by `copper-probe train` with one recipe on one
+simulated dataset. Each folder holds a toolkit checkpoint (`config.json` +
+`model.safetensors`), the frozen word-table instruction embeddings
+(`text_embeddings.safetensors`) and the run's record (`training.json`: every setting,
+the training dataset's recipe and content fingerprint, the held-out episodes with the
+SHA-256 of their content, the loss log). No file names a path of the machine that built
+them. `evaluation.json` is the closed-loop study of all six
+(`python tools/closed_loop_study.py WORK_DIR`).
 
 ## How they were made
 
 ```bash
-STEPS={tc['steps']} tools/train_variants.sh build/     # runs the commands below, then copies the files here
+tools/train_variants.sh build/     # runs the commands below (resumable), then copies the files here
+python tools/closed_loop_study.py build/study
 ```
 
-1. Dataset: `copper-probe simulate train_ds --tasks push_red_left lift_cube stack_red_on_blue touch_green
-   --episodes-per-task 20 --seed 7 --image-size cam_left_wrist=32x48 --image-size cam_right_wrist=32x48 --masks`
-   (80 expert episodes of 64 frames, RoboTwin camera layout: cam_high 64x80, two 32x48 views; all 80 expert
-   rollouts succeed; scene base seed **7**).
+1. Dataset ({len(sim['tasks'])} tasks × {sim['episodes_per_task']} expert episodes of {sim['frames']} frames, scene base seed
+   **{sim['seed']}**, cameras {views}):
+
+   `{recipe['command']}`
+
+   `--action-noise {sim['action_noise']:g}` injects noise into the demonstrator (DART): every 8 frames the arm's executed
+   target is offset by a draw (zero with probability 1/2, else sd {100 * sim['action_noise']:g} cm in x and y, half in z)
+   while the recorded action stays the expert's command, so the data show how to return to the task from states a
+   policy's own errors lead to. PNG storage keeps the frames bit-identical to what the closed loop renders.
 2. Each variant: `copper-probe train train_ds --out VARIANT --variant VARIANT --steps {tc['steps']} --seed {tc['seed']} --threads 1`
    (batch {tc['batch_size']}, AdamW lr {tc['lr']:g} with {tc['warmup']} warm-up steps and cosine decay to {tc['lr_floor']:g}×,
    weight decay {tc['weight_decay']:g}, gradient clip {tc['grad_clip']:g}, EMA decay {tc['ema_decay']:g}, prediction weight
    {tc['future_weight']:g}, noise levels u ~ shift-{tc['time_shift']:g} uniform; {tc['holdout_per_task']} episodes per task held out;
-   {full['frames']} training frames). Model: the `tiny-robotwin` structure sized from the dataset (K = {cfg.num_queries} compact
-   tokens of width {cfg.compact_dim}, |v_t| = {cfg.num_current_tokens} sampler tokens of width {cfg.hidden_dim}, MoT {cfg.num_layers} layers,
-   horizon {cfg.action_horizon}, N_f = {cfg.num_future_steps}), world source = pixels (16×16 patches, ImageNet-normalised, fixed
-   orthogonal projection to {tc['world_dim']} dims, seed 0), text = frozen word table (seed {tc['text_seed']}),
-   torch {full['torch_version']}, 1 thread.
-3. `copper-probe evaluate full no_future no_vision no_future_no_vision no_world --rollouts 10 --json evaluation.json`.
+   {full['frames']} training frames). Model: the `tiny-robotwin` structure sized from the dataset: K = {cfg.num_queries} compact
+   tokens of width d = {cfg.compact_dim} (random overlap at rank 8: 8/{cfg.compact_dim} = {8 / cfg.compact_dim:.3f} in the channel
+   space), |v_t| = {cfg.num_current_tokens} sampler tokens of width {cfg.hidden_dim}, MoT {cfg.num_layers} layers × {cfg.num_heads}
+   heads, compactor comparator width {cfg.compact_comparator_dim}, DINO width {cfg.dino.hidden_size}, horizon {cfg.action_horizon},
+   N_f = {cfg.num_future_steps}. World source = pixels: 16×16 patches, ImageNet-normalised, a fixed orthogonal projection to
+   {tc['world_dim'] - tc['world_position_dims']} dims (seed 0) and {tc['world_position_dims']} channels of a fixed 2-D sin-cos
+   code of the patch's place in its view (a pretrained ViT's tokens carry where they are; raw patches do not, and the
+   compactor adds no position of its own). Text = frozen word table (seed {tc['text_seed']}). torch {full['torch_version']},
+   1 thread per run, two runs at a time on the 2-core machine.
+3. `copper-probe evaluate VARIANT --rollouts 10 --perturbations` for all six, and surgery in the loop on `full`
+   (`tools/closed_loop_study.py` lists every command).
 
-| variant | trainable parameters | steps | action loss (first → last log window) | prediction loss |
-|---|---|---|---|---|
+Why the world changed for these variants: object yaws are drawn in ±30° (they were ±45°: a cube looks the same every
+quarter turn, so the old range put the grasp yaw's wrap point inside the distribution, two near-identical images asking
+for grasps 90° apart); the cameras are larger (cam_high 112×128, the two others 48×64) so that K ≥ 16. The tasks still
+depend on where the objects are (positions uniform over 26 × 20 cm).
+
+| variant | trainable parameters | files | steps | steps/s (1 thread) | action loss (first → last log window) | prediction loss |
+|---|---|---|---|---|---|---|
 """ + "\n".join(rows) + "\n"
     (ROOT / "BUILD.md").write_text(text, encoding="utf-8")
     print(f"wrote {ROOT / 'BUILD.md'}")

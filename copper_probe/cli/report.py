@@ -38,6 +38,8 @@ def register(sub: Any) -> None:
     p.add_argument("--patch-masking", action="store_true",
                    help="rerun each export's recorded checkpoint with mask regions removed (the patch-masking table)")
     p.add_argument("--device", default="cpu", help="torch device of --patch-masking (default cpu)")
+    p.add_argument("--evaluation", metavar="FILE",
+                   help="a `copper-probe evaluate --json` document: adds the closed-loop section and its plot")
     p.set_defaults(func=run)
 
 
@@ -61,6 +63,7 @@ def run(args: argparse.Namespace) -> int:
         masks=tuple(args.masks) if args.masks else None,
         patch_masking=args.patch_masking,
         device=args.device,
+        evaluation=args.evaluation,
     )
     result = build_report(args.inputs, args.out, cfg)
     print(f"report: {result['report']}")

@@ -75,7 +75,7 @@ def closed_loop_plot(doc: Mapping[str, Any], path: str | os.PathLike[str]) -> Pa
         return None
     surgery = doc.get("surgery")
     panels = 2 if surgery else 1
-    fig = Figure(figsize=(11.2, 4.0), dpi=DPI)
+    fig = Figure(figsize=(11.2, 4.6), dpi=DPI)
     FigureCanvasAgg(fig)
     axes = fig.subplots(1, panels, squeeze=False)[0]
     styles = variant_styles(list(series))
@@ -108,7 +108,8 @@ def closed_loop_plot(doc: Mapping[str, Any], path: str | os.PathLike[str]) -> Pa
         ax.set_ylim(-0.03, 1.03)
         ax.set_ylabel("success rate")
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=7, loc="lower left", framealpha=0.8)
+        # Below the axes, so no legend covers a line.
+        ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.2), ncol=3, frameon=False)
     fig.tight_layout()
     return _save(fig, Path(path))
 

@@ -126,6 +126,7 @@ class ReportConfig:
     masks: tuple[str, ...] | None = None  # mask folders, one per dataset (None: <dataset>/masks where present)
     patch_masking: bool = False  # run each export's checkpoint again for the patch-masking table
     device: str = "cpu"  # torch device of the patch masking
+    evaluation: str | None = None  # a `copper-probe evaluate --json` document: adds the closed-loop section
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "horizons", check_horizons(self.horizons))
@@ -815,6 +816,31 @@ def temporal_metrics_csv(documents: Mapping[str, Mapping[str, Any]], rep: str) -
     return "\n".join(lines) + "\n"
 
 
+def closed_loop_section(evaluation: str | os.PathLike[str], plots: Path) -> str:
+    """The report's closed-loop section from an evaluate document: tables, checks and the plot."""
+    from copper_probe.reports.closed_loop import closed_loop_checks, closed_loop_markdown, closed_loop_plot
+
+    path = Path(evaluation)
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+        doc["variants"]  # noqa: B018 - the one key every evaluate document has
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise UserInputError(f"--evaluation {path}: expected a `copper-probe evaluate --json` document ({exc})") from None
+    closed_loop_plot(doc, plots / "closed_loop.png")
+    lines = ["", "## Closed loop: success per condition", "", closed_loop_markdown(doc),
+             "![closed-loop success per condition](plots/closed_loop.png)", ""]  # fmt: skip
+    checks = closed_loop_checks(doc)
+    if checks:
+        from copper_probe.reports.trained_demo import _fmt_stats, _verdict
+
+        lines += ["| claim | difference | mean [95% CI] | verdict |", "|---|---|---|---|"]
+        for c in checks:
+            lines.append(f"| {c['claim']} | {c['difference']} (paper: {c['expect']} 0) | {_fmt_stats(c['stats'])} "
+                         f"| **{_verdict(c['stats'], c['expect'])}** |")  # fmt: skip
+        lines.append("")
+    return "\n".join(lines)
+
+
 def build_report(
     inputs: Sequence[str | os.PathLike[str]],
     out: str | os.PathLike[str],
@@ -871,6 +897,9 @@ def build_report(
         comparison["files"]["plots"] = {k: f"plots/{Path(p).name}" for k, p in plots.items()}
         write_json(comparison, tmp / COMPARISON_JSON)
         md = report_markdown(documents, comparison, extras)
+        if cfg.evaluation is not None:
+            md += closed_loop_section(cfg.evaluation, tmp / "plots")
+            plots["closed_loop"] = "plots/closed_loop.png"
         (tmp / REPORT_MD).write_text(md, encoding="utf-8")
         (tmp / REPORT_HTML).write_text(markdown_to_html(md, "copper-probe report", tmp), encoding="utf-8")
     logger.info("wrote report %s", out)

@@ -27,17 +27,13 @@ from typing import Any
 
 from copper_probe._atomic import atomic_write_text
 from copper_probe.errors import UserInputError
+from copper_probe.models.shipped import portable_path
 
 logger = logging.getLogger(__name__)
 
-VARIANT_ORDER = ("full", "no_future", "no_vision", "no_future_no_vision", "no_world")
+VARIANT_ORDER = ("full", "no_future", "no_vision", "no_future_no_vision", "no_world")  # state_only sees no image: not analysed
 DEMO_MARKER = "demo.json"
 TRAINING_SCENE_SEED = 7  # base seed of the shipped variants' training dataset (BUILD.md)
-# The nuisance probe's strength grid and folds in the demo (the report's defaults, PROTOCOL.md's 19 strengths
-# and 5 folds, cost about 10x more: most of the demo's time went to those logistic fits).
-DEMO_PROBE_ALPHAS = (1e-2, 1e-1, 1.0, 10.0, 100.0, 1e3, 1e4)
-DEMO_PROBE_FOLDS = 3
-DEMO_PROBE_MAX_ITER = 50
 
 
 def variants_root() -> Path:
@@ -185,8 +181,7 @@ def findings_markdown(checks: list[dict[str, Any]], evaluation: dict[str, Any] |
              f"{TRAINING_SCENE_SEED}). Differences are paired over the same episodes (temporal) or the same "
              "deterministic splits (geometry, probe), with Student-t 95% intervals. A claim *reproduces* only "
              "when its whole interval has the paper's sign; a negative or unresolved result is reported as such. "
-             f"(The demo's probes search {len(DEMO_PROBE_ALPHAS)} strengths with {DEMO_PROBE_FOLDS} folds; "
-             "`copper-probe report` uses PROTOCOL.md's 19 and 5.)",
+             "(The probes use PROTOCOL.md's grid: 19 strengths, 5 grouped folds.)",
              "", "| claim | difference | mean [95% CI] | verdict |", "|---|---|---|---|"]  # fmt: skip
     for c in checks:
         lines.append(f"| {c['claim']} | {c['difference']} (paper: {c['expect']} 0) | {_fmt_stats(c['stats'])} | "
@@ -202,6 +197,21 @@ def findings_markdown(checks: list[dict[str, Any]], evaluation: dict[str, Any] |
                   f"executed per chunk, at most {cfg['max_frames']} frames, scene seed {cfg['scene_seed']}).",
                   "", "```", format_table(evaluation), "```", ""]  # fmt: skip
         lines += [_acting_summary(evaluation), ""]
+        if evaluation.get("conditions") and len(evaluation["conditions"]) > 1:
+            from copper_probe.reports.closed_loop import closed_loop_checks, closed_loop_markdown
+
+            lines += ["## The paper's headline in closed loop", "",
+                      "The same rollouts (same scene seeds) with every observation the policy sees perturbed "
+                      "(PROTOCOL.md section 3's five image perturbations, by the function extraction applies) or "
+                      "the world re-rendered (every camera moved 2 cm; lights dimmed and tinted), and `full` with "
+                      "a subspace of z_t projected out in every decoded chunk (`evaluate --surgery`). Regenerate: "
+                      f"`{evaluation.get('regenerate', 'python tools/closed_loop_study.py WORK_DIR')}`.", "",
+                      closed_loop_markdown(evaluation), "![success per condition](closed_loop.png)", "",
+                      "| claim | difference | mean [95% CI] | verdict |", "|---|---|---|---|"]  # fmt: skip
+            for c in closed_loop_checks(evaluation):
+                lines.append(f"| {c['claim']} | {c['difference']} (paper: {c['expect']} 0) | "
+                             f"{_fmt_stats(c['stats'])} | **{_verdict(c['stats'], c['expect'])}** |")  # fmt: skip
+            lines.append("")
     return "\n".join(lines)
 
 
@@ -265,9 +275,11 @@ def run_demo(out: str | os.PathLike[str], cfg: DemoConfig = DemoConfig(), *, var
     next(it)
     bar.set_postfix_str("diagnostics")
     report_dir = root / "report"
-    rcfg = ReportConfig(baseline="full", seed=cfg.seed, overwrite=True, probe_alphas=DEMO_PROBE_ALPHAS,
-                        probe_cv_folds=DEMO_PROBE_FOLDS, probe_max_iter=DEMO_PROBE_MAX_ITER,
-                        patch_masking=cfg.patch_masking)  # fmt: skip
+    eval_file = Path(found["full"]).parent / "evaluation.json"
+    evaluation = json.loads(eval_file.read_text(encoding="utf-8")) if eval_file.is_file() else None
+    # PROTOCOL.md's probe grid (19 strengths, 5 folds): the demo no longer cuts it.
+    rcfg = ReportConfig(baseline="full", seed=cfg.seed, overwrite=True, patch_masking=cfg.patch_masking,
+                        evaluation=str(eval_file) if evaluation and evaluation.get("conditions") else None)  # fmt: skip
     report = build_report([str(p) for p in exports.values()], report_dir, rcfg)
     recording = None
     if cfg.recording:
@@ -281,8 +293,6 @@ def run_demo(out: str | os.PathLike[str], cfg: DemoConfig = DemoConfig(), *, var
                  for label, docs in report["documents"].items()}  # fmt: skip
     focus = json.loads(Path(report["focus"]).read_text(encoding="utf-8")) if report.get("focus") else None
     checks = paper_orderings(comparison, documents, focus)
-    eval_file = Path(found["full"]).parent / "evaluation.json"
-    evaluation = json.loads(eval_file.read_text(encoding="utf-8")) if eval_file.is_file() else None
     training = json.loads((found["full"] / "training.json").read_text(encoding="utf-8"))
     summary = {
         "status": "complete",
@@ -291,7 +301,7 @@ def run_demo(out: str | os.PathLike[str], cfg: DemoConfig = DemoConfig(), *, var
         "episodes": len(sim_summary["episodes"]),
         "expert_successes": sum(e["expert_success"] for e in sim_summary["episodes"]),
         "training": f"{training['train_config']['steps']} steps each, {training['parameters']:,} trainable parameters",
-        "variants": {n: str(p) for n, p in found.items()},
+        "variants": {n: portable_path(p) for n, p in found.items()},
         "dataset": str(ds),
         "exports": {n: str(p) for n, p in exports.items()},
         "report": report["report"],
@@ -300,6 +310,10 @@ def run_demo(out: str | os.PathLike[str], cfg: DemoConfig = DemoConfig(), *, var
         "orderings": checks,
     }
     findings = root / "FINDINGS.md"
+    if evaluation is not None and evaluation.get("conditions"):
+        from copper_probe.reports.closed_loop import closed_loop_plot
+
+        closed_loop_plot(evaluation, root / "closed_loop.png")
     atomic_write_text(findings, findings_markdown(checks, evaluation, summary))
     summary["findings"] = str(findings)
     atomic_write_text(root / DEMO_MARKER, json.dumps(summary, indent=2, sort_keys=True) + "\n")

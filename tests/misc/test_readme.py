@@ -138,3 +138,13 @@ def test_every_readme_command_exits_0(tmp_path):
     _make_inputs(work)
     for number, command in commands:
         _run(command, work, env, number)
+
+
+def test_ci_installs_what_the_readme_says_a_fresh_machine_needs():
+    """The README's install-and-test line is what .ci/run runs."""
+    text = README.read_text(encoding="utf-8")
+    line = next(ln for ln in text.splitlines() if "pip install" in ln and "pytest" in ln)
+    ci = (ROOT / ".ci" / "run").read_text(encoding="utf-8")
+    for part in (p.strip() for p in line.split("&&")):
+        command = part.removeprefix("python -m ")
+        assert command.replace("pip install ", "pip install -q ") in ci or command in ci, (part, ci)
