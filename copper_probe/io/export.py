@@ -26,6 +26,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import re
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -159,24 +160,93 @@ def write_export(
 
 
 def read_manifest(root: str | os.PathLike[str]) -> dict[str, Any]:
-    """The validated ``manifest.json`` of a complete export."""
+    """The validated ``manifest.json`` of a complete export.
+
+    The manifest is untrusted input: its structure is checked (an object whose ``shards``
+    is a non-empty list of objects with a string ``file`` and a 64-hex ``sha256``) and
+    every shard's ``file`` must resolve, symlinks included, to a file inside the
+    export's own ``shards/`` folder, so a manifest can never make the toolkit open
+    (or reveal the hash of) a file outside its export.
+    """
     root = Path(root)
     path = root / MANIFEST
-    if not path.exists():
+    try:
+        exists = path.exists()
+        is_file = path.is_file()
+    except OSError as exc:  # e.g. a symlink loop
+        raise UserInputError(f"{path} cannot be read ({exc.strerror or exc}); rerun the extraction") from None
+    if not exists:
         raise UserInputError(
             f"{root} is not a complete export (no {MANIFEST}): the extraction that writes it did not "
             "finish; rerun it with the same arguments to resume"
         )
+    if not is_file:
+        raise UserInputError(f"{path} is not a file; an export's {MANIFEST} is the JSON file extraction writes last")
     try:
-        manifest = json.loads(path.read_text())
+        manifest = json.loads(path.read_text(encoding="utf-8"))
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise UserInputError(f"{path} is not valid JSON ({exc}); rerun the extraction") from exc
+        raise UserInputError(f"{path} is not valid JSON ({exc}); rerun the extraction") from None
+    except RecursionError:
+        raise UserInputError(f"{path} nests JSON too deeply to be a manifest; rerun the extraction") from None
+    except OSError as exc:
+        raise UserInputError(f"{path} cannot be read ({exc.strerror or exc}); rerun the extraction") from None
+    if not isinstance(manifest, dict):
+        raise UserInputError(f"{path}: expected a JSON object, got {type(manifest).__name__}; rerun the extraction")
     if manifest.get("format") != EXPORT_FORMAT or manifest.get("format_version") != EXPORT_FORMAT_VERSION:
         raise UserInputError(
             f"{path}: expected format {EXPORT_FORMAT} version {EXPORT_FORMAT_VERSION}, got "
             f"{manifest.get('format')!r} version {manifest.get('format_version')!r}"
         )
+    shards = manifest.get("shards")
+    if not isinstance(shards, list) or not shards:
+        raise UserInputError(f"{path}: 'shards' must be a non-empty list of shard entries, got {_kind(shards)}")
+    for i, entry in enumerate(shards):
+        if not isinstance(entry, dict):
+            raise UserInputError(f"{path}: shard entry {i} must be an object, got {_kind(entry)}")
+        for key, ok in (("file", isinstance(entry.get("file"), str) and entry.get("file")),
+                        ("sha256", isinstance(entry.get("sha256"), str) and _HEX64.fullmatch(entry["sha256"] or ""))):
+            if not ok:
+                raise UserInputError(
+                    f"{path}: shard entry {i} needs {key!r} ({'a relative path under shards/' if key == 'file' else '64 hex digits'}), "
+                    f"got {_kind(entry.get(key))}; rerun the extraction"
+                )  # fmt: skip
+        for key in ("rows", "episodes"):
+            if key in entry and (isinstance(entry[key], bool) or not isinstance(entry[key], (int, list))):
+                raise UserInputError(f"{path}: shard entry {i} field {key!r} has the wrong type ({_kind(entry[key])})")
+        shard_path(root, entry)
+    for key in ("variant",):
+        if manifest.get(key) is not None and not isinstance(manifest[key], str):
+            raise UserInputError(f"{path}: {key!r} must be a string or null, got {_kind(manifest[key])}")
+    names = manifest.get("perturbation_names", [])
+    if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
+        raise UserInputError(f"{path}: 'perturbation_names' must be a list of strings, got {_kind(names)}")
+    if not isinstance(manifest.get("provenance", {}), dict):
+        raise UserInputError(f"{path}: 'provenance' must be an object, got {_kind(manifest.get('provenance'))}")
     return manifest
+
+
+_HEX64 = re.compile(r"[0-9a-f]{64}")
+
+
+def _kind(value: Any) -> str:
+    return "nothing" if value is None else f"{type(value).__name__} {str(value)[:40]!r}"
+
+
+def shard_path(root: str | os.PathLike[str], entry: dict[str, Any]) -> Path:
+    """The file of a manifest's shard entry, which must lie inside ``root/shards/`` (symlinks resolved)."""
+    root = Path(root)
+    name = str(entry.get("file"))
+    base = (root / "shards").resolve()
+    try:
+        target = (root / name).resolve()
+    except (OSError, RuntimeError) as exc:  # symlink loops
+        raise UserInputError(f"{root}: shard {name!r} cannot be resolved ({exc}); rerun the extraction") from None
+    if Path(name).is_absolute() or base not in target.parents:
+        raise UserInputError(
+            f"{root}: shard {name!r} lies outside the export's shards/ folder; a manifest may only name files "
+            "under shards/ (rerun the extraction)"
+        )
+    return root / name
 
 
 def export_sha256(root: str | os.PathLike[str]) -> str:
@@ -200,7 +270,7 @@ def load_export(root: str | os.PathLike[str], *, verify: bool = True) -> Represe
     names: str | None = None
     variant = manifest.get("variant")
     for entry in manifest["shards"]:
-        path = root / entry["file"]
+        path = shard_path(root, entry)
         if not path.is_file():
             raise UserInputError(f"{root}: shard {entry['file']} listed in {MANIFEST} is missing; rerun the extraction")
         if verify and file_sha256(path) != entry["sha256"]:
