@@ -16,6 +16,7 @@ that encoder explicitly; a path names the V-JEPA 2.1 file.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import logging
 import math
 import os
@@ -434,8 +435,42 @@ def _dataset_record(ds: Any) -> dict[str, Any]:
     from copper_probe.io.features import file_sha256
 
     info = Path(ds.root) / "meta" / "info.json"
-    return {"path": str(ds.root), "info_sha256": file_sha256(info), "fps": ds.fps,
-            "episodes_total": len(ds.episodes)}  # fmt: skip
+    return {"path": str(ds.root), "info_sha256": file_sha256(info), "files_sha256": dataset_files_sha256(ds.root),
+            "fps": ds.fps, "episodes_total": len(ds.episodes)}  # fmt: skip
+
+
+VIDEO_HASH_SPAN = 1 << 20  # bytes hashed at each end of a video file
+
+
+def dataset_files_sha256(root: str | os.PathLike[str]) -> str:
+    """What the exported numbers depend on, as one SHA-256 (the export cache and resume key on it).
+
+    Over the sorted relative paths of every file under ``meta/``, ``data/`` and ``videos/``:
+    the path and size of each, the full content of every file under ``meta/`` and ``data/``
+    (the parquet tables hold states, actions, indices and PNG frames), and for videos the
+    first and last MiB (container headers, the index and the first and last frames'
+    packets). Not covered: a re-encoded video of exactly the same size whose first and
+    last MiB are unchanged; modification times are left out so a copy of a dataset keeps
+    its identity.
+    """
+    h = hashlib.sha256()
+    base = Path(root)
+    for top in ("meta", "data", "videos"):
+        folder = base / top
+        if not folder.is_dir():
+            continue
+        for path in sorted(p for p in folder.rglob("*") if p.is_file()):
+            size = path.stat().st_size
+            h.update(f"{path.relative_to(base).as_posix()}\0{size}\0".encode())
+            with open(path, "rb") as fh:
+                if top != "videos" or size <= 2 * VIDEO_HASH_SPAN:
+                    for block in iter(lambda fh=fh: fh.read(1 << 20), b""):
+                        h.update(block)
+                else:
+                    h.update(fh.read(VIDEO_HASH_SPAN))
+                    fh.seek(size - VIDEO_HASH_SPAN)
+                    h.update(fh.read(VIDEO_HASH_SPAN))
+    return h.hexdigest()
 
 
 def _layout(cfg: Any, cameras: list[list[str]], opts: ExtractOptions) -> dict[str, Any]:
