@@ -88,6 +88,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         if not getattr(args, "func", None):
             parser.print_help(sys.stderr)
             return 2
+        if isinstance(getattr(args, "device", None), str) and args.command != "doctor":
+            # doctor reports an unusable device as one of its checks; every other command stops here.
+            from copper_probe._device import check_device
+
+            check_device(args.device)
         for name in CHECKPOINT_ARGS:
             if getattr(args, name, None) is not None:
                 setattr(args, name, _shipped_or_given(getattr(args, name)))
