@@ -26,6 +26,16 @@ VARIANT_FLAGS: dict[str, tuple[bool, bool, bool]] = {
     "no_world": (False, False, True),
 }
 VIEW_LAYOUTS = ("horizontal", "tshape")
+# Limits on the sizes an (untrusted) config may ask for, checked before anything is built.
+DEFAULT_SIZE_LIMIT = 65_536
+SIZE_LIMITS: dict[str, int] = {"num_layers": 256, "compact_depth": 256, "num_heads": 1024, "compact_heads": 1024,
+                               "text_max_tokens": 4096, "sampler_tokens": 4096, "future_blocks": 1024,
+                               "action_per_frame": 1024, "future_pool_size": 1024, "world_frames": 64,
+                               "flow_steps": 10_000, "compact_mlp_ratio": 64, "band_rows": 1024, "band_cols": 1024,
+                               "action_dim": 4096, "proprio_dim": 4096, "image_patch_size": 1024}  # fmt: skip
+MAX_VIEW_SIDE = 8192
+MAX_VIEWS = 16
+MAX_PATCHES = 65_536
 WORLD_ENCODERS = ("vjepa2_1", "pixels", "module")
 _RELEASED_LAYOUTS = {"horizontal": "horizontal", "robotwin_tshape": "tshape"}
 
@@ -59,9 +69,14 @@ class DinoConfig:
     layer_norm_eps: float = 1e-6  # LayerNorm epsilon of the released encoder
 
     def __post_init__(self) -> None:
-        for name in ("hidden_size", "num_layers", "num_heads", "patch_size", "image_size", "mlp_ratio"):
-            if getattr(self, name) <= 0:
-                raise ValueError(f"DinoConfig.{name}={getattr(self, name)} must be positive")
+        limits = {"hidden_size": 65_536, "num_layers": 256, "num_heads": 1024, "patch_size": 1024, "image_size": 8192,
+                  "mlp_ratio": 64}  # fmt: skip
+        for name, limit in limits.items():
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or not 0 < value <= limit:
+                raise ValueError(f"DinoConfig.{name}={value!r} must be an integer from 1 to {limit}")
+        if not isinstance(self.num_registers, int) or not 0 <= self.num_registers <= 1024:
+            raise ValueError(f"DinoConfig.num_registers={self.num_registers!r} must be an integer from 0 to 1024")
         if self.hidden_size % self.num_heads:
             raise ValueError(
                 f"DinoConfig.hidden_size={self.hidden_size} is not divisible by num_heads={self.num_heads}"
@@ -152,8 +167,28 @@ class PolicyConfig:
             "band_rows", "band_cols", "sampler_coord_hidden", "sampler_coord_embed_hidden", "flow_steps",
         )  # fmt: skip
         for name in positive:
-            if getattr(self, name) <= 0:
-                raise ValueError(f"PolicyConfig.{name}={getattr(self, name)} must be positive")
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
+                raise ValueError(f"PolicyConfig.{name}={value!r} must be a positive integer")
+            # An untrusted config must not make the toolkit build something absurd: sizes are
+            # bounded far above the released models (widths 4096, 30 layers, 256 x 320 views).
+            if value > SIZE_LIMITS.get(name, DEFAULT_SIZE_LIMIT):
+                raise ValueError(
+                    f"PolicyConfig.{name}={value} exceeds the limit {SIZE_LIMITS.get(name, DEFAULT_SIZE_LIMIT)}; "
+                    "this is not a model the toolkit can build (check the config)"
+                )
+        for v in self.views:
+            if not all(isinstance(x, int) and not isinstance(x, bool) and 0 < x <= MAX_VIEW_SIDE for x in (v.height, v.width)):
+                raise ValueError(
+                    f"PolicyConfig: view {v.key!r} is {v.height!r}x{v.width!r}; sides must be integers from 1 to "
+                    f"{MAX_VIEW_SIDE} pixels"
+                )
+        patches = sum((v.height // self.image_patch_size) * (v.width // self.image_patch_size) for v in self.views)
+        if patches > MAX_PATCHES or len(self.views) > MAX_VIEWS:
+            raise ValueError(
+                f"PolicyConfig: {len(self.views)} views with {patches} patches in all exceed the limits "
+                f"({MAX_VIEWS} views, {MAX_PATCHES} patches); check the config's image sizes"
+            )
         if self.compact_heads * self.compact_head_dim != self.compact_dim:
             raise ValueError(
                 f"PolicyConfig: compact_heads*compact_head_dim={self.compact_heads * self.compact_head_dim} "
