@@ -160,18 +160,24 @@ def check_text(checkpoint: str | os.PathLike[str], cfg: Any, opts: DoctorOptions
     from copper_probe.models.pretrained import find_encoders
     from copper_probe.models.text_encoder import PrecomputedTextEmbeddings, TextEncoderConfig
 
-    if opts.text_embeddings is not None:
+    from copper_probe.models.text_encoder import TEXT_EMBEDDINGS_FILE
+
+    embeddings = opts.text_embeddings
+    beside = Path(checkpoint) / TEXT_EMBEDDINGS_FILE
+    if embeddings is None and opts.text_encoder is None and Path(checkpoint).is_dir() and beside.is_file():
+        embeddings = str(beside)  # the checkpoint's own, as extraction uses them
+    if embeddings is not None:
         overflow = "truncate" if cfg.preset.endswith("libero") else "error"
         try:
             tcfg = TextEncoderConfig(max_length=cfg.text_max_tokens, overflow=overflow, embed_dim=cfg.text_dim)
-            pre = PrecomputedTextEmbeddings(opts.text_embeddings, tcfg)
+            pre = PrecomputedTextEmbeddings(embeddings, tcfg)
             if instructions:
                 pre.encode(sorted(set(instructions)))
         except _CAUGHT as exc:
             return Check("text encoder", "error", _first_line(exc))
         held = (f"holds all {len(set(instructions))} instructions of the dataset" if instructions
                 else f"holds {len(pre.texts)} instructions (pass --dataset to check they cover its tasks)")  # fmt: skip
-        return Check("text encoder", "ok", f"precomputed embeddings {opts.text_embeddings} {held}")
+        return Check("text encoder", "ok", f"precomputed embeddings {embeddings} {held}")
     try:
         files = find_encoders(checkpoint, text_encoder=opts.text_encoder, need_world=False).text_encoder
     except _CAUGHT as exc:

@@ -219,10 +219,17 @@ def _acting_summary(evaluation: dict[str, Any]) -> str:
     """One honest sentence on whether the variants act, from the evaluation's numbers."""
     rows = evaluation["variants"]
     rates = {n: v["closed_loop"]["rate"] for n, v in rows.items() if "closed_loop" in v}
-    below = [n for n, v in rows.items()
-             if v["chunk_error"]["policy"]["mean"] < min(v["chunk_error"]["mean"]["mean"], v["chunk_error"]["hold_state"]["mean"])]
-    text = (f"Open loop, {len(below)} of {len(rows)} variants decode held-out chunks with less error than both "
+    below = [n for n, v in rows.items() if "chunk_error" in v
+             and v["chunk_error"]["policy"]["mean"] < min(v["chunk_error"]["mean"]["mean"], v["chunk_error"]["hold_state"]["mean"])]
+    scored = sum("chunk_error" in v for v in rows.values())
+    text = (f"Open loop, {len(below)} of {scored} policies decode held-out chunks with less error than both "
             "references. ")  # fmt: skip
+    if "state_only" in rates and "full" in rates:
+        text += (f"The state-only reference (no image) completes {rates['state_only']:.0%} of its rollouts, "
+                 f"`full` {rates['full']:.0%}: " + ("the tasks need vision, and `full` uses it. "
+                 if rates["full"] - rates["state_only"] >= 0.3 else "`full` is not clearly above what the state "
+                 "alone allows. "))  # fmt: skip
+        rates = {n: r for n, r in rates.items() if n != "state_only"}
     if rates:
         best = max(rates.values())
         text += (f"Closed loop, the best variant completes {best:.0%} of its rollouts"

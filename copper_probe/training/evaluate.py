@@ -201,6 +201,19 @@ def chunk_error(runner: PolicyRunner, dataset: str | Path | None, ecfg: EvalConf
             **{k: {**_ci(v), "per_episode": v} for k, v in per_ep.items()}}  # fmt: skip
 
 
+def remade_dataset(runner: PolicyRunner) -> Path:
+    """The checkpoint's training dataset remade from its recipe in the cache (reused when its fingerprint holds)."""
+    from copper_probe.data.sim.recipe import dataset_fingerprint, regenerate
+    from copper_probe.extractors.cache import cache_root
+
+    record = runner.record["dataset"]
+    out = cache_root() / "datasets" / str(record["fingerprint"])[:16]
+    if (out / "simulation.json").is_file() and dataset_fingerprint(out) == record["fingerprint"]:
+        return out
+    logger.info("remaking the training dataset of %s in %s", runner.path, out)
+    return regenerate(record, out)
+
+
 def heldout_episodes(runner: PolicyRunner, dataset: str | Path | None) -> Any:
     """Yield (instruction, length, {model camera key: uint8 [T, H, W, 3]}, state [T, P], action [T, A])
     for each held-out episode, from ``dataset`` or remade from the training record's recipe."""
@@ -208,6 +221,12 @@ def heldout_episodes(runner: PolicyRunner, dataset: str | Path | None) -> Any:
     from copper_probe.data.lerobot import open_dataset
 
     held = runner.record["heldout_episodes"]
+    record = runner.record.get("dataset") or {}
+    recipe = record.get("recipe")
+    if dataset is None and recipe and (recipe.get("storage") or {}).get("video"):
+        # Video frames are not reproduced by re-rendering one episode: remake the whole dataset (deterministic
+        # on one machine) into the cache, keyed by its fingerprint, and check the fingerprint.
+        dataset = remade_dataset(runner)
     if dataset is not None:
         ds = open_dataset(dataset)
         keys = map_cameras(list(ds.cameras), [v.key for v in runner.cfg.views])
@@ -221,8 +240,6 @@ def heldout_episodes(runner: PolicyRunner, dataset: str | Path | None) -> Any:
     from copper_probe.data.sim.generate import episode_seed, simulate_episode
     from copper_probe.training.trainer import content_sha256
 
-    record = runner.record.get("dataset") or {}
-    recipe = record.get("recipe")
     expected = record.get("heldout_sha256") or {}
     if not recipe or not expected:
         raise UserInputError(
@@ -230,11 +247,6 @@ def heldout_episodes(runner: PolicyRunner, dataset: str | Path | None) -> Any:
             "remade; pass the dataset with --dataset DS, or --closed-loop-only"
         )
     sim = recipe["simulate"]
-    if (recipe.get("storage") or {}).get("video"):
-        raise UserInputError(
-            f"{runner.path} was trained on video-encoded frames, which a re-simulation does not reproduce bit for "
-            f"bit; make the dataset with `{recipe['command']}` and pass it with --dataset, or --closed-loop-only"
-        )
     sizes = {c: (h, w) for c, h, w in sim.get("image_sizes") or ()}
     for e in held:
         task = sim["tasks"][e // sim["episodes_per_task"]]

@@ -79,7 +79,7 @@ def test_the_readme_has_no_placeholders_left():
 def _make_inputs(work: Path) -> None:
     """The tiny inputs the README's commands name."""
     sys.path.insert(0, str(ROOT / "tests" / "models"))
-    from copper_ckpt_helpers import write_reference, write_tiny_released
+    from copper_ckpt_helpers import write_reference
 
     from copper_probe.data.sim.generate import SimulateConfig, write_simulated_dataset
     from copper_probe.io.features import save_feature_file
@@ -93,8 +93,13 @@ def _make_inputs(work: Path) -> None:
     for name, seed in (("DS", 0), ("DS2", 1)):
         write_simulated_dataset(work / name, SimulateConfig(("lift_cube", "touch_green"), 3, seed=seed, frames=36,
                                                             image_sizes=sizes, masks=True), progress=False)  # fmt: skip
+    # The released policy.pt stand-in: a tiny model written in the release's payload layout by
+    # `copper-probe convert` (which carries the tiny config, so every command reads it as it is).
+    from copper_probe.cli import main as cli
+
     (work / "robotwin").mkdir()
-    write_tiny_released(work / "robotwin" / "policy.pt", "tiny-robotwin")
+    assert cli(["init", "--preset", "tiny-robotwin", str(work / ".tiny"), "--seed", "1"]) == 0
+    assert cli(["convert", str(work / ".tiny"), str(work / "robotwin" / "policy.pt")]) == 0
     write_reference(work / "Copper-Policy")
 
 
@@ -119,9 +124,14 @@ def _run(command: str, work: Path, env: dict[str, str], number: int) -> None:
                 break
         assert any(SERVING.search(s) for s in seen), f"README line {number}: {command} never served:\n{''.join(seen)}"
         time.sleep(2)
-        proc.send_signal(signal.SIGINT)
+        # Ctrl-C for the explorer, SIGTERM (what a service manager sends) for the rerun server: both stop cleanly.
+        sig = signal.SIGTERM if "--serve" in args else signal.SIGINT
+        proc.send_signal(sig)
         code = proc.wait(timeout=60)
-        assert code == 0, f"README line {number}: {command} exited {code} on Ctrl-C:\n{''.join(seen)}"
+        assert code == 0, f"README line {number}: {command} exited {code} on {sig.name}:\n{''.join(seen)}"
+        time.sleep(1)
+        with pytest.raises(ProcessLookupError):
+            os.killpg(proc.pid, 0)  # nothing it started (the rerun server) is left running
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
