@@ -12,7 +12,7 @@ Runs, with the toolkit's own commands (each printed before it runs):
 
 then writes ``copper_probe/assets/variants/evaluation.json`` (the evaluation, plus
 ``surgery`` with one closed-loop result per mode and the bases' provenance) and the
-plot ``closed_loop.png`` beside it (success against condition, one line per variant).
+plot ``reports/demo/closed_loop.png`` (success against condition, one line per variant).
 
 Usage: python tools/closed_loop_study.py WORK_DIR [--rollouts 10] [--jobs 2]
 Deterministic: the same inputs give the same JSON. Each step is skipped when its output exists.
@@ -117,8 +117,9 @@ def main() -> int:
     target.write_text(json.dumps(merged, indent=2, sort_keys=True) + "\n")
     from copper_probe.reports.closed_loop import closed_loop_plot
 
-    closed_loop_plot(merged, target.with_name("closed_loop.png"))
-    print(f"wrote {target} and {target.with_name('closed_loop.png')}")
+    plot = ROOT / "reports" / "demo" / "closed_loop.png" if a.out is None else target.with_name("closed_loop.png")
+    closed_loop_plot(merged, plot)
+    print(f"wrote {target} and {plot}")
     return 0
 
 

@@ -86,8 +86,8 @@ def closed_loop_plot(doc: Mapping[str, Any], path: str | os.PathLike[str]) -> Pa
         for c in conds:
             r = _per_condition(cl, c)
             ys.append(float("nan") if r is None else r["rate"])
-            lo.append(0.0 if r is None else r["rate"] - r["rate_ci95"][0])
-            hi.append(0.0 if r is None else r["rate_ci95"][1] - r["rate"])
+            lo.append(0.0 if r is None else max(r["rate"] - r["rate_ci95"][0], 0.0))
+            hi.append(0.0 if r is None else max(r["rate_ci95"][1] - r["rate"], 0.0))
         ax.errorbar([i + offset for i in x], ys, yerr=[lo, hi], label=name, capsize=2, linewidth=1.4,
                     markersize=4, **style)  # fmt: skip
 

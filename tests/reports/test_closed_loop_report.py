@@ -1,0 +1,85 @@
+"""The closed-loop study rendered: paired drops and surgery checks with known answers, tables, plot."""
+
+from __future__ import annotations
+
+import pytest
+
+from copper_probe.reports.closed_loop import closed_loop_checks, closed_loop_markdown, closed_loop_plot
+from copper_probe.reports.trained_demo import _verdict
+from copper_probe.training.evaluate import wilson_interval
+
+TASKS = ("lift_cube", "touch_green")
+SEEDS = (11, 12, 13)
+CONDS = ("clean", "blur", "relit")
+
+
+def _loop(outcome) -> dict:
+    """A closed_loop result where outcome(cond, task, seed) -> bool."""
+    conds = {}
+    for c in CONDS:
+        tasks = {t: {"runs": [{"seed": s, "success": bool(outcome(c, t, s)), "frames": 10, "chunks": 2} for s in SEEDS]}
+                 for t in TASKS}  # fmt: skip
+        for t in tasks.values():
+            t["successes"] = sum(r["success"] for r in t["runs"])
+            t["rollouts"] = len(t["runs"])
+            t["rate"] = t["successes"] / t["rollouts"]
+        wins = sum(t["successes"] for t in tasks.values())
+        conds[c] = {"tasks": tasks, "successes": wins, "rollouts": 6, "rate": wins / 6,
+                    "rate_ci95": wilson_interval(wins, 6)}  # fmt: skip
+        if c != "clean":
+            conds[c]["drop_from_clean"] = {"mean": 0.0, "ci95": None, "n": 6}
+    return {**conds["clean"], "conditions": conds}
+
+
+def _doc(full, no_future, surgery=None) -> dict:
+    doc = {"conditions": list(CONDS), "variants": {"full": {"closed_loop": _loop(full), "steps": 1},
+                                                   "no_future": {"closed_loop": _loop(no_future), "steps": 1}}}  # fmt: skip
+    if surgery:
+        doc["surgery"] = {"variant": "full", "rank": 8, "bases": {"fitted_on": "test"},
+                          **{m: _loop(f) for m, f in surgery.items()}}  # fmt: skip
+    return doc
+
+
+def test_robust_full_against_fragile_no_future_reproduces():
+    doc = _doc(lambda c, t, s: True, lambda c, t, s: c == "clean",
+               {"none": lambda c, t, s: True, "nuisance": lambda c, t, s: True, "random": lambda c, t, s: c == "clean",
+                "temporal": lambda c, t, s: False})  # fmt: skip
+    checks = closed_loop_checks(doc)
+    assert [c["difference"] for c in checks] == ["drop(no_future) − drop(full)",
+                                                 "success(nuisance removed) − success(random removed)",
+                                                 "success(nuisance removed) − success(temporal removed)"]
+    robust, surgery, temporal = checks
+    assert robust["stats"]["mean"] == 1.0 and robust["stats"]["n"] == 2 * len(TASKS) * len(SEEDS)
+    assert _verdict(robust["stats"], robust["expect"]) == "reproduces"
+    assert surgery["stats"]["mean"] == 1.0 and _verdict(surgery["stats"], ">") == "reproduces"
+    assert temporal["stats"]["mean"] == 1.0 and temporal["stats"]["n"] == 3 * len(TASKS) * len(SEEDS)
+
+
+def test_the_opposite_and_the_unresolved():
+    opposite = closed_loop_checks(_doc(lambda c, t, s: c == "clean", lambda c, t, s: True))[0]
+    assert opposite["stats"]["mean"] == -1.0 and _verdict(opposite["stats"], ">") == "opposite"
+    nothing = closed_loop_checks(_doc(lambda c, t, s: False, lambda c, t, s: False))[0]
+    assert nothing["stats"]["mean"] == 0.0
+    assert _verdict(nothing["stats"], ">").startswith("not resolved")
+
+
+def test_tables_and_plot(tmp_path):
+    doc = _doc(lambda c, t, s: s != 13, lambda c, t, s: c == "clean",
+               {"none": lambda c, t, s: True, "nuisance": lambda c, t, s: True, "random": lambda c, t, s: False})
+    md = closed_loop_markdown(doc)
+    assert "| `full` | 4/6 (0.67 [" in md and "| nuisance |" in md and "| random |" in md
+    assert "drop +0.00" in md
+    png = closed_loop_plot(doc, tmp_path / "cl.png")
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    again = closed_loop_plot(doc, tmp_path / "cl2.png")
+    assert png.read_bytes() == again.read_bytes()
+
+
+def test_report_section_rejects_a_non_evaluation(tmp_path):
+    from copper_probe.errors import UserInputError
+    from copper_probe.reports.report import closed_loop_section
+
+    bad = tmp_path / "x.json"
+    bad.write_text("[]")
+    with pytest.raises(UserInputError, match="expected a `copper-probe evaluate --json` document"):
+        closed_loop_section(bad, tmp_path)
