@@ -56,7 +56,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="export episode ids, e.g. '3,7' (default: every episode with attention)",
     )
     p.add_argument("--out", type=Path, required=True, help="the recording to write (FILE.rrd)")
-    p.add_argument("--compare", type=Path, default=None, help="a second export or checkpoint drawn beside the first")
+    p.add_argument("--compare", type=Path, action="append", default=None, metavar="EXPORT",
+                   help="another export or checkpoint drawn beside the first (repeatable: every variant of a study)")
     steps = p.add_mutually_exclusive_group()
     steps.add_argument("--all-steps", action="store_true", help="draw every frame with attention (default: six)")
     steps.add_argument("--steps", type=int, default=6, help="evenly spaced steps per episode (default: 6)")
@@ -130,8 +131,8 @@ def run_attention(args: argparse.Namespace) -> int:
         check_port_free(args.bind, args.port)
         check_port_free(args.bind, args.grpc_port)
     sources = [_attention_source(args.source, args)]
-    if args.compare is not None:
-        sources.append(_attention_source(args.compare, args))
+    for other in args.compare or ():
+        sources.append(_attention_source(other, args))
     episodes = args.episodes
     if episodes is None:
         episodes = [e for e in sources[0].episodes if sources[0].attention_frames(e)]

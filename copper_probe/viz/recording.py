@@ -92,6 +92,8 @@ logger = logging.getLogger(__name__)
 
 APPLICATION_ID = "copper-probe-attention"
 MAP_KINDS = ("attention_z", "attention_v")  # entity names of m^Z and m^V
+MAP_TITLES = {"attention_z": "m^Z", "attention_v": "m^V"}  # how the viewer's panels name them
+MAX_SOURCES = 8  # exports side by side in one recording
 _CMAPS = {"attention_z": CMAP_Z, "attention_v": CMAP_V}
 
 
@@ -327,6 +329,11 @@ def _view_tree(views: Sequence[Any], layout: ViewLayout, name: str) -> Any:
     return rrb.Horizontal(*views, name=name)
 
 
+def _short_view(view: str) -> str:
+    """A camera name short enough for a tile: cam_left_wrist -> left wrist, cam_high -> high."""
+    return view.removeprefix("observation.images.").removeprefix("cam_").replace("_image", "").replace("_", " ")
+
+
 def build_blueprint(layout: ViewLayout, sources: Sequence[str], episodes: Sequence[int], masks: bool = False) -> Any:
     """One tab per episode: per source a column with the m^Z and m^V figures, then the scalars and text.
 
@@ -350,8 +357,9 @@ def build_blueprint(layout: ViewLayout, sources: Sequence[str], episodes: Sequen
                         contents.append("$origin/attention_v/points")
                     if masks:
                         contents.append(f"/{base}/camera/{view}/mask")
-                    views.append(rrb.Spatial2DView(origin=origin, contents=contents, name=f"{src} {view} {kind}"))
-                kinds.append(_view_tree(views, layout, f"{src} {kind}"))
+                    title = f"{MAP_TITLES[kind]} {_short_view(view)}" + (f" · {src}" if len(sources) > 1 else "")
+                    views.append(rrb.Spatial2DView(origin=origin, contents=contents, name=title))
+                kinds.append(_view_tree(views, layout, f"{src} {MAP_TITLES[kind]}"))
             columns.append(rrb.Vertical(*kinds, name=src))
         plots = [
             rrb.TimeSeriesView(origin=f"{base}/action", name="action"),
@@ -517,8 +525,10 @@ def write_attention_recording(
 
     from copper_probe.data.lerobot import open_dataset
 
-    if not 1 <= len(sources) <= 2:
-        raise UserInputError(f"expected one export (or two with --compare), got {len(sources)}")
+    if not 1 <= len(sources) <= MAX_SOURCES:
+        raise UserInputError(
+            f"expected one export and up to {MAX_SOURCES - 1} more with --compare, got {len(sources)}"
+        )
     out = Path(out)
     check_writable(out)
     layout = sources[0].require_layout()
@@ -530,7 +540,8 @@ def write_attention_recording(
                 f"{layout.to_dict()}; compare exports of one dataset and model layout"
             )
     names = [s.name for s in sources]
-    if len(names) == 2 and names[0] == names[1]:
+    if len(set(names)) != len(names):
+        # Same variant name twice: number every source so each has its own entities.
         names = [f"{n}_{i + 1}" for i, n in enumerate(names)]
     plan = {e: _steps_for(sources, e, cfg.steps) for e in cfg.episodes}
     roots = tuple(Path(d) for d in datasets) if datasets else sources[0].datasets

@@ -84,14 +84,34 @@ def test_demo_config_and_variant_errors(tmp_path):
 def test_the_shipped_variants_are_complete():
     import json
 
+    from copper_probe.models.config import PolicyConfig
+    from copper_probe.models.shipped import variants_root
+
     found = shipped_variants()
     assert list(found) == ["full", "no_future", "no_vision", "no_future_no_vision", "no_world"]
-    for name, path in found.items():
+    recipes = set()
+    for name in (*found, "state_only"):
+        path = variants_root() / name
         rec = json.loads((path / "training.json").read_text())
         assert rec["complete"] and rec["train_config"]["variant"] == name
-        cfg = json.loads((path / "config.json").read_text())["config"]
-        assert cfg["variant"] == name and not cfg["untrained"]
-        assert (path / "model.safetensors").stat().st_size < 4 * 2**20
+        raw = json.loads((path / "config.json").read_text())["config"]
+        assert raw["variant"] == name and not raw["untrained"] and raw.get("dataset_path") is None
+        cfg = PolicyConfig.from_dict(raw)
+        # A space where rank 8 means something: d >= 64 and K >= 16 (random overlap at rank 8 <= 1/8).
+        assert cfg.compact_dim >= 64 and (cfg.num_queries >= 16 or not cfg.use_world)
+        assert (path / "model.safetensors").stat().st_size < 8 * 2**20
+        # The training dataset is named by its recipe and fingerprint, never by a path.
+        assert rec["dataset"]["recipe"]["command"].startswith("copper-probe simulate ")
+        assert len(rec["dataset"]["fingerprint"]) == 64 and "path" not in rec["dataset"]
+        assert set(rec["dataset"]["heldout_sha256"]) == {str(e) for e in rec["heldout_episodes"]}
+        recipes.add(json.dumps(rec["dataset"]["recipe"], sort_keys=True))
+        same = {k: v for k, v in rec["train_config"].items() if k not in ("variant", "steps")}
+        recipes.add(json.dumps(same, sort_keys=True))
+    assert len(recipes) == 2  # one dataset recipe and one training recipe for every variant
+    evaluation = json.loads((variants_root() / "evaluation.json").read_text())
+    assert set(evaluation["variants"]) == {*found, "state_only"}
+    assert evaluation["conditions"][0] == "clean" and len(evaluation["conditions"]) == 8
+    assert {"none", "nuisance", "temporal", "random"} <= set(evaluation["surgery"])
 
 
 @pytest.mark.slow
@@ -115,9 +135,11 @@ def test_demo_on_the_shipped_variants_end_to_end(tmp_path, capsys):
     assert all(c["stats"] is not None and c["stats"]["n"] >= 5 for c in summary["orderings"])
     findings = (out / "FINDINGS.md").read_text()
     assert "Do the trained policies act?" in findings and "chunk MSE (held-out)" in findings
+    assert "The paper's headline in closed loop" in findings and (out / "closed_loop.png").is_file()
     report = (out / "report" / "REPORT.md").read_text()
     for section in ("Temporal stability", "Perturbation–temporal geometry", "Action probes", "Nuisance probe",
-                    "Representation similarity", "Attention focus", "Patch masking", "Per task"):
+                    "Representation similarity", "Attention focus", "Patch masking", "Per task",
+                    "Closed loop: success per condition"):
         assert section in report
     # The recording holds both variants' overlays, the masks and the focus series.
     from rerun.chunk import RrdReader

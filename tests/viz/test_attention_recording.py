@@ -338,3 +338,37 @@ def test_two_view_layout_with_a_sampler_per_view(tmp_path):
     assert figure.shape == (64, 112, 3)  # the two views in one row, camera order
     row = build_blueprint(src.layout, ["full"], [0]).root_container.contents[0].contents[0].contents[0].contents[0]
     assert [v.origin for v in row.contents] == ["episode_0/full/image", "episode_0/full/wrist_image"]
+
+
+def test_three_exports_side_by_side_and_panels_name_the_maps(world, tmp_path):
+    out = tmp_path / "three.rrd"
+    args = ["attention", str(world["full"]), "--compare", str(world["other"]), "--compare", str(world["full"]),
+            "--episodes", "0", "--out", str(out)]  # fmt: skip
+    assert main(args) == 0
+    rec = Recording(out)
+    for name in ("full_1", "no_future_2", "full_3"):
+        assert rec.column(f"/episode_0/{name}/cam_high/attention_z/overlay", "frame"), name
+    from copper_probe.viz.recording import build_blueprint, load_attention_export
+
+    layout = load_attention_export(world["full"]).require_layout()
+    bp = build_blueprint(layout, ["full", "no_future", "full_3"], [0])
+    first = next(iter(_walk(bp)))
+    assert "m^Z" in first
+    assert "attention_z" not in "".join(n for n in _walk(bp) if n.startswith("m^"))
+
+
+def _walk(bp):
+    """The names of the blueprint's views, depth first (the first is the top-left panel)."""
+    names = []
+
+    def visit(node):
+        name = getattr(node, "name", None)
+        kids = getattr(node, "contents", None)
+        if isinstance(kids, (list, tuple)) and kids and not isinstance(kids[0], str):
+            for k in kids:
+                visit(k)
+        elif name is not None:
+            names.append(str(name))
+
+    visit(bp.root_container)
+    return names
