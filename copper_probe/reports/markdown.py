@@ -270,17 +270,34 @@ def _paired_section(documents: Mapping[str, Mapping[str, Any]], comparison: Mapp
     return out
 
 
+def _probe_settings(doc: Mapping[str, Any]) -> list[str]:
+    """One line stating the probe's strength grid and folds, and whether they are PROTOCOL.md's."""
+    from copper_probe.metrics.probes import DEFAULT_ALPHAS
+
+    st = doc.get("settings") or {}
+    alphas = list(st.get("alphas") or [])
+    protocol = len(alphas) == len(DEFAULT_ALPHAS) and st.get("cv_folds") == 5
+    grid = f"{len(alphas)} strengths ({alphas[0]:g} … {alphas[-1]:g})" if alphas else "default strengths"
+    line = f"Settings: {grid}, {st.get('cv_folds')} grouped folds"
+    if st.get("target") == "perturbation" and st.get("max_iter") is not None:
+        line += f", at most {st['max_iter']} L-BFGS iterations per fit"
+    line += ": PROTOCOL.md's grid." if protocol else ": **reduced** from PROTOCOL.md's 19 strengths and 5 folds."
+    return [line, ""]
+
+
 def _probe_section(documents: Mapping[str, Mapping[str, Any]], comparison: Mapping[str, Any]) -> list[str]:
     out: list[str] = []
     act = {lb: d["probe_action"] for lb, d in documents.items() if "probe_action" in d}
     if act:
         out += ["## Action probes (R² on held-out episodes, mean ± sd over splits, n = splits)", ""]
+        out += _probe_settings(next(iter(act.values())))
         rows = [[lb, rep, str(r["features"]), _sd(r["r2"]), _sd(r["r2_variance_weighted"])]
                 for lb, d in act.items() for rep, r in d["results"].items()]
         out += _table(["variant", "rep", "features", "R² (uniform)", "R² (variance-weighted)"], rows) + [""]
     nui = {lb: d["probe_perturbation"] for lb, d in documents.items() if "probe_perturbation" in d}
     if nui:
         out += ["## Nuisance probe (balanced accuracy of the perturbation identity, mean ± sd over splits)", ""]
+        out += _probe_settings(next(iter(nui.values())))
         rows = [[lb, rep, str(len(r["classes"])), _sd(r["balanced_accuracy"]), _n(r["chance"])]
                 for lb, d in nui.items() for rep, r in d["results"].items()]
         out += _table(["variant", "rep", "classes", "balanced accuracy", "chance"], rows) + [""]

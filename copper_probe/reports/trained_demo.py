@@ -34,6 +34,11 @@ logger = logging.getLogger(__name__)
 VARIANT_ORDER = ("full", "no_future", "no_vision", "no_future_no_vision", "no_world")  # state_only sees no image: not analysed
 DEMO_MARKER = "demo.json"
 TRAINING_SCENE_SEED = 7  # base seed of the shipped variants' training dataset (BUILD.md)
+# The probes' strength grid and folds in the demo: PROTOCOL.md's 19 strengths and 5 folds cost about 10x more
+# (the nuisance probe's logistic fits); the report's probe tables say when the grid is reduced.
+DEMO_PROBE_ALPHAS = (1e-2, 1e-1, 1.0, 10.0, 100.0, 1e3, 1e4)
+DEMO_PROBE_FOLDS = 3
+DEMO_PROBE_MAX_ITER = 50
 
 
 def variants_root() -> Path:
@@ -181,7 +186,8 @@ def findings_markdown(checks: list[dict[str, Any]], evaluation: dict[str, Any] |
              f"{TRAINING_SCENE_SEED}). Differences are paired over the same episodes (temporal) or the same "
              "deterministic splits (geometry, probe), with Student-t 95% intervals. A claim *reproduces* only "
              "when its whole interval has the paper's sign; a negative or unresolved result is reported as such. "
-             "(The probes use PROTOCOL.md's grid: 19 strengths, 5 grouped folds.)",
+             f"(The demo's probes search {len(DEMO_PROBE_ALPHAS)} strengths with {DEMO_PROBE_FOLDS} folds, as its "
+             "probe tables state; `copper-probe report` uses PROTOCOL.md's 19 and 5.)",
              "", "| claim | difference | mean [95% CI] | verdict |", "|---|---|---|---|"]  # fmt: skip
     for c in checks:
         lines.append(f"| {c['claim']} | {c['difference']} (paper: {c['expect']} 0) | {_fmt_stats(c['stats'])} | "
@@ -284,8 +290,9 @@ def run_demo(out: str | os.PathLike[str], cfg: DemoConfig = DemoConfig(), *, var
     report_dir = root / "report"
     eval_file = Path(found["full"]).parent / "evaluation.json"
     evaluation = json.loads(eval_file.read_text(encoding="utf-8")) if eval_file.is_file() else None
-    # PROTOCOL.md's probe grid (19 strengths, 5 folds): the demo no longer cuts it.
-    rcfg = ReportConfig(baseline="full", seed=cfg.seed, overwrite=True, patch_masking=cfg.patch_masking,
+    rcfg = ReportConfig(baseline="full", seed=cfg.seed, overwrite=True, probe_alphas=DEMO_PROBE_ALPHAS,
+                        probe_cv_folds=DEMO_PROBE_FOLDS, probe_max_iter=DEMO_PROBE_MAX_ITER,
+                        patch_masking=cfg.patch_masking,
                         evaluation=str(eval_file) if evaluation and evaluation.get("conditions") else None)  # fmt: skip
     report = build_report([str(p) for p in exports.values()], report_dir, rcfg)
     recording = None

@@ -40,3 +40,17 @@ def test_init_then_temporal_needs_no_hand_made_file(tmp_path, capsys):
     os.environ.setdefault("MUJOCO_GL", "egl")
     assert main(["temporal", str(ckpt), "--dataset", str(ds), "--horizons", "1,2"]) == 0
     assert "cosine" in capsys.readouterr().out
+
+
+def test_evaluate_a_shipped_variant_by_name_with_no_dataset(tmp_path, capsys):
+    """On a machine that never saw the training dataset: closed loop only, and the held-out chunks remade."""
+    import json
+
+    out = tmp_path / "e.json"
+    assert main(["evaluate", "full", "--closed-loop-only", "--rollouts", "1", "--max-frames", "8",
+                 "--json", str(out)]) == 0  # fmt: skip
+    doc = json.loads(out.read_text())
+    assert doc["variants"]["full"]["checkpoint"] == "full" and "chunk_error" not in doc["variants"]["full"]
+    assert main(["evaluate", "full", "--rollouts", "0", "--json", str(out)]) == 0
+    ce = json.loads(out.read_text())["variants"]["full"]["chunk_error"]
+    assert ce["source"] == "remade from the recorded recipe" and ce["policy"]["n"] == len(ce["episodes"])
