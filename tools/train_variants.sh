@@ -19,13 +19,14 @@ if [ ! -f "$work/train_ds/simulation.json" ]; then
     --image-size cam_high=112x128 --image-size cam_left_wrist=48x64 --image-size cam_right_wrist=48x64 \
     --image --action-noise 0.01 --workers 2 --masks --overwrite
 fi
-train() {
-  copper-probe train "$work/train_ds" --out "$work/$1" --variant "$1" --steps "$steps" --seed 0 --threads 1 \
+train() {  # VARIANT [STEPS]
+  copper-probe train "$work/train_ds" --out "$work/$1" --variant "$1" --steps "${2:-$steps}" --seed 0 --threads 1 \
     --checkpoint-every 500 >> "$work/$1.log" 2>&1
 }
-# Two lanes, one core each.
-(train full && train no_vision) &
-(train no_future && train no_future_no_vision && train no_world && train state_only) &
+# Two lanes, one core each. The state-only reference sees no image, so more steps cannot give it vision:
+# it trains 2000 steps (its loss has flattened by then); every variant trains $steps.
+(train full && train no_future_no_vision && train state_only 2000) &
+(train no_future && train no_vision && train no_world) &
 wait
 # Ship what extraction needs (not the optimizer state under resume/).
 dest="$here/../copper_probe/assets/variants"

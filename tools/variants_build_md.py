@@ -70,6 +70,7 @@ python tools/closed_loop_study.py build/study
    while the recorded action stays the expert's command, so the data show how to return to the task from states a
    policy's own errors lead to. PNG storage keeps the frames bit-identical to what the closed loop renders.
 2. Each variant: `copper-probe train train_ds --out VARIANT --variant VARIANT --steps {tc['steps']} --seed {tc['seed']} --threads 1`
+   (the state-only reference: `--steps 2000`; it sees no image, so more steps cannot give it vision)
    (batch {tc['batch_size']}, AdamW lr {tc['lr']:g} with {tc['warmup']} warm-up steps and cosine decay to {tc['lr_floor']:g}×,
    weight decay {tc['weight_decay']:g}, gradient clip {tc['grad_clip']:g}, EMA decay {tc['ema_decay']:g}, prediction weight
    {tc['future_weight']:g}, noise levels u ~ shift-{tc['time_shift']:g} uniform; {tc['holdout_per_task']} episodes per task held out;
