@@ -123,23 +123,30 @@ def _outcomes(cl: Mapping[str, Any], cond: str) -> dict[tuple[str, int], float]:
 
 
 def _paired(a: Mapping[str, Any], b: Mapping[str, Any], conds: list[str], drop: bool) -> dict[str, Any] | None:
-    """Paired over (condition, task, scene): success(a) − success(b), or with ``drop`` the drop of b
-    minus the drop of a (clean − condition), so that a positive value favours ``a`` either way."""
+    """Paired over scenes (task, seed): per scene, the mean over ``conds`` of success(a) − success(b), or with
+    ``drop`` of drop(b) − drop(a) (drop = clean − condition), so that a positive value favours ``a``
+    either way; then mean and Student-t 95% interval over scenes. The scene is the unit: its
+    outcomes under the conditions are not independent of each other (one clean outcome, one layout)."""
     from copper_probe.reports.report import diff_stats
 
-    diffs: list[float] = []
     clean_a, clean_b = _outcomes(a, "clean"), _outcomes(b, "clean")
+    per_scene: dict[tuple[str, int], list[float]] = {}
     for c in conds:
         oa, ob = _outcomes(a, c), _outcomes(b, c)
         for key in sorted(set(oa) & set(ob)):
             if drop:
                 if key in clean_a and key in clean_b:
-                    diffs.append((clean_b[key] - ob[key]) - (clean_a[key] - oa[key]))
+                    per_scene.setdefault(key, []).append((clean_b[key] - ob[key]) - (clean_a[key] - oa[key]))
             else:
-                diffs.append(oa[key] - ob[key])
-    if not diffs:
+                per_scene.setdefault(key, []).append(oa[key] - ob[key])
+    if not per_scene:
         return None
-    return {**diff_stats(diffs), "unit": "scene × condition pairs"}
+    values = [sum(v) / len(v) for _, v in sorted(per_scene.items())]
+    return {**diff_stats(values), "unit": f"scenes (mean over {len(conds)} condition{'s' * (len(conds) > 1)})"}
+
+
+CAVEAT = ("Drops are absolute differences of success rates, paired over scenes; a policy with lower clean success "
+          "has less to lose, so read each drop beside its clean rate.")
 
 
 def closed_loop_checks(doc: Mapping[str, Any]) -> list[dict[str, Any]]:

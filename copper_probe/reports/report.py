@@ -628,6 +628,7 @@ def compare(variants: Sequence[Variant], cfg: ReportConfig) -> dict[str, Any]:
         "toolkit": {"name": "copper-probe", "version": __version__},
         "inputs": [_input_record(v) for v in variants],
         "settings": {**dataclasses.asdict(cfg), "main_horizon": cfg.main_horizon,
+                     "evaluation": None if cfg.evaluation is None else _portable(cfg.evaluation),
                      "geometry": dataclasses.asdict(cfg.geometry_config()),
                      "probe": {k: val for k, val in dataclasses.asdict(cfg.probe_config()).items() if k != "alphas"}},
         "readings": {
@@ -816,9 +817,15 @@ def temporal_metrics_csv(documents: Mapping[str, Mapping[str, Any]], rep: str) -
     return "\n".join(lines) + "\n"
 
 
+def _portable(path: str) -> str:
+    from copper_probe.models.shipped import portable_path
+
+    return portable_path(path)
+
+
 def closed_loop_section(evaluation: str | os.PathLike[str], plots: Path) -> str:
     """The report's closed-loop section from an evaluate document: tables, checks and the plot."""
-    from copper_probe.reports.closed_loop import closed_loop_checks, closed_loop_markdown, closed_loop_plot
+    from copper_probe.reports.closed_loop import CAVEAT, closed_loop_checks, closed_loop_markdown, closed_loop_plot
 
     path = Path(evaluation)
     try:
@@ -837,7 +844,7 @@ def closed_loop_section(evaluation: str | os.PathLike[str], plots: Path) -> str:
         for c in checks:
             lines.append(f"| {c['claim']} | {c['difference']} (paper: {c['expect']} 0) | {_fmt_stats(c['stats'])} "
                          f"| **{_verdict(c['stats'], c['expect'])}** |")  # fmt: skip
-        lines.append("")
+        lines += ["", CAVEAT, ""]
     return "\n".join(lines)
 
 

@@ -204,7 +204,7 @@ def findings_markdown(checks: list[dict[str, Any]], evaluation: dict[str, Any] |
                   "", "```", format_table(evaluation), "```", ""]  # fmt: skip
         lines += [_acting_summary(evaluation), ""]
         if evaluation.get("conditions") and len(evaluation["conditions"]) > 1:
-            from copper_probe.reports.closed_loop import closed_loop_checks, closed_loop_markdown
+            from copper_probe.reports.closed_loop import CAVEAT, closed_loop_checks, closed_loop_markdown
 
             lines += ["## The paper's headline in closed loop", "",
                       "The same rollouts (same scene seeds) with every observation the policy sees perturbed "
@@ -217,7 +217,7 @@ def findings_markdown(checks: list[dict[str, Any]], evaluation: dict[str, Any] |
             for c in closed_loop_checks(evaluation):
                 lines.append(f"| {c['claim']} | {c['difference']} (paper: {c['expect']} 0) | "
                              f"{_fmt_stats(c['stats'])} | **{_verdict(c['stats'], c['expect'])}** |")  # fmt: skip
-            lines.append("")
+            lines += ["", CAVEAT, ""]
     return "\n".join(lines)
 
 

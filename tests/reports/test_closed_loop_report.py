@@ -49,10 +49,19 @@ def test_robust_full_against_fragile_no_future_reproduces():
                                                  "success(nuisance removed) − success(random removed)",
                                                  "success(nuisance removed) − success(temporal removed)"]
     robust, surgery, temporal = checks
-    assert robust["stats"]["mean"] == 1.0 and robust["stats"]["n"] == 2 * len(TASKS) * len(SEEDS)
+    # The scene is the unit: n = scenes, each averaged over the two shifted conditions.
+    assert robust["stats"]["mean"] == 1.0 and robust["stats"]["n"] == len(TASKS) * len(SEEDS)
     assert _verdict(robust["stats"], robust["expect"]) == "reproduces"
     assert surgery["stats"]["mean"] == 1.0 and _verdict(surgery["stats"], ">") == "reproduces"
-    assert temporal["stats"]["mean"] == 1.0 and temporal["stats"]["n"] == 3 * len(TASKS) * len(SEEDS)
+    assert temporal["stats"]["mean"] == 1.0 and temporal["stats"]["n"] == len(TASKS) * len(SEEDS)
+    assert temporal["stats"]["unit"] == "scenes (mean over 3 conditions)"
+
+
+def test_one_scene_is_one_unit_whatever_the_conditions():
+    # Scene 11 favours full under both shifts, the others are even: the mean over 6 scenes is 1/6.
+    doc = _doc(lambda c, t, s: True, lambda c, t, s: c == "clean" or not (t == "lift_cube" and s == 11))
+    stats = closed_loop_checks(doc)[0]["stats"]
+    assert stats["n"] == 6 and stats["mean"] == pytest.approx(1 / 6)
 
 
 def test_the_opposite_and_the_unresolved():
