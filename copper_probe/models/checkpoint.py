@@ -520,18 +520,6 @@ def _buffer_keys(model: CopperPolicy) -> set[str]:
     return {name for name, _ in model.named_buffers()}
 
 
-def default_world_encoder(cfg: PolicyConfig) -> str | None:
-    """The world encoder a checkpoint gets without --world-encoder, by extraction's rule: the pixels for a
-    pixel-source checkpoint or one whose world width is not V-JEPA 2.1 ViT-L's; None (search for the
-    V-JEPA file) otherwise."""
-    from copper_probe.models import pretrained
-    from copper_probe.models.world_encoder import VIT_LARGE
-
-    if cfg.world_encoder == "pixels" or (cfg.world_encoder == "vjepa2_1" and cfg.world_dim != VIT_LARGE.embed_dim):
-        return pretrained.WORLD_PIXELS
-    return None
-
-
 def _external_encoders(cfg: PolicyConfig, path: str | Path | None, world: str | Path | None = None,
                        text: str | Path | None = None, tokenizer: str | Path | None = None,
                        embeddings: str | Path | None = None) -> list[dict[str, Any]]:  # fmt: skip
@@ -542,13 +530,8 @@ def _external_encoders(cfg: PolicyConfig, path: str | Path | None, world: str | 
     """
     from copper_probe.models import pretrained
 
-    if world is None:
-        world = default_world_encoder(cfg)
-    if embeddings is None and text is None and path is not None and Path(path).is_dir():
-        from copper_probe.models.text_encoder import TEXT_EMBEDDINGS_FILE
-
-        beside = Path(path) / TEXT_EMBEDDINGS_FILE
-        embeddings = beside if beside.is_file() else None  # as extraction does
+    if world is None and cfg.world_encoder == "pixels":
+        world = pretrained.WORLD_PIXELS
     need_world = cfg.use_world and (cfg.world_encoder != "module" or world is not None)
     found = pretrained.resolve_encoders(path, world, text, tokenizer, embeddings=embeddings,
                                         need_world=need_world, need_text=cfg.use_world, strict=False)  # fmt: skip
@@ -1024,13 +1007,7 @@ def verify_against_reference(path: str | Path, reference: str | Path, preset: st
                 "the checkpoint's world encoder is a user module, which verify cannot build; pass "
                 "--world-encoder with a V-JEPA 2.1 file or 'pixels'"
             )
-        default_world = default_world_encoder(cfg)
-        if text_embeddings is None and text_encoder is None and Path(path).is_dir():
-            from copper_probe.models.text_encoder import TEXT_EMBEDDINGS_FILE
-
-            beside = Path(path) / TEXT_EMBEDDINGS_FILE
-            # As extraction does: a checkpoint's own instruction embeddings, shipped beside its weights.
-            text_embeddings = beside if beside.is_file() else None
+        default_world = pretrained.WORLD_PIXELS if cfg.world_encoder == "pixels" else None
         encoders = pretrained.resolve_encoders(
             path, world_encoder if world_encoder is not None else default_world, text_encoder, text_tokenizer,
             embeddings=text_embeddings, need_world=cfg.use_world, need_text=cfg.use_world,

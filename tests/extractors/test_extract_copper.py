@@ -164,8 +164,9 @@ def test_checkpoint_without_dataset_or_cache_says_what_to_pass(setup, tmp_path, 
 
 def test_checkpoint_uses_the_dataset_it_records(setup, capsys):
     ckpt, ds, text, _ = setup
-    assert main(["temporal", str(ckpt)]) == 2  # the recorded dataset is found; its text is not
-    assert "no text embeddings" in capsys.readouterr().err
+    # The recorded dataset is found, and init wrote the tiny model's word-table text beside it.
+    assert main(["temporal", str(ckpt)]) == 0
+    capsys.readouterr()
     doc = _results(capsys, ["temporal", str(ckpt), "--text-embeddings", str(text), *BASE, "--json", "-"])
     assert doc["checkpoint"]["content_hash"] and doc["dataset"]
 
@@ -316,8 +317,11 @@ def test_bad_inputs_are_one_line_errors(setup, tmp_path, capsys):
     other_text = write_text_file(tmp_path / "t2.safetensors", tasks=("something else",))
     with pytest.raises(UserInputError, match="lack 2 instruction"):
         extract_checkpoint(ckpt, [ds], tmp_path / "o4", _opts(other_text))
+    bare = tmp_path / "bare"  # a checkpoint without the text embeddings init writes beside a tiny model
+    shutil.copytree(ckpt, bare)
+    (bare / "text_embeddings.safetensors").unlink(missing_ok=True)
     with pytest.raises(UserInputError, match="no text embeddings: .*--text-embeddings FILE"):
-        extract_checkpoint(ckpt, [ds], tmp_path / "o5", ExtractOptions())
+        extract_checkpoint(bare, [ds], tmp_path / "o5", ExtractOptions())
     with pytest.raises(UserInputError, match="--reps takes some of"):
         ExtractOptions(reps=("q",))
     with pytest.raises(UserInputError, match="--stride must be >= 1"):

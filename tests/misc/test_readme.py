@@ -26,8 +26,11 @@ import pytest
 ROOT = Path(__file__).resolve().parents[2]
 README = ROOT / "README.md"
 SERVING = re.compile(r"serving on http|explorer on http")
-# What this machine lacks, and the stand-in that runs with the same flags.
-STAND_INS = (("--device cuda", "--device cpu"),)
+# What this machine lacks, and the stand-in that runs with the same flags: no GPU (the cpu), and not the
+# released V-JEPA 2.1 and umT5 weights that a real checkpoint's verify finds under pretrained_weights/ (the
+# tiny stand-in's own pixel source and word-table embeddings).
+STAND_INS = (("--device cuda", "--device cpu"),
+             ("verify ckpt/ ", "verify ckpt/ --world-encoder pixels --text-embeddings ckpt/text_embeddings.safetensors "))
 
 pytestmark = pytest.mark.slow
 
