@@ -18,6 +18,7 @@ import shlex
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -117,14 +118,14 @@ def _run(command: str, work: Path, env: dict[str, str], number: int) -> None:
         return
     proc = subprocess.Popen(args, cwd=work, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                             start_new_session=True)  # fmt: skip
-    seen = []
+    seen: list[str] = []
+    # Drain the output on a thread the whole time: a server blocked on a full pipe could never stop.
+    reader = threading.Thread(target=lambda: seen.extend(iter(proc.stdout.readline, "")), daemon=True)
+    reader.start()
     deadline = time.monotonic() + 300
     try:
-        assert proc.stdout is not None
-        for line in proc.stdout:
-            seen.append(line)
-            if SERVING.search(line) or time.monotonic() > deadline:
-                break
+        while not any(SERVING.search(s) for s in list(seen)) and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.2)
         assert any(SERVING.search(s) for s in seen), f"README line {number}: {command} never served:\n{''.join(seen)}"
         time.sleep(2)
         # Ctrl-C for the explorer, SIGTERM (what a service manager sends) for the rerun server: both stop cleanly.
