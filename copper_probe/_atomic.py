@@ -64,4 +64,4 @@ def check_writable(path: str | os.PathLike[str], flag: str = "--json") -> None:
         os.close(fd)
         os.unlink(probe)
     except OSError as exc:
-        raise UserInputError(f"{flag} {target} cannot be written ({exc.strerror or exc}); choose a writable place") from None
+        raise UserInputError(f"{flag} {target} cannot be written ({exc.strerror or exc}); choose a writable location") from None

@@ -61,7 +61,6 @@ import shutil
 import signal
 import socket
 import subprocess
-import tempfile
 import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -286,19 +285,13 @@ class AttentionRecordingConfig:
 
 def check_writable(out: Path) -> None:
     """A clear error now, before any work, when ``out`` cannot be written."""
+    from copper_probe._atomic import check_writable as check_file
+
     if out.is_dir():
         raise UserInputError(f"--out {out} is a directory; give a file path ending in .rrd")
     if out.suffix != ".rrd":
         raise UserInputError(f"--out {out}: expected a file ending in .rrd, got suffix {out.suffix!r}")
-    try:
-        out.parent.mkdir(parents=True, exist_ok=True)
-        fd, probe = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".probe", dir=out.parent)
-        os.close(fd)
-        os.unlink(probe)
-    except OSError as exc:
-        raise UserInputError(
-            f"--out {out} cannot be written ({exc.strerror or exc}); choose a writable location"
-        ) from None
+    check_file(out, "--out")
 
 
 def _steps_for(sources: Sequence[AttentionExport], episode: int, steps: int | None) -> list[int]:
