@@ -54,7 +54,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def _source(path: Path, args: argparse.Namespace) -> Any:
     """An export as it is, or a checkpoint extracted (or its matching export reused)."""
     from copper_probe.extractors.resolve import checkpoint_representations, is_checkpoint
-    from copper_probe.viz.recording import load_attention_export
+    from copper_probe.extractors.attention import load_attention_export
 
     if not is_checkpoint(path):
         return load_attention_export(path)

@@ -11,7 +11,7 @@ from copper_probe.cli.extract import add_extraction_args
 from copper_probe.errors import UserInputError
 
 if TYPE_CHECKING:
-    from copper_probe.viz.recording import AttentionExport
+    from copper_probe.extractors.attention import AttentionExport
 
 
 def _episode_list(text: str) -> list[int]:
@@ -104,7 +104,7 @@ def _attention_source(path: Path, args: argparse.Namespace) -> AttentionExport:
         checkpoint_representations,
         is_checkpoint,
     )
-    from copper_probe.viz.recording import load_attention_export
+    from copper_probe.extractors.attention import load_attention_export
 
     if not is_checkpoint(path):
         return load_attention_export(path)

@@ -1,10 +1,7 @@
 """Which episodes and frames an extraction records (PROTOCOL.md sections 2, 3 and 7).
 
 Several datasets may be read at once (LIBERO's four suites, one RoboTwin dataset per
-task). An episode is keyed by (dataset index, episode index) and gets the global id
-``dataset_index * EPISODE_ID_STRIDE + episode_index``; its task gets the global id
-``dataset_index * EPISODE_ID_STRIDE + task_index``, so every id is a non-negative
-integer that a reader can split back without a lookup table.
+task). Episodes and tasks get the global ids of :mod:`copper_probe.io.episode_ids`.
 
 Per chosen episode:
 
@@ -28,11 +25,9 @@ from typing import Any
 import numpy as np
 
 from copper_probe.errors import UserInputError
+from copper_probe.io.episode_ids import EPISODE_ID_STRIDE, join_episode_id
 
 logger = logging.getLogger(__name__)
-
-# Global episode id = dataset index * this + the dataset's own episode index.
-EPISODE_ID_STRIDE = 1_000_000
 
 
 @dataclass(frozen=True)
@@ -133,8 +128,8 @@ def plan_episode(dataset: int, episode_index: int, task_index: int, instruction:
     return EpisodePlan(
         dataset=dataset,
         episode_index=episode_index,
-        episode_id=dataset * EPISODE_ID_STRIDE + episode_index,
-        task_id=dataset * EPISODE_ID_STRIDE + task_index,
+        episode_id=join_episode_id(dataset, episode_index),
+        task_id=join_episode_id(dataset, task_index),
         instruction=instruction,
         length=length,
         frames=frames,

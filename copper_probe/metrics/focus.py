@@ -2,8 +2,8 @@
 
 Inputs are one view's attention map at image resolution, as the figures of
 PROTOCOL.md section 7 compute it (the view's patch grid cut out by
-:func:`copper_probe.viz.attention.split_views`, resized bicubically by
-:func:`copper_probe.viz.attention.resize_bicubic`, optionally smoothed), and that
+:func:`copper_probe.metrics.maps.split_views`, resized bicubically by
+:func:`copper_probe.metrics.maps.resize_bicubic`, optionally smoothed), and that
 view's segmentation mask (integer class ids, [H, W]). A *region* is a named set
 of class ids: one per class, plus the task-relevant union (manipulated object,
 target and gripper, :data:`RELEVANT_CLASSES`).
@@ -40,16 +40,13 @@ import dataclasses
 import math
 from collections.abc import Mapping, Sequence
 from functools import lru_cache
-from typing import TYPE_CHECKING
 
 import torch
 
 from copper_probe.errors import UserInputError
+from copper_probe.metrics.maps import SIGMA_PX, gaussian_smooth, resize_bicubic, split_views
+from copper_probe.io.layout import ViewLayout
 from copper_probe.metrics.stats import ci95_halfwidth, summarize
-from copper_probe.viz.attention import SIGMA_PX, gaussian_smooth, resize_bicubic, split_views
-
-if TYPE_CHECKING:
-    from copper_probe.viz.attention import ViewLayout
 
 DEFAULT_Q = 10.0  # percent of a view's pixels in the top attention region
 TASK_RELEVANT = "task_relevant"  # name of the union region

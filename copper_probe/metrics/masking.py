@@ -55,7 +55,7 @@ from copper_probe.errors import UserInputError
 from copper_probe.io.table import flatten_rep
 from copper_probe.metrics.focus import summarize_ci
 from copper_probe.metrics.paired import pair_distances
-from copper_probe.viz.attention import gaussian_smooth
+from copper_probe.metrics.maps import gaussian_smooth
 
 FILL_MODES = ("median", "blur")
 DEFAULT_FILL = "median"

@@ -73,6 +73,7 @@ from tqdm import tqdm
 
 from copper_probe.errors import UserInputError
 from copper_probe.io.table import RepresentationTable, flatten_rep, rep_tokens
+from copper_probe.io.episode_ids import split_episode_id
 from copper_probe.metrics.stats import summarize
 
 logger = logging.getLogger(__name__)
@@ -557,12 +558,10 @@ def frame_keys(table: RepresentationTable, by_name: bool) -> list[tuple[Any, int
     ``info.json`` hash from the export's provenance, so two exports that list their
     datasets in different orders still match; else by its index.
     """
-    from copper_probe.extractors.sampling import EPISODE_ID_STRIDE
-
     names = _dataset_names(table) if by_name else None
     out = []
     for ep, fr in zip(table.episode.tolist(), table.frame.tolist(), strict=True):
-        d, e = divmod(int(ep), EPISODE_ID_STRIDE)
+        d, e = split_episode_id(ep)
         out.append((names[d] if names is not None and d < len(names) else d, e, int(fr)))
     return out
 

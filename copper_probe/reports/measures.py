@@ -139,7 +139,7 @@ def focus_section(variants: Sequence[Any], masks: Sequence[str] | None, notes: l
     """
     from copper_probe.data.masks import open_masks
     from copper_probe.viz.focus import FocusConfig, focus_document
-    from copper_probe.viz.recording import _datasets_from_provenance, load_attention_export
+    from copper_probe.extractors.attention import _datasets_from_provenance, load_attention_export
 
     sources = []
     for v in variants:

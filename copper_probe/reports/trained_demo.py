@@ -339,7 +339,8 @@ def _record(exports: dict[str, Path], ds: Path, out: Path, per_task: int) -> str
     segmentation masks and the attention-focus series."""
     from copper_probe.data.masks import open_masks
     from copper_probe.viz.focus import FocusConfig
-    from copper_probe.viz.recording import AttentionRecordingConfig, load_attention_export, write_attention_recording
+    from copper_probe.viz.recording import AttentionRecordingConfig, write_attention_recording
+    from copper_probe.extractors.attention import load_attention_export
 
     names = ["full", "no_future"] if "no_future" in exports else ["full"]
     sources = [load_attention_export(exports[n]) for n in names]

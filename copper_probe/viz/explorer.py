@@ -27,14 +27,11 @@ import numpy as np
 import torch
 
 from copper_probe.errors import UserInputError
+from copper_probe.io.episode_ids import split_episode_id
 from copper_probe.io.table import RepresentationTable
 from copper_probe.viz.attention import CMAP_V, CMAP_Z, compose_canvas, render_maps
-from copper_probe.viz.recording import (
-    AttentionExport,
-    check_port_free,
-    load_attention_export,
-    split_episode_id,
-)
+from copper_probe.viz.recording import check_port_free
+from copper_probe.extractors.attention import AttentionExport, load_attention_export
 
 logger = logging.getLogger(__name__)
 

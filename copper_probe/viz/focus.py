@@ -47,8 +47,10 @@ from copper_probe.metrics.focus import (
     view_image_maps,
     view_shares,
 )
-from copper_probe.viz.attention import SIGMA_PX, ViewLayout
-from copper_probe.viz.recording import MAP_KINDS, AttentionExport, split_episode_id
+from copper_probe.metrics.maps import SIGMA_PX
+from copper_probe.io.layout import ViewLayout
+from copper_probe.io.episode_ids import split_episode_id
+from copper_probe.extractors.attention import MAP_KINDS, AttentionExport
 
 logger = logging.getLogger(__name__)
 

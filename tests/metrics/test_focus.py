@@ -26,7 +26,7 @@ from copper_probe.metrics.focus import (
     view_shares,
 )
 from copper_probe.metrics.stats import ci95_halfwidth, summarize
-from copper_probe.viz.attention import ViewLayout
+from copper_probe.io.layout import ViewLayout
 
 REGIONS = mask_regions(MASK_CLASSES)
 NAMES = list(REGIONS)

@@ -104,7 +104,7 @@ def test_focus_and_patch_masking_sections_equal_the_direct_calls(exported, tmp_p
     from copper_probe.extractors.masking import MaskingConfig, mask_patches_document
     from copper_probe.reports.masking import masking_markdown
     from copper_probe.viz.focus import focus_document, focus_markdown
-    from copper_probe.viz.recording import load_attention_export
+    from copper_probe.extractors.attention import load_attention_export
 
     exports = [exported["full_export"], exported["no_future_export"]]
     cfg = ReportConfig(n_splits=2, random_draws=1, probes=False, rank=2, patch_masking=True)

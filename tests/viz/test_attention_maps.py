@@ -9,22 +9,24 @@ from matplotlib import colormaps
 from viz_fixtures import tiny_layout
 
 from copper_probe.errors import UserInputError
-from copper_probe.viz.attention import (
+from copper_probe.metrics.maps import (
     SIGMA_PX,
-    ViewLayout,
-    blend,
-    colormap_table,
-    compose_canvas,
-    display_placements,
     gaussian_smooth,
     map_v,
     map_z,
     minmax,
-    render_maps,
     resize_bicubic,
+    split_views,
+)
+from copper_probe.io.layout import ViewLayout
+from copper_probe.viz.attention import (
+    blend,
+    colormap_table,
+    compose_canvas,
+    display_placements,
+    render_maps,
     sampler_points,
     select_steps,
-    split_views,
 )
 
 SIZES = [(64, 64), (32, 32), (32, 32)]

@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from copper_probe.cli import main
-from copper_probe.viz.recording import load_attention_export
+from copper_probe.extractors.attention import load_attention_export
 
 pytestmark = pytest.mark.slow  # one simulation and one tiny extraction: about 10 s on the 2-core CI machine
 

@@ -15,7 +15,7 @@ from copper_probe.data.episodes import resize_views
 from copper_probe.data.masks import open_masks
 from copper_probe.errors import UserInputError
 from copper_probe.viz.focus import FocusConfig, center_crop_box, crop, focus_document, focus_markdown, focus_table
-from copper_probe.viz.recording import load_attention_export
+from copper_probe.extractors.attention import load_attention_export
 
 
 @pytest.fixture(scope="module")

@@ -11,7 +11,8 @@ from viz_fixtures import write_attention_export, write_frames_dataset
 
 from copper_probe.cli import main
 from copper_probe.data.masks import open_masks
-from copper_probe.viz.recording import AttentionRecordingConfig, load_attention_export, write_attention_recording
+from copper_probe.viz.recording import AttentionRecordingConfig, write_attention_recording
+from copper_probe.extractors.attention import load_attention_export
 
 VIEWS = {"cam_high": (64, 64), "cam_left_wrist": (32, 32), "cam_right_wrist": (32, 32)}
 CLASSES = ["background", "manipulated_object", "target", "gripper"]

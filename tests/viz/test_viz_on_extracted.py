@@ -11,7 +11,7 @@ from viz_fixtures import write_frames_dataset
 
 from copper_probe.cli import main
 from copper_probe.viz.explorer import Explorer, load_variants
-from copper_probe.viz.recording import load_attention_export
+from copper_probe.extractors.attention import load_attention_export
 
 pytestmark = pytest.mark.slow  # two tiny extractions: about 20 s on the 2-core CI machine
 

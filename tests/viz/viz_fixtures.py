@@ -13,7 +13,7 @@ from copper_probe.io.export import ExportWriter
 from copper_probe.io.features import file_sha256
 from copper_probe.io.safetensors_io import save_safetensors
 from copper_probe.models.config import tiny_preset
-from copper_probe.viz.attention import ViewLayout
+from copper_probe.io.layout import ViewLayout
 
 CAMS = (
     ("observation.images.cam_high", 64, 64),
