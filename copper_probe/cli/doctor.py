@@ -12,12 +12,7 @@ import argparse
 import json
 from typing import Any
 
-
-def _list(text: str) -> tuple[str, ...]:
-    values = tuple(x.strip() for x in text.split(",") if x.strip())
-    if not values:
-        raise argparse.ArgumentTypeError(f"expected a comma-separated list, got '{text}'")
-    return values
+from copper_probe.parsing import str_list
 
 
 def register(sub: Any) -> None:
@@ -30,7 +25,7 @@ def register(sub: Any) -> None:
     p.add_argument("--world-encoder", default="auto", help="auto, pixels, or the V-JEPA 2.1 .pt file (as extract)")
     p.add_argument("--text-embeddings", help="precomputed text embeddings (.safetensors)")
     p.add_argument("--text-encoder", help="umT5 folder (default: searched beside the checkpoint)")
-    p.add_argument("--cameras", type=_list, help="dataset camera per model view, in view order")
+    p.add_argument("--cameras", type=str_list, help="dataset camera per model view, in view order")
     p.add_argument("--resize", choices=("direct", "center_crop"), default="direct", help="frame resize (default direct)")
     p.add_argument("--stride", type=int, default=1, help="record every N-th frame, for the size estimate (default 1)")
     p.add_argument("--frames-per-episode", type=int, default=16,

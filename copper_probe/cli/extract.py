@@ -12,13 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from copper_probe.errors import UserInputError
-
-
-def _list(text: str) -> tuple[str, ...]:
-    values = tuple(x.strip() for x in text.split(",") if x.strip())
-    if not values:
-        raise argparse.ArgumentTypeError(f"expected a comma-separated list, got '{text}'")
-    return values
+from copper_probe.parsing import str_list
 
 
 def add_extraction_args(p: argparse.ArgumentParser, *, stride_flag: str = "--stride") -> None:
@@ -28,18 +22,18 @@ def add_extraction_args(p: argparse.ArgumentParser, *, stride_flag: str = "--str
                    help="LeRobot dataset root (repeat for several: LIBERO suites, one RoboTwin dataset per task)")
     g.add_argument("--episodes-per-task", type=int, help="episodes drawn per task (default: every episode)")
     g.add_argument("--sample-seed", type=int, default=0, help="seed of the per-task episode draw (default 0)")
-    g.add_argument("--tasks", type=_list, help="task indices or texts to keep (default: all)")
+    g.add_argument("--tasks", type=str_list, help="task indices or texts to keep (default: all)")
     g.add_argument(stride_flag, dest="extract_stride", type=int, default=1,
                    help="record every N-th frame (default 1: every frame)")
     g.add_argument("--frames-per-episode", type=int, default=16, help="sampled valid frames per episode (default 16)")
     g.add_argument("--attention-frames", type=int, default=6, help="frames per episode whose attention is kept (default 6)")
     g.add_argument("--max-episodes", type=int, help="keep only the first N chosen episodes per dataset")
-    g.add_argument("--reps", type=_list, default=("z", "v"), help="representations to export: z,v,f,f_k (default z,v)")
+    g.add_argument("--reps", type=str_list, default=("z", "v"), help="representations to export: z,v,f,f_k (default z,v)")
     g.add_argument("--z-source", choices=("online", "ema"), default="online",
                    help="online z_t (default) or the EMA compactor's z~ (the prediction target space)")
     g.add_argument("--read-block", type=int, help="export this read block's output (0-based) as z instead")
     g.add_argument("--mot-layer", type=int, help="export the MoT video stream's hidden state after this layer")
-    g.add_argument("--perturbations", type=_list, help="perturbation names (default: all five)")
+    g.add_argument("--perturbations", type=str_list, help="perturbation names (default: all five)")
     g.add_argument("--noise-seed", type=int, default=0, help="base seed of sensor_noise (default 0)")
     g.add_argument("--batch-size", type=int, default=16, help="rows per model call (default 16)")
     g.add_argument("--episodes-per-shard", type=int, default=1, help="episodes per shard file (default 1)")
@@ -48,7 +42,7 @@ def add_extraction_args(p: argparse.ArgumentParser, *, stride_flag: str = "--str
                    help="model dtype; checkpoint keeps the stored one (default: bfloat16 on GPU, float32 on CPU)")
     g.add_argument("--threads", type=int, help="torch CPU threads (default: torch's own choice)")
     g.add_argument("--resize", choices=("direct", "center_crop"), default="direct", help="frame resize (default direct)")
-    g.add_argument("--cameras", type=_list, help="dataset camera per model view, in view order")
+    g.add_argument("--cameras", type=str_list, help="dataset camera per model view, in view order")
     g.add_argument("--world-encoder", default="auto", help="auto, pixels, or the V-JEPA 2.1 .pt file")
     g.add_argument("--text-embeddings", help="precomputed text embeddings (.safetensors, see the README)")
     g.add_argument("--text-encoder", help="umT5 folder (default: searched beside the checkpoint)")
@@ -97,7 +91,7 @@ def register(subparsers: Any) -> None:
                    help="policy.pt or toolkit folder; several make a series of variants (OUT/<name>/ each)")
     p.add_argument("--out", required=True, help="export directory to write (resumed when it exists)")
     p.add_argument("--variant", help="variant name recorded in the export (default: the checkpoint's)")
-    p.add_argument("--variant-names", type=_list, help="with several checkpoints: one name each (default: folder names)")
+    p.add_argument("--variant-names", type=str_list, help="with several checkpoints: one name each (default: folder names)")
     p.add_argument("--feature-file", metavar="FILE", help="also write the flat feature file (.npz / .safetensors)")
     p.add_argument("--overwrite", action="store_true", help="start again in an --out that holds another extraction")
     p.add_argument("--json", action="store_true", help="print the run summary as JSON")

@@ -111,7 +111,12 @@ def _init(args: argparse.Namespace) -> int:
 
 
 def _convert(args: argparse.Namespace) -> int:
-    from copper_probe.models.checkpoint import checkpoint_hash, convert, read_checkpoint, resolve_config
+    from copper_probe.models.checkpoint import (
+        checkpoint_hash,
+        convert,
+        read_checkpoint,
+        resolve_config,
+    )
 
     preset = resolve_config(read_checkpoint(args.src), args.preset).preset
     out = convert(args.src, args.dst, preset=args.preset)

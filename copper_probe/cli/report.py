@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from copper_probe.cli.diagnostics import _int_list, _str_list
+from copper_probe.parsing import int_list, str_list
 
 
 def register(sub: Any) -> None:
@@ -17,14 +17,14 @@ def register(sub: Any) -> None:
     )
     p.add_argument("inputs", nargs="*", metavar="EXPORT", help="export directories or feature files, one per variant")
     p.add_argument("--out", required=True, metavar="DIR", help="report folder (written atomically)")
-    p.add_argument("--horizons", type=_int_list, default=[1, 2, 4, 8, 16], help="temporal Δ values (default 1,2,4,8,16)")
+    p.add_argument("--horizons", type=int_list, default=[1, 2, 4, 8, 16], help="temporal Δ values (default 1,2,4,8,16)")
     p.add_argument("--stride", type=int, default=1, help="temporal: keep every N-th recorded frame first (default 1)")
     p.add_argument("--rank", type=int, default=8, help="geometry's main rank (default 8)")
     p.add_argument("--splits", type=int, default=5, help="episode-level splits of geometry and probes (default 5)")
     p.add_argument("--test-fraction", type=float, default=0.2, help="held-out share of each task's episodes (default 0.2)")
     p.add_argument("--seed", type=int, default=0, help="split j uses seed + j; also the random baseline (default 0)")
     p.add_argument("--random-draws", type=int, default=16, help="Haar-random baseline subspaces (default 16)")
-    p.add_argument("--rep", type=_str_list,
+    p.add_argument("--rep", type=str_list,
                    help="representations for every diagnostic, '+' joins for probes (default: z,v,z+v,f,f_k where present)")
     p.add_argument("--baseline", metavar="VARIANT", help="variant the differences are taken against (default: the first input)")
     p.add_argument("--no-probes", action="store_true", help="skip the action and nuisance probes (the slow part)")

@@ -4,20 +4,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import re
 import sys
 
 from copper_probe.errors import UserInputError
+from copper_probe.parsing import image_size
 
 # Kept in step with copper_probe.data.sim.scene; repeated here so --help needs no import of it.
 _LAYOUTS = ("robotwin", "libero")
-
-
-def _image_size(text: str) -> tuple[str, int, int]:
-    match = re.fullmatch(r"([A-Za-z_][A-Za-z0-9_]*)=(\d+)x(\d+)", text)
-    if not match:
-        raise UserInputError(f"--image-size: expected CAMERA=HEIGHTxWIDTH such as cam_high=64x80, got {text!r}")
-    return match.group(1), int(match.group(2)), int(match.group(3))
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -48,6 +41,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--fps", type=int, default=10, help="frames per second (default 10)")
     p.add_argument(
         "--image-size",
+        type=image_size,
         action="append",
         default=[],
         metavar="CAM=HxW",
@@ -90,7 +84,7 @@ def run(args: argparse.Namespace) -> int:
         seed=args.seed,
         frames=args.frames,
         fps=args.fps,
-        image_sizes=tuple(_image_size(text) for text in args.image_size),
+        image_sizes=tuple(args.image_size),
         masks=args.masks,
         action_noise=args.action_noise,
     )

@@ -9,29 +9,10 @@ from typing import TYPE_CHECKING
 
 from copper_probe.cli.extract import add_extraction_args
 from copper_probe.errors import UserInputError
+from copper_probe.parsing import episode_list, port
 
 if TYPE_CHECKING:
     from copper_probe.extractors.attention import AttentionExport
-
-
-def _episode_list(text: str) -> list[int]:
-    try:
-        values = [int(p) for p in text.replace(",", " ").split()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected episode ids like '3' or '3,7,12', got {text!r}") from None
-    if not values or any(v < 0 for v in values):
-        raise argparse.ArgumentTypeError(f"expected non-negative episode ids like '3,7', got {text!r}")
-    return values
-
-
-def _port(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a port number 0..65535, got {text!r}") from None
-    if not 0 <= value <= 65535:
-        raise argparse.ArgumentTypeError(f"expected a port number 0..65535, got {value}")
-    return value
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -50,7 +31,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument(
         "--episodes",
-        type=_episode_list,
+        type=episode_list,
         action="extend",
         default=None,
         help="export episode ids, e.g. '3,7' (default: every episode with attention)",
@@ -71,8 +52,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     viewer.add_argument("--spawn", action="store_true", help="open the recording in the Rerun viewer")
     viewer.add_argument("--serve", action="store_true", help="serve the recording to browsers (rerun --serve-web)")
     p.add_argument("--bind", default="127.0.0.1", help="address --serve listens on (default: 127.0.0.1)")
-    p.add_argument("--port", type=_port, default=9090, help="web viewer port of --serve (default: 9090)")
-    p.add_argument("--grpc-port", type=_port, default=9876, help="gRPC port of --serve (default: 9876)")
+    p.add_argument("--port", type=port, default=9090, help="web viewer port of --serve (default: 9090)")
+    p.add_argument("--grpc-port", type=port, default=9876, help="gRPC port of --serve (default: 9876)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     # --dataset (the frames of an export, or what a checkpoint is extracted on) comes with these options.
     add_extraction_args(p)
@@ -94,17 +75,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="LeRobot dataset with the frames (repeat in the extraction's order; default: from the export)",
     )
     e.add_argument("--host", default="127.0.0.1", help="address to listen on (default: 127.0.0.1)")
-    e.add_argument("--port", type=_port, default=8080, help="port to listen on (default: 8080)")
+    e.add_argument("--port", type=port, default=8080, help="port to listen on (default: 8080)")
     e.set_defaults(func=run_explore)
 
 
 def _attention_source(path: Path, args: argparse.Namespace) -> AttentionExport:
     """An export directory as it is, or a checkpoint extracted (or its cached export reused)."""
+    from copper_probe.extractors.attention import load_attention_export
     from copper_probe.extractors.resolve import (
         checkpoint_representations,
         is_checkpoint,
     )
-    from copper_probe.extractors.attention import load_attention_export
 
     if not is_checkpoint(path):
         return load_attention_export(path)
@@ -149,7 +130,7 @@ def run_attention(args: argparse.Namespace) -> int:
     masks = focus = None
     if args.masks:
         from copper_probe.data.masks import open_masks
-        from copper_probe.viz.focus import FocusConfig
+        from copper_probe.diagnostics.focus import FocusConfig
 
         masks, focus = [open_masks(m) for m in args.masks], FocusConfig(q=args.focus_q)
     # A checkpoint is extracted on --dataset, so its export lists the same datasets in the same order.

@@ -36,11 +36,10 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from copper_probe import __version__
 from copper_probe.data.masks import MaskSet, open_masks
 from copper_probe.errors import UserInputError
 from copper_probe.extractors.sampling import EpisodePlan, SamplingConfig
-from copper_probe.metrics.focus import mask_regions, region_masks, summarize_ci
+from copper_probe.metrics.focus import mask_regions, region_masks
 from copper_probe.metrics.masking import (
     BACKGROUND_CLASS,
     DEFAULT_BLUR_SIGMA,
@@ -50,17 +49,16 @@ from copper_probe.metrics.masking import (
     check_fill,
     chunk_mse,
     control_rng,
-    difference_ci,
     dilate,
     episode_means,
     inpaint,
     random_patch,
     representation_shift,
 )
+from copper_probe.metrics.stats import ATTENTION_KEYS, mean_ci
 
 logger = logging.getLogger(__name__)
 
-MASKING_COMMAND = "mask-patches"
 CHANNELS = ("z", "v", "action")  # what a region's removal can move
 STATS: dict[str, tuple[str, ...]] = {"z": ("normalized_l2", "cosine"), "v": ("normalized_l2", "cosine"),
                                      "action": ("mse",)}  # fmt: skip
@@ -132,7 +130,13 @@ class MaskingRunner:
             plans_for: callable (horizon) -> episode plans, so the plans use this checkpoint's chunk length.
         """
         from copper_probe.extractors.cache import cached_checkpoint_hash
-        from copper_probe.extractors.copper import CopperEncoder, _text_source, _world_encoder, check_sizes, map_views
+        from copper_probe.extractors.copper import (
+            CopperEncoder,
+            _text_source,
+            _world_encoder,
+            check_sizes,
+            map_views,
+        )
         from copper_probe.models.checkpoint import load_policy
 
         opts = cfg.extract_options()
@@ -161,7 +165,11 @@ class MaskingRunner:
         self.proprio = self._proprio_stats()
 
     def _decoder(self) -> Any:
-        from copper_probe.models.flow import ActionDecoderParts, FlowActionDecoder, FlowConfig
+        from copper_probe.models.flow import (
+            ActionDecoderParts,
+            FlowActionDecoder,
+            FlowConfig,
+        )
         from copper_probe.models.policy import decoder_layout
 
         if getattr(self.loaded.policy, "mot", None) is None:
@@ -369,7 +377,7 @@ def region_entry(episodes: Sequence[EpisodeMasking], r: int, channels: Sequence[
         return entry
     per: dict[str, list[Any]] = {"episode": [e.episode for e in rows], "frames": [int(e.present[r].sum()) for e in rows]}
     per["area"] = [episode_means(e.area[r], e.present[r]) for e in rows]
-    entry["area"] = summarize_ci(per["area"])
+    entry["area"] = mean_ci(per["area"], allow_empty=True, keys=ATTENTION_KEYS)
     diffs: dict[str, dict[str, Any]] = {}
     for kind in ("region", "control") if control else ("region",):
         out: dict[str, Any] = {}
@@ -378,7 +386,7 @@ def region_entry(episodes: Sequence[EpisodeMasking], r: int, channels: Sequence[
                 key = f"{channel}.{stat}"
                 vals = [episode_means(e.shifts[key][kind][r], e.present[r]) for e in rows]
                 per[key if kind == "region" else f"control.{key}"] = vals
-                out.setdefault(channel, {})[stat] = summarize_ci(vals)
+                out.setdefault(channel, {})[stat] = mean_ci(vals, allow_empty=True, keys=ATTENTION_KEYS)
         if kind == "region":
             entry.update(out)
         else:
@@ -388,7 +396,7 @@ def region_entry(episodes: Sequence[EpisodeMasking], r: int, channels: Sequence[
             for stat in STATS[channel]:
                 key = f"{channel}.{stat}"
                 d = [a - b for a, b in zip(per[key], per[f"control.{key}"], strict=True)]
-                diffs.setdefault(channel, {})[stat] = difference_ci(d)
+                diffs.setdefault(channel, {})[stat] = mean_ci(d, difference=True, allow_empty=True, keys=ATTENTION_KEYS)
         entry["minus_control"] = diffs
         # [episode, frame, view, top, left, rows, cols, area] of every block removed in a frame where r is present.
         entry["control_patches"] = [[e.episode, *p[1:]] for e in rows for p in e.patches
@@ -419,41 +427,6 @@ def resolve_regions(classes: Sequence[str], requested: Sequence[str] | None) -> 
             "their task-relevant union); fix --regions"
         )
     return {r: available[r] for r in requested}
-
-
-# ---------------------------------------------------------------------- the document
-MASKING_READINGS: dict[str, str] = {
-    "frames": "the sampled frames of extraction: episodes per task drawn with the sampling seed, frames_per_episode "
-    "evenly spaced valid frames (a next frame and a full action chunk exist)",
-    "removal": "every camera view of the frame as stored (before resizing); the region's class pixels dilated by "
-    "dilate_px (square element), then filled",
-    "fill_median": "one colour per view and frame: the per-channel (lower) median of the background-class pixels "
-    "outside the dilated region; else of the background pixels, of every pixel outside it, of the whole frame",
-    "fill_blur": "the frame blurred by a Gaussian of sigma = blur_sigma x the shorter image side, inside the region",
-    "two_frame_clips": "a two-frame world clip has both frames masked, each with its own frame's mask (the control: "
-    "the same block in both)",
-    "z_v": "normalised L2 ||r_masked - r_clean|| / ||r_clean|| and cosine, z flattened token-major, v mean-pooled "
-    "over its tokens (PROTOCOL.md section 6)",
-    "action": "mean squared difference over the H x A entries of the decoded chunk, in the checkpoint's normalised "
-    "units; clean and masked decoded with the same start noise (seed decoder_seed + global episode id, one draw for "
-    "the episode's batch of frames) by the checkpoint's Euler steps",
-    "control": "per view a block of exactly the dilated region's pixel count at a uniformly random position (seeded "
-    "by control_seed, episode, frame, view, region), filled the same way; blocks listed in control_patches",
-    "absent": "a frame whose region has no pixel in any view is left out (frames_absent); a region absent from every "
-    "frame is reported with status 'absent' and no values",
-    "aggregation": "mean over an episode's frames where the region is present, then mean, sd (ddof 1), n and the "
-    "Student-t 95% half-width ci95 across episodes; minus_control: per-episode region - control differences",
-}
-
-
-def _unique_names(names: Sequence[str]) -> list[str]:
-    out: list[str] = []
-    for n in names:
-        name, i = n, 2
-        while name in out:
-            name, i = f"{n}-{i}", i + 1
-        out.append(name)
-    return out
 
 
 def open_mask_sets(roots: Sequence[Path], masks: Sequence[str | os.PathLike[str] | MaskSet] | None) -> list[MaskSet]:
@@ -511,66 +484,3 @@ def mask_patches(checkpoint: str | os.PathLike[str], datasets: Sequence[Any], ma
     return record, results, episodes
 
 
-def mask_patches_document(checkpoints: Sequence[str | os.PathLike[str]], datasets: Sequence[str | os.PathLike[str]],
-                          cfg: MaskingConfig = MaskingConfig(),
-                          masks: Sequence[str | os.PathLike[str] | MaskSet] | None = None,
-                          names: Sequence[str] | None = None,
-                          configs: Sequence[MaskingConfig] | None = None) -> dict[str, Any]:  # fmt: skip
-    """The ``mask-patches`` result of one or more checkpoints (variants) on the same datasets.
-
-    Args:
-        checkpoints: released ``policy.pt`` files or toolkit folders.
-        datasets: LeRobot dataset roots, in the order episode ids count them.
-        cfg: regions, removal, sampling and model settings.
-        masks: one mask folder per dataset (default ``<dataset>/masks``).
-        names: one name per checkpoint (default: the variant, made unique).
-        configs: per checkpoint settings instead of ``cfg`` (the report passes each export's sampling); their
-            regions and removal settings must equal ``cfg``'s.
-
-    Returns:
-        the JSON-ready document (see the README's "Patch masking").
-
-    Raises:
-        UserInputError: any bad input.
-    """
-    from copper_probe.data.lerobot import open_dataset
-    from copper_probe.extractors.copper import _dataset_record
-
-    if not checkpoints:
-        raise UserInputError("mask-patches needs at least one checkpoint")
-    if not datasets:
-        raise UserInputError("mask-patches needs --dataset DS (a LeRobot dataset root with masks; repeat for several)")
-    if names is not None and len(names) != len(checkpoints):
-        raise UserInputError(f"{len(names)} names for {len(checkpoints)} checkpoints; give one name each")
-    per_cfg = list(configs) if configs is not None else [cfg] * len(checkpoints)
-    if len(per_cfg) != len(checkpoints) or any(
-        c.removal_record() != cfg.removal_record() or c.regions != cfg.regions for c in per_cfg
-    ):
-        raise ValueError("configs must give one setting per checkpoint, with cfg's regions and removal settings")
-    roots = [Path(d) for d in datasets]
-    resolved = [r.resolve() for r in roots]
-    repeated = sorted({str(r) for r in resolved if resolved.count(r) > 1})
-    if repeated:
-        raise UserInputError(f"--dataset {repeated[0]} is given twice; name each dataset once")
-    opened = [open_dataset(r) for r in roots]
-    mask_sets = open_mask_sets(roots, masks)
-    regions = resolve_regions(mask_sets[0].classes, cfg.regions)
-    records, results = [], {}
-    for ckpt, c in zip(checkpoints, per_cfg, strict=True):
-        record, res, _ = mask_patches(ckpt, opened, mask_sets, regions, c)
-        records.append(record)
-        results[len(results)] = res
-    labels = _unique_names(list(names) if names is not None else [str(r["variant"]) for r in records])
-    classes = mask_sets[0].classes
-    return {
-        "command": MASKING_COMMAND,
-        "toolkit": {"name": "copper-probe", "version": __version__},
-        "inputs": [{"name": n, **r} for n, r in zip(labels, records, strict=True)],
-        "datasets": [_dataset_record(ds) for ds in opened],
-        "masks": [ms.record() for ms in mask_sets],
-        "seed": cfg.control_seed if cfg.control else None,
-        "settings": {**cfg.removal_record(), "classes": list(classes),
-                     "regions": {r: [classes[i] for i in ids] for r, ids in regions.items()}},  # fmt: skip
-        "readings": MASKING_READINGS,
-        "results": {n: results[i] for i, n in enumerate(labels)},
-    }

@@ -30,7 +30,7 @@ Definitions, for a view with P pixels, a map a ≥ 0 and a region M of m pixels:
 A region that is empty in a frame has no focus there: such (frame, view, region)
 triples are left out (``present`` is False) rather than counted as 0. Episode
 values are means over the episode's frames where the region is present; across
-episodes :func:`summarize_ci` gives mean, sd, n and the Student-t 95% half-width of
+episodes :func:`copper_probe.metrics.stats.mean_ci` gives mean, sd, n and the Student-t 95% half-width of
 :mod:`copper_probe.metrics.stats`.
 """
 
@@ -44,9 +44,13 @@ from functools import lru_cache
 import torch
 
 from copper_probe.errors import UserInputError
-from copper_probe.metrics.maps import SIGMA_PX, gaussian_smooth, resize_bicubic, split_views
 from copper_probe.io.layout import ViewLayout
-from copper_probe.metrics.stats import ci95_halfwidth, summarize
+from copper_probe.metrics.maps import (
+    SIGMA_PX,
+    gaussian_smooth,
+    resize_bicubic,
+    split_views,
+)
 
 DEFAULT_Q = 10.0  # percent of a view's pixels in the top attention region
 TASK_RELEVANT = "task_relevant"  # name of the union region
@@ -268,10 +272,3 @@ def episode_focus(frames: Sequence[FrameFocus]) -> dict[str, torch.Tensor]:
     return out
 
 
-def summarize_ci(values: Sequence[float] | torch.Tensor) -> dict[str, float | int | None]:
-    """``{"mean", "sd", "ci95", "n"}`` across units (episodes); ``n = 0`` gives Nones, ``n = 1`` no sd or ci95."""
-    x = torch.as_tensor(values, dtype=torch.float64).reshape(-1)
-    if x.numel() == 0:
-        return {"mean": None, "sd": None, "ci95": None, "n": 0}
-    s = summarize(x)
-    return {"mean": s["mean"], "sd": s["sd"], "ci95": ci95_halfwidth(x), "n": s["n"]}

@@ -39,23 +39,21 @@ with z flattened token-major and v mean-pooled over its tokens
 (:func:`representation_shift`); for the decoded action chunk the mean squared
 difference over its H × A entries in the checkpoint's normalised units
 (:func:`chunk_mse`). Episode values are means over its frames where the region is
-present; across episodes :func:`copper_probe.metrics.focus.summarize_ci` (mean, sd,
-n, Student-t 95% half-width), and :func:`difference_ci` for region − control.
+present; across episodes :func:`copper_probe.metrics.stats.mean_ci` (mean, sd,
+n, Student-t 95% half-width; with ``difference=True`` for region − control).
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
 
 import numpy as np
 import torch
 
 from copper_probe.errors import UserInputError
 from copper_probe.io.table import flatten_rep
-from copper_probe.metrics.focus import summarize_ci
-from copper_probe.metrics.paired import pair_distances
 from copper_probe.metrics.maps import gaussian_smooth
+from copper_probe.metrics.paired import pair_distances
 
 FILL_MODES = ("median", "blur")
 DEFAULT_FILL = "median"
@@ -225,12 +223,3 @@ def episode_means(values: torch.Tensor, present: torch.Tensor) -> float | None:
     return float(values.to(torch.float64)[present].mean())
 
 
-def difference_ci(values: Sequence[float]) -> dict[str, float | int | bool | None]:
-    """:func:`summarize_ci` of paired differences plus ``low``, ``high`` and ``excludes_zero`` (None for n < 2)."""
-    s: dict[str, float | int | bool | None] = dict(summarize_ci(values))
-    if s["ci95"] is None:
-        s.update(low=None, high=None, excludes_zero=None)
-    else:
-        low, high = float(s["mean"]) - float(s["ci95"]), float(s["mean"]) + float(s["ci95"])  # type: ignore[arg-type]
-        s.update(low=low, high=high, excludes_zero=bool(low > 0 or high < 0))
-    return s

@@ -105,3 +105,51 @@ def ci95_halfwidth(values: Sequence[float] | torch.Tensor) -> float | None:
     if n < 2:
         return None
     return student_t_ppf(0.975, n - 1) * float(s["sd"]) / math.sqrt(n)  # type: ignore[arg-type]
+
+
+# Key orders of the summaries that the documents write (JSON keeps insertion order, so
+# this order is part of every document's bytes).
+SUMMARY_KEYS = ("mean", "sd", "n", "ci95")
+ATTENTION_KEYS = ("mean", "sd", "ci95", "n")  # the focus and patch-masking documents
+
+
+def mean_ci(
+    values: Sequence[float] | torch.Tensor,
+    *,
+    difference: bool = False,
+    unit: str | None = None,
+    allow_empty: bool = False,
+    keys: Sequence[str] = SUMMARY_KEYS,
+) -> dict[str, float | int | bool | str | None]:
+    """Mean, sd, n and the half-width of the 95% Student-t interval of the mean, across units.
+
+    The interval is mean ± t_{0.975, n−1} · sd / √n; with n = 1 there is none (None).
+
+    Args:
+        values: one value per unit (episode, split, scene).
+        difference: the values are paired differences: add ``low``, ``high`` and
+            ``excludes_zero`` (None for n < 2).
+        unit: what a unit is, recorded as ``unit``.
+        allow_empty: no values give ``n = 0`` and Nones instead of an error.
+        keys: the order of mean, sd, n and ci95 in the result.
+
+    Raises:
+        ValueError: on no values (unless ``allow_empty``) or a non-finite value (a metric bug).
+    """
+    x = torch.as_tensor(values, dtype=torch.float64).reshape(-1)
+    if x.numel() == 0 and allow_empty:
+        core: dict[str, float | int | None] = {"mean": None, "sd": None, "n": 0, "ci95": None}
+    else:
+        s = summarize(x)
+        core = {**s, "ci95": ci95_halfwidth(x)}
+    out: dict[str, float | int | bool | str | None] = {k: core[k] for k in keys}
+    if difference:
+        ci, mean = core["ci95"], core["mean"]
+        if ci is None or mean is None:
+            out.update(low=None, high=None, excludes_zero=None)
+        else:
+            low, high = float(mean) - float(ci), float(mean) + float(ci)
+            out.update(low=low, high=high, excludes_zero=bool(low > 0 or high < 0))
+    if unit is not None:
+        out["unit"] = unit
+    return out

@@ -12,6 +12,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+from copper_probe.metrics.stats import mean_ci
 from copper_probe.reports.plots import DPI, _save, variant_styles
 
 LABELS = {"clean": "clean", "camera_shift": "camera\nshift", "illumination": "illum.", "color_cast": "colour\ncast",
@@ -127,7 +128,6 @@ def _paired(a: Mapping[str, Any], b: Mapping[str, Any], conds: list[str], drop: 
     ``drop`` of drop(b) − drop(a) (drop = clean − condition), so that a positive value favours ``a``
     either way; then mean and Student-t 95% interval over scenes. The scene is the unit: its
     outcomes under the conditions are not independent of each other (one clean outcome, one layout)."""
-    from copper_probe.reports.report import diff_stats
 
     clean_a, clean_b = _outcomes(a, "clean"), _outcomes(b, "clean")
     per_scene: dict[tuple[str, int], list[float]] = {}
@@ -142,7 +142,7 @@ def _paired(a: Mapping[str, Any], b: Mapping[str, Any], conds: list[str], drop: 
     if not per_scene:
         return None
     values = [sum(v) / len(v) for _, v in sorted(per_scene.items())]
-    return {**diff_stats(values), "unit": f"scenes (mean over {len(conds)} condition{'s' * (len(conds) > 1)})"}
+    return {**mean_ci(values, difference=True), "unit": f"scenes (mean over {len(conds)} condition{'s' * (len(conds) > 1)})"}
 
 
 CAVEAT = ("Drops are absolute differences of success rates, paired over scenes; a policy with lower clean success "

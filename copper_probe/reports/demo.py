@@ -23,13 +23,8 @@ from copper_probe.io.synthetic import SYNTHETIC_VARIANTS, SyntheticSpec, synthet
 from copper_probe.metrics.geometry import GeometryConfig
 from copper_probe.metrics.probes import ProbeConfig
 from copper_probe.metrics.temporal import DEFAULT_HORIZONS
-from copper_probe.reports.documents import (
-    geometry_document,
-    paired_document,
-    probe_document,
-    temporal_document,
-    write_json,
-)
+from copper_probe.diagnostics import geometry, paired, probes, temporal
+from copper_probe.diagnostics.base import write_json
 from copper_probe.reports.markdown import comparison_report
 
 logger = logging.getLogger(__name__)
@@ -78,15 +73,15 @@ def run_synthetic_demo(
             logger.info("wrote %s (%s)", path, dataclasses.asdict(spec))
         table = load_feature_file(features[variant])
         if command == "temporal":
-            doc = temporal_document(table, DEFAULT_HORIZONS)
+            doc = temporal.run(table, temporal.TemporalOptions(DEFAULT_HORIZONS))
         elif command == "geometry":
-            doc = geometry_document(table, GeometryConfig(seed=seed))
+            doc = geometry.document(table, GeometryConfig(seed=seed))
         elif command == "paired":
-            doc = paired_document(table)
+            doc = paired.run(table)
         elif command == "probe_action":
-            doc = probe_document(table, "action", ProbeConfig(seed=seed))
+            doc = probes.document(table, "action", ProbeConfig(seed=seed))
         else:
-            doc = probe_document(table, "perturbation", ProbeConfig(seed=seed), reps=["z", "v"])
+            doc = probes.document(table, "perturbation", ProbeConfig(seed=seed), reps=["z", "v"])
         doc["synthetic"] = dataclasses.asdict(specs[variant])
         dest = root / variant / f"{command}.json"
         write_json(doc, dest)

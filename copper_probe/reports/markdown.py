@@ -3,26 +3,12 @@
 from __future__ import annotations
 
 import json
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from typing import Any
 
-
-def _f(x: float | None) -> str:
-    return "—" if x is None else f"{x:.3f}"
-
-
-def _pm(s: Mapping[str, Any] | None) -> str:
-    if not s or s.get("mean") is None:
-        return "—"
-    return _f(s["mean"]) if s.get("sd") is None else f"{_f(s['mean'])} ± {_f(s['sd'])}"
-
-
-def _table(headers: Sequence[str], rows: Sequence[Sequence[str]]) -> list[str]:
-    def line(cells: Sequence[str]) -> str:
-        # A "|" inside a cell (a path, a variant name) would start a new column.
-        return "| " + " | ".join(str(c).replace("|", "\\|") for c in cells) + " |"
-
-    return [line(headers), "|" + "|".join("---" for _ in headers) + "|", *(line(r) for r in rows)]
+from copper_probe.diagnostics import focus as focus_diag
+from copper_probe.diagnostics import masking as masking_diag
+from copper_probe.formatting import markdown_table, mean_pm, num, pm, small
 
 
 def comparison_report(title: str, docs: Mapping[str, Mapping[str, Mapping[str, Any]]], preface: str = "") -> str:
@@ -46,36 +32,36 @@ def comparison_report(title: str, docs: Mapping[str, Mapping[str, Mapping[str, A
         for v, d in temporal.items():
             for rep, rws in d["results"].items():
                 rows.append([v, rep, str(rws[0]["episodes"]),
-                             *(f"{_f(r['cosine_mean'])} ± {_f(r['cosine_ci95'])} / {_f(r['displacement_mean'])}" for r in rws)])
-        out += _table(["variant", "rep", "episodes", *(f"Δ={h}" for h in horizons)], rows) + [""]
+                             *(f"{num(r['cosine_mean'])} ± {num(r['cosine_ci95'])} / {num(r['displacement_mean'])}" for r in rws)])
+        out += markdown_table(["variant", "rep", "episodes", *(f"Δ={h}" for h in horizons)], rows) + [""]
     geometry = {v: d["geometry"] for v, d in docs.items() if "geometry" in d}
     if geometry:
         first = next(iter(geometry.values()))["results"]["z"]
         out += [f"## Perturbation–temporal geometry of z at rank {first['rank']} "
                 f"({first['space']} space, D = {first['dim']}; mean ± sd over splits)", ""]
         keys = ("overlap", "energy", "overlap_heldout", "energy_pooled", "random_overlap", "random_energy")
-        rows = [[v, *(_pm(d["results"]["z"][k]) for k in keys)] for v, d in geometry.items()]
-        out += _table(["variant", *keys], rows) + [""]
+        rows = [[v, *(pm(d["results"]["z"][k]) for k in keys)] for v, d in geometry.items()]
+        out += markdown_table(["variant", *keys], rows) + [""]
         out += ["Overlap across the rank sweep:", ""]
         ranks = [s["rank"] for s in first["sweep"]]
-        rows = [[v, *(_f(s["overlap"]["mean"]) for s in d["results"]["z"]["sweep"])] for v, d in geometry.items()]
-        rows.append(["random (k/D)", *(_f(s["random_expectation"]) for s in first["sweep"])])
-        out += _table(["variant", *(f"k={k}" for k in ranks)], rows) + [""]
+        rows = [[v, *(num(s["overlap"]["mean"]) for s in d["results"]["z"]["sweep"])] for v, d in geometry.items()]
+        rows.append(["random (k/D)", *(num(s["random_expectation"]) for s in first["sweep"])])
+        out += markdown_table(["variant", *(f"k={k}" for k in ranks)], rows) + [""]
     paired = {v: d["paired"] for v, d in docs.items() if "paired" in d}
     if paired:
         out += ["## Paired clean/perturbed distances (mean ± sd over pairs)", ""]
-        rows = [[v, rep, _pm(r["normalized_l2"]), _pm(r["cosine"])] for v, d in paired.items() for rep, r in d["results"].items()]
-        out += _table(["variant", "rep", "normalized L2", "cosine"], rows) + [""]
+        rows = [[v, rep, pm(r["normalized_l2"]), pm(r["cosine"])] for v, d in paired.items() for rep, r in d["results"].items()]
+        out += markdown_table(["variant", "rep", "normalized L2", "cosine"], rows) + [""]
     act = {v: d["probe_action"] for v, d in docs.items() if "probe_action" in d}
     if act:
         out += ["## Linear action probe (R² on held-out episodes, mean ± sd over splits)", ""]
-        rows = [[v, rep, _pm(r["r2"]), _pm(r["r2_variance_weighted"])] for v, d in act.items() for rep, r in d["results"].items()]
-        out += _table(["variant", "rep", "R² (uniform)", "R² (variance-weighted)"], rows) + [""]
+        rows = [[v, rep, pm(r["r2"]), pm(r["r2_variance_weighted"])] for v, d in act.items() for rep, r in d["results"].items()]
+        out += markdown_table(["variant", "rep", "R² (uniform)", "R² (variance-weighted)"], rows) + [""]
     nui = {v: d["probe_perturbation"] for v, d in docs.items() if "probe_perturbation" in d}
     if nui:
         out += ["## Nuisance probe (balanced accuracy of perturbation identity)", ""]
-        rows = [[v, rep, _pm(r["balanced_accuracy"]), _f(r["chance"])] for v, d in nui.items() for rep, r in d["results"].items()]
-        out += _table(["variant", "rep", "balanced accuracy", "chance"], rows) + [""]
+        rows = [[v, rep, pm(r["balanced_accuracy"]), num(r["chance"])] for v, d in nui.items() for rep, r in d["results"].items()]
+        out += markdown_table(["variant", "rep", "balanced accuracy", "chance"], rows) + [""]
     out += ["## Provenance", ""]
     for v in variants:
         for name, d in docs[v].items():
@@ -87,38 +73,13 @@ def comparison_report(title: str, docs: Mapping[str, Mapping[str, Mapping[str, A
 # ----------------------------------------------------------------------------- the comparison report
 
 
-def _n(x: float | None, digits: int = 4) -> str:
-    return "—" if x is None else f"{x:.{digits}f}"
-
-
-def _g(x: float | None) -> str:
-    """A difference: four decimals, or four significant digits where that would print ±0.0000."""
-    if x is None:
-        return "—"
-    return f"{x:.3e}" if 0 < abs(x) < 1e-3 else f"{x:.4f}"
-
-
-def _sd(s: Mapping[str, Any] | None) -> str:
-    """``mean ± sd (n)``."""
-    if not s or s.get("mean") is None:
-        return "—"
-    body = _n(s["mean"]) if s.get("sd") is None else f"{_n(s['mean'])} ± {_n(s['sd'])}"
-    return f"{body} (n={s['n']})" if "n" in s else body
-
-
-def _ci(mean: float | None, ci: float | None) -> str:
-    if mean is None:
-        return "—"
-    return _n(mean) if ci is None else f"{_n(mean)} ± {_n(ci)}"
-
-
 def _diff_cells(d: Mapping[str, Any] | None) -> list[str]:
     """n, mean, 95% interval, whether it excludes 0."""
     if not d:
         return ["—", "—", "—", "—"]
-    interval = "—" if d["low"] is None else f"[{_g(d['low'])}, {_g(d['high'])}]"
+    interval = "—" if d["low"] is None else f"[{small(d['low'])}, {small(d['high'])}]"
     excl = "—" if d["excludes_zero"] is None else ("yes" if d["excludes_zero"] else "no")
-    return [f"{d['n']} {d.get('unit', '')}".strip(), _g(d["mean"]), interval, excl]
+    return [f"{d['n']} {d.get('unit', '')}".strip(), small(d["mean"]), interval, excl]
 
 
 _DIFF_HEAD = ("n", "mean difference", "95% CI", "excludes 0")
@@ -136,7 +97,7 @@ def _provenance_section(comparison: Mapping[str, Any], documents: Mapping[str, M
                      str(rec["episodes"]), "—" if rec["tasks"] is None else ", ".join(map(str, rec["tasks"])),
                      str(rec["rows"]), str(rec["perturbed_rows"]),
                      ", ".join(f"{k} {tuple(v)}" for k, v in rec["reps"].items()), "yes" if rec["has_action"] else "no"])
-    out += _table(["label", "variant", "path", "format", "sha256", "episodes", "tasks", "rows", "perturbed rows",
+    out += markdown_table(["label", "variant", "path", "format", "sha256", "episodes", "tasks", "rows", "perturbed rows",
                    "representations", "actions"], rows) + [""]
     for rec in comparison["inputs"]:
         ck = json.dumps(rec["checkpoint"], sort_keys=True) if rec["checkpoint"] is not None else "not recorded"
@@ -183,9 +144,9 @@ def _temporal_section(documents: Mapping[str, Mapping[str, Any]], comparison: Ma
     for lb, doc in temporal.items():
         for rep, rws in doc["results"].items():
             r = next(x for x in rws if x["horizon"] == h_main)
-            rows.append([lb, rep, str(r["episodes"]), _ci(r["cosine_mean"], r["cosine_ci95"]),
-                         _ci(r["displacement_mean"], r["displacement_ci95"])])
-    out += _table(["variant", "rep", "episodes", "cosine", "displacement"], rows) + [""]
+            rows.append([lb, rep, str(r["episodes"]), mean_pm(r["cosine_mean"], r["cosine_ci95"]),
+                         mean_pm(r["displacement_mean"], r["displacement_ci95"])])
+    out += markdown_table(["variant", "rep", "episodes", "cosine", "displacement"], rows) + [""]
     horizons = comparison["settings"]["horizons"]
     for stat in ("cosine", "displacement"):
         out += [f"### {stat.capitalize()} at every horizon (mean ± 95% CI over episodes; n episodes in brackets)", ""]
@@ -193,9 +154,9 @@ def _temporal_section(documents: Mapping[str, Mapping[str, Any]], comparison: Ma
         for lb, doc in temporal.items():
             for rep, rws in doc["results"].items():
                 by_h = {x["horizon"]: x for x in rws}
-                rows.append([lb, rep, *(f"{_ci(by_h[h][f'{stat}_mean'], by_h[h][f'{stat}_ci95'])} [{by_h[h]['episodes']}]"
+                rows.append([lb, rep, *(f"{mean_pm(by_h[h][f'{stat}_mean'], by_h[h][f'{stat}_ci95'])} [{by_h[h]['episodes']}]"
                                          for h in horizons)])
-        out += _table(["variant", "rep", *(f"Δ={h}" for h in horizons)], rows) + [""]
+        out += markdown_table(["variant", "rep", *(f"Δ={h}" for h in horizons)], rows) + [""]
     diffs = [(lb, rep, row) for lb, d in comparison["differences"].items() for rep, rws in d.get("temporal", {}).items()
              for row in rws]
     if diffs:
@@ -203,7 +164,7 @@ def _temporal_section(documents: Mapping[str, Mapping[str, Any]], comparison: Ma
                 "Student-t 95% CI)", ""]
         rows = [[f"{lb} − {comparison['baseline']}", rep, str(row["horizon"]), stat, *_diff_cells(row[stat])]
                 for lb, rep, row in diffs for stat in ("cosine", "displacement")]
-        out += _table(["difference", "rep", "Δ", "statistic", *_DIFF_HEAD], rows) + [""]
+        out += markdown_table(["difference", "rep", "Δ", "statistic", *_DIFF_HEAD], rows) + [""]
     return out
 
 
@@ -218,12 +179,12 @@ def _geometry_section(documents: Mapping[str, Mapping[str, Any]], comparison: Ma
     rows = []
     for lb, doc in geom.items():
         for rep, res in doc["results"].items():
-            rows.append([lb, rep, res["space"], str(res["dim"]), *(_sd(res[k]) for k in keys), _n(res["random_expectation"])])
-    out += _table(["variant", "rep", "space", "D", *keys, "k/D"], rows) + [""]
+            rows.append([lb, rep, res["space"], str(res["dim"]), *(pm(res[k], 4, n=True) for k in keys), num(res["random_expectation"], 4)])
+    out += markdown_table(["variant", "rep", "space", "D", *keys, "k/D"], rows) + [""]
     out += [f"### Per perturbation at rank {rank} (mean ± sd over splits)", ""]
-    rows = [[lb, rep, kind, _sd(p["overlap"]), _sd(p["energy"]), _sd(p["energy_pooled"])]
+    rows = [[lb, rep, kind, pm(p["overlap"], 4, n=True), pm(p["energy"], 4, n=True), pm(p["energy_pooled"], 4, n=True)]
             for lb, doc in geom.items() for rep, res in doc["results"].items() for kind, p in res["per_perturbation"].items()]
-    out += _table(["variant", "rep", "perturbation", "overlap", "energy", "energy_pooled"], rows) + [""]
+    out += markdown_table(["variant", "rep", "perturbation", "overlap", "energy", "energy_pooled"], rows) + [""]
     for stat in ("overlap", "energy"):
         out += [f"### {stat.capitalize()} across the rank sweep (mean ± sd over splits)", ""]
         ranks = sorted({s["rank"] for d in geom.values() for res in d["results"].values() for s in res["sweep"]})
@@ -232,10 +193,10 @@ def _geometry_section(documents: Mapping[str, Mapping[str, Any]], comparison: Ma
         for lb, doc in geom.items():
             for rep, res in doc["results"].items():
                 by_k = {s["rank"]: s for s in res["sweep"]}
-                rows.append([lb, rep, *(_sd(by_k[k][stat]) if k in by_k else "—" for k in ranks)])
+                rows.append([lb, rep, *(pm(by_k[k][stat], 4, n=True) if k in by_k else "—" for k in ranks)])
                 dims[res["dim"]] = None
-        rows += [[f"random k/D (D = {dim})", "", *(_n(k / dim) for k in ranks)] for dim in dims]
-        out += _table(["variant", "rep", *(f"k={k}" for k in ranks)], rows) + [""]
+        rows += [[f"random k/D (D = {dim})", "", *(num(k / dim, 4) for k in ranks)] for dim in dims]
+        out += markdown_table(["variant", "rep", *(f"k={k}" for k in ranks)], rows) + [""]
         dropped = {lb: res["dropped_ranks"] for lb, d in geom.items() for res in d["results"].values() if res["dropped_ranks"]}
         if dropped and stat == "energy":
             out += ["Ranks dropped as infeasible: " + "; ".join(f"{lb}: {v}" for lb, v in dropped.items()), ""]
@@ -245,7 +206,7 @@ def _geometry_section(documents: Mapping[str, Mapping[str, Any]], comparison: Ma
         out += [f"### Differences from {comparison['baseline']} at rank {rank} (per-split differences over the same "
                 "splits of the shared episodes, Student-t 95% CI over splits)", ""]
         rows = [[f"{lb} − {comparison['baseline']}", rep, stat, *_diff_cells(dd)] for lb, rep, stat, dd in diffs]
-        out += _table(["difference", "rep", "statistic", *_DIFF_HEAD], rows) + [""]
+        out += markdown_table(["difference", "rep", "statistic", *_DIFF_HEAD], rows) + [""]
     return out
 
 
@@ -257,16 +218,16 @@ def _paired_section(documents: Mapping[str, Mapping[str, Any]], comparison: Mapp
     rows = []
     for lb, doc in paired.items():
         for rep, res in doc["results"].items():
-            rows.append([lb, rep, "all", _sd(res["normalized_l2"]), _sd(res["cosine"])])
-            rows += [[lb, rep, kind, _sd(p["normalized_l2"]), _sd(p["cosine"])] for kind, p in res["per_perturbation"].items()]
-    out += _table(["variant", "rep", "perturbation", "normalized L2", "cosine"], rows) + [""]
+            rows.append([lb, rep, "all", pm(res["normalized_l2"], 4, n=True), pm(res["cosine"], 4, n=True)])
+            rows += [[lb, rep, kind, pm(p["normalized_l2"], 4, n=True), pm(p["cosine"], 4, n=True)] for kind, p in res["per_perturbation"].items()]
+    out += markdown_table(["variant", "rep", "perturbation", "normalized L2", "cosine"], rows) + [""]
     diffs = [(lb, rep, stat, dd) for lb, d in comparison["differences"].items()
              for rep, res in d.get("paired", {}).items() for stat, dd in res.items()]
     if diffs:
         out += [f"### Differences from {comparison['baseline']} (per-episode means over pairs, differences over shared "
                 "episodes, Student-t 95% CI)", ""]
         rows = [[f"{lb} − {comparison['baseline']}", rep, stat, *_diff_cells(dd)] for lb, rep, stat, dd in diffs]
-        out += _table(["difference", "rep", "statistic", *_DIFF_HEAD], rows) + [""]
+        out += markdown_table(["difference", "rep", "statistic", *_DIFF_HEAD], rows) + [""]
     return out
 
 
@@ -291,16 +252,16 @@ def _probe_section(documents: Mapping[str, Mapping[str, Any]], comparison: Mappi
     if act:
         out += ["## Action probes (R² on held-out episodes, mean ± sd over splits, n = splits)", ""]
         out += _probe_settings(next(iter(act.values())))
-        rows = [[lb, rep, str(r["features"]), _sd(r["r2"]), _sd(r["r2_variance_weighted"])]
+        rows = [[lb, rep, str(r["features"]), pm(r["r2"], 4, n=True), pm(r["r2_variance_weighted"], 4, n=True)]
                 for lb, d in act.items() for rep, r in d["results"].items()]
-        out += _table(["variant", "rep", "features", "R² (uniform)", "R² (variance-weighted)"], rows) + [""]
+        out += markdown_table(["variant", "rep", "features", "R² (uniform)", "R² (variance-weighted)"], rows) + [""]
     nui = {lb: d["probe_perturbation"] for lb, d in documents.items() if "probe_perturbation" in d}
     if nui:
         out += ["## Nuisance probe (balanced accuracy of the perturbation identity, mean ± sd over splits)", ""]
         out += _probe_settings(next(iter(nui.values())))
-        rows = [[lb, rep, str(len(r["classes"])), _sd(r["balanced_accuracy"]), _n(r["chance"])]
+        rows = [[lb, rep, str(len(r["classes"])), pm(r["balanced_accuracy"], 4, n=True), num(r["chance"], 4)]
                 for lb, d in nui.items() for rep, r in d["results"].items()]
-        out += _table(["variant", "rep", "classes", "balanced accuracy", "chance"], rows) + [""]
+        out += markdown_table(["variant", "rep", "classes", "balanced accuracy", "chance"], rows) + [""]
     diffs = [(lb, cmd, rep, stat, dd) for lb, d in comparison["differences"].items()
              for cmd in ("probe_action", "probe_perturbation") for rep, res in d.get(cmd, {}).items()
              for stat, dd in res.items()]
@@ -309,7 +270,7 @@ def _probe_section(documents: Mapping[str, Mapping[str, Any]], comparison: Mappi
                 "the shared episodes, Student-t 95% CI over splits)", ""]
         rows = [[f"{lb} − {comparison['baseline']}", cmd.replace("probe_", ""), rep, stat, *_diff_cells(dd)]
                 for lb, cmd, rep, stat, dd in diffs]
-        out += _table(["difference", "probe", "rep", "statistic", *_DIFF_HEAD], rows) + [""]
+        out += markdown_table(["difference", "probe", "rep", "statistic", *_DIFF_HEAD], rows) + [""]
     return out
 
 
@@ -331,11 +292,11 @@ def _task_section(comparison: Mapping[str, Any]) -> list[str]:
                 if v is None:
                     cells.append("n/a")
                 elif v["unit"] == "episodes":
-                    cells.append(f"{_ci(v['mean'], v['ci95'])} (n={v['n']})")
+                    cells.append(f"{mean_pm(v['mean'], v['ci95'])} (n={v['n']})")
                 else:
-                    cells.append(_sd(v))
+                    cells.append(pm(v, 4, n=True))
             rows.append([entry["metric"], entry["rep"], lb, *cells])
-    out += _table(head, rows) + [""]
+    out += markdown_table(head, rows) + [""]
     errors = [(entry["metric"], entry["rep"], s, msg) for entry in per.values() for s, msg in entry["errors"].items()]
     if errors:
         out += ["Not computable: " + "; ".join(f"{m} {r} on {'the shared episodes' if s == 'all' else 'task ' + s}: {msg}"
@@ -350,7 +311,7 @@ def _task_section(comparison: Mapping[str, Any]) -> list[str]:
     if rows:
         out += [f"### Differences from {comparison['baseline']} per task (episodes: per-episode differences; splits: "
                 "per-split differences; Student-t 95% CI)", ""]
-        out += _table(["metric", "rep", "difference", "scope", *_DIFF_HEAD], rows) + [""]
+        out += markdown_table(["metric", "rep", "difference", "scope", *_DIFF_HEAD], rows) + [""]
     out += ["### Ordering of the variants (by decreasing mean)", ""]
     rows = []
     for entry in per.values():
@@ -366,7 +327,7 @@ def _task_section(comparison: Mapping[str, Any]) -> list[str]:
         diffs = [d for by_scope in entry["differences"].values() for d in by_scope.values() if d["excludes_zero"] is not None]
         clear = f"{sum(d['excludes_zero'] for d in diffs)} of {len(diffs)}" if diffs else "—"
         rows.append([entry["metric"], entry["rep"], *cells, verdict if overall is not None else "n/a", clear])
-    out += _table(["metric", "rep", *("shared episodes" if s == "all" else f"task {s}" for s in scopes),
+    out += markdown_table(["metric", "rep", *("shared episodes" if s == "all" else f"task {s}" for s in scopes),
                    "same ordering on every task", f"differences from {comparison['baseline']} whose 95% CI excludes 0"],
                   rows) + [""]
     return out
@@ -384,9 +345,7 @@ def report_markdown(documents: Mapping[str, Mapping[str, Mapping[str, Any]]], co
         extras: ``focus`` and ``masking`` documents (:mod:`copper_probe.reports.measures`), each
             a section when present.
     """
-    from copper_probe.reports.masking import masking_markdown
     from copper_probe.reports.measures import similarity_markdown
-    from copper_probe.viz.focus import focus_markdown
 
     labels = list(documents)
     out = ["# copper-probe report", "",
@@ -407,9 +366,9 @@ def report_markdown(documents: Mapping[str, Mapping[str, Mapping[str, Any]]], co
     out += similarity_markdown(comparison.get("similarity"))
     extras = extras or {}
     if extras.get("focus") is not None:
-        out += focus_markdown(extras["focus"])
+        out += focus_diag.markdown(extras["focus"])
     if extras.get("masking") is not None:
-        out += masking_markdown(extras["masking"])
+        out += masking_diag.markdown(extras["masking"])
     out += _task_section(comparison)
     files = comparison.get("files", {})
     out += ["## Files", ""]

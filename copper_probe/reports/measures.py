@@ -6,7 +6,7 @@
   space), on the clean frames both hold: rows matched by (dataset, episode, frame),
   so exports of different episode sets are compared on their shared frames.
 * **Attention focus** (whenever an input is an export with attention and masks are
-  found): :func:`copper_probe.viz.focus.focus_document` with its defaults (top 10%,
+  found): :func:`copper_probe.diagnostics.focus.focus_document` with its defaults (top 10%,
   the resized map), the masks from ``--masks DIR`` (one per dataset) or the
   ``masks/`` folder beside each dataset the export's provenance names. An input
   without attention or masks is named in the report's notes.
@@ -109,17 +109,17 @@ def similarity_markdown(section: Mapping[str, Any] | None) -> list[str]:
     """Markdown lines of the similarity section (nothing when there is none)."""
     if not section or not section["results"]:
         return []
-    from copper_probe.reports.markdown import _n, _table
+    from copper_probe.formatting import markdown_table, num
 
     base = section["baseline"]
     out = [f"## Representation similarity to {base} (on the shared frames)", "",
            "Linear CKA and debiased CKA (1: the same representation up to rotation and scale; debiased near 0: "
            "unrelated) and the orthogonal Procrustes distance (0: a rotated copy, at most 2); z flattened, v "
            "mean-pooled.", ""]  # fmt: skip
-    rows = [[f"{label} vs {base}", rep, str(res["frames"]), f"{res['dims'][0]} / {res['dims'][1]}", _n(res["cka"]),
-             _n(res["cka_debiased"]), _n(res["procrustes"])]
+    rows = [[f"{label} vs {base}", rep, str(res["frames"]), f"{res['dims'][0]} / {res['dims'][1]}", num(res["cka"], 4),
+             num(res["cka_debiased"], 4), num(res["procrustes"], 4)]
             for label, reps in section["results"].items() for rep, res in reps.items()]  # fmt: skip
-    return out + _table(["comparison", "rep", "frames", "D (variant / baseline)", "CKA", "debiased CKA",
+    return out + markdown_table(["comparison", "rep", "frames", "D (variant / baseline)", "CKA", "debiased CKA",
                          "Procrustes"], rows) + [""]  # fmt: skip
 
 
@@ -138,8 +138,11 @@ def focus_section(variants: Sequence[Any], masks: Sequence[str] | None, notes: l
         UserInputError: ``masks`` given but unreadable, or masks that do not fit the frames.
     """
     from copper_probe.data.masks import open_masks
-    from copper_probe.viz.focus import FocusConfig, focus_document
-    from copper_probe.extractors.attention import _datasets_from_provenance, load_attention_export
+    from copper_probe.extractors.attention import (
+        _datasets_from_provenance,
+        load_attention_export,
+    )
+    from copper_probe.diagnostics.focus import FocusConfig, focus_document
 
     sources = []
     for v in variants:
@@ -230,7 +233,8 @@ def masking_section(variants: Sequence[Any], masks: Sequence[str] | None, device
     Raises:
         UserInputError: an input without a usable checkpoint, inputs of different datasets, bad masks.
     """
-    from copper_probe.extractors.masking import MaskingConfig, mask_patches_document
+    from copper_probe.extractors.masking import MaskingConfig
+    from copper_probe.diagnostics.masking import mask_patches_document
 
     base = MaskingConfig(device=device)
     jobs = [masking_job(v.label, v.table, base) for v in variants]

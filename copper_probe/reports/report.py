@@ -44,14 +44,13 @@ from tqdm import tqdm
 
 from copper_probe import __version__
 from copper_probe.errors import UserInputError
+from copper_probe.formatting import signed_interval
 from copper_probe.io.table import (
     PerturbedViews,
     RepresentationTable,
-    flatten_rep,
     validate_table,
 )
 from copper_probe.metrics.geometry import GeometryConfig, geometry
-from copper_probe.metrics.paired import pair_distances
 from copper_probe.metrics.probes import (
     DEFAULT_ALPHAS,
     ProbeConfig,
@@ -60,20 +59,16 @@ from copper_probe.metrics.probes import (
     parse_rep,
 )
 from copper_probe.metrics.splits import episode_tasks
-from copper_probe.metrics.stats import ci95_halfwidth, summarize
+from copper_probe.metrics.stats import mean_ci
 from copper_probe.metrics.temporal import (
     DEFAULT_HORIZONS,
     check_horizons,
-    episode_temporal,
 )
-from copper_probe.reports.documents import (
-    geometry_document,
-    paired_document,
-    probe_document,
-    temporal_csv,
-    temporal_document,
-    write_json,
-)
+from copper_probe.diagnostics import geometry as geometry_diag
+from copper_probe.diagnostics import paired as paired_diag
+from copper_probe.diagnostics import probes as probe_diag
+from copper_probe.diagnostics import temporal as temporal_diag
+from copper_probe.diagnostics.base import write_json
 from copper_probe.reports.measures import (
     FOCUS_JSON,
     MASKING_JSON,
@@ -334,44 +329,6 @@ def reps_for(table: RepresentationTable, command: str, requested: Sequence[str] 
 # ----------------------------------------------------------------------------- statistics
 
 
-def diff_stats(values: Sequence[float]) -> dict[str, Any]:
-    """``{"mean", "sd", "n", "ci95", "low", "high", "excludes_zero"}`` of paired differences.
-
-    The interval is mean ± t_{0.975, n−1} · sd / √n; with n = 1 there is none (None).
-    """
-    s = summarize(values)
-    ci = ci95_halfwidth(values)
-    out: dict[str, Any] = {"mean": s["mean"], "sd": s["sd"], "n": s["n"], "ci95": ci}
-    if ci is None:
-        out.update(low=None, high=None, excludes_zero=None)
-    else:
-        out.update(low=s["mean"] - ci, high=s["mean"] + ci, excludes_zero=bool(s["mean"] - ci > 0 or s["mean"] + ci < 0))
-    return out
-
-
-def _value_stats(values: Sequence[float], unit: str) -> dict[str, Any]:
-    s = summarize(values)
-    return {"mean": s["mean"], "sd": s["sd"], "n": s["n"], "ci95": ci95_halfwidth(values), "unit": unit}
-
-
-def _per_episode_temporal(table: RepresentationTable, rep: str, cfg: ReportConfig) -> dict[int, dict[str, dict[int, float]]]:
-    rows = episode_temporal(flatten_rep(rep, table.require_rep(rep)), table.episode, table.frame, cfg.horizons, cfg.stride)
-    return {e.episode: {"cosine": e.cosine, "displacement": e.displacement} for e in rows}
-
-
-def _per_episode_paired(table: RepresentationTable, rep: str) -> dict[int, dict[str, float]]:
-    """Mean normalised L2 and cosine over each episode's clean/perturbed pairs."""
-    p = table.require_perturbed(rep)
-    clean = flatten_rep(rep, table.require_rep(rep))[p.row]  # (M, D)
-    l2, cos = pair_distances(clean, flatten_rep(rep, p.reps[rep]))
-    ep = table.episode[p.row]
-    out = {}
-    for e in torch.unique(ep).tolist():
-        m = ep == e
-        out[int(e)] = {"normalized_l2": float(l2[m].mean()), "cosine": float(cos[m].mean())}
-    return out
-
-
 # ----------------------------------------------------------------------------- the computation
 
 
@@ -411,10 +368,10 @@ class _Analysis:
         return self._cache[key]
 
     def temporal(self, rep: str) -> dict[int, dict[str, dict[int, float]]]:
-        return self.get(("temporal", rep), lambda: _per_episode_temporal(self.v.table, rep, self.cfg))
+        return self.get(("temporal", rep), lambda: temporal_diag.unit_values(self.v.table, rep, self.cfg.horizons, self.cfg.stride))
 
     def paired(self, rep: str) -> dict[int, dict[str, float]]:
-        return self.get(("paired", rep), lambda: _per_episode_paired(self.v.table, rep))
+        return self.get(("paired", rep), lambda: paired_diag.unit_values(self.v.table, rep))
 
     def geometry(self, rep: str, episodes: Sequence[int]) -> dict[str, Any]:
         return self.get(("geometry", rep, tuple(episodes)),
@@ -446,20 +403,16 @@ def _documents(v: Variant, cfg: ReportConfig, notes: list[str]) -> dict[str, dic
                          f"{', '.join(cfg.reps or DEFAULT_REPS[command])}{needs})")
             continue
         if command == "temporal":
-            docs[command] = temporal_document(t, cfg.horizons, cfg.stride, reps, v.label)
+            docs[command] = temporal_diag.run(t, temporal_diag.TemporalOptions(cfg.horizons, cfg.stride, reps), v.label)
         elif command == "geometry":
-            docs[command] = geometry_document(t, cfg.geometry_config(), reps, v.label)
+            docs[command] = geometry_diag.document(t, cfg.geometry_config(), reps, v.label)
         elif command == "paired":
-            docs[command] = paired_document(t, reps, v.label)
+            docs[command] = paired_diag.run(t, paired_diag.PairedOptions(reps), v.label)
         elif command == "probe_action":
-            docs[command] = probe_document(t, "action", cfg.probe_config(), reps, v.label)
+            docs[command] = probe_diag.document(t, "action", cfg.probe_config(), reps, v.label)
         else:
-            docs[command] = probe_document(t, "perturbation", cfg.probe_config(), reps, v.label)
+            docs[command] = probe_diag.document(t, "perturbation", cfg.probe_config(), reps, v.label)
     return docs
-
-
-def _split_values(result: Mapping[str, Any], key: str) -> list[float]:
-    return [float(s[key]) for s in result["splits"]]
 
 
 def _check_same_splits(a: Mapping[str, Any], b: Mapping[str, Any], what: str) -> None:
@@ -489,23 +442,23 @@ def _metric_values(a: _Analysis, metric: str, rep: str, episodes: Sequence[int],
         vals = {e: per[e]["cosine"][h] for e in episodes if h in per[e]["cosine"]}
         if not vals:
             raise UserInputError(f"no episode here is longer than Δ = {h} frames")
-        return _value_stats(list(vals.values()), "episodes"), vals
+        return mean_ci(list(vals.values()), unit="episodes"), vals
     if command == "paired":
         per = a.paired(rep)
         vals = {e: per[e][stat] for e in episodes if e in per}
         if not vals:
             raise UserInputError("no episode here has perturbed views")
-        return _value_stats(list(vals.values()), "episodes"), vals
+        return mean_ci(list(vals.values()), unit="episodes"), vals
     res = a.geometry(rep, episodes) if command == "geometry" else a.action(rep, episodes)
     vals = {int(s["split"]): float(s[stat]) for s in res["splits"]}
-    return _value_stats(list(vals.values()), "splits"), vals
+    return mean_ci(list(vals.values()), unit="splits"), vals
 
 
 def _paired_episode_diff(a_vals: Mapping[int, float], b_vals: Mapping[int, float], episodes: Sequence[int]) -> dict[str, Any] | None:
     both = [e for e in episodes if e in a_vals and e in b_vals]
     if not both:
         return None
-    out = diff_stats([a_vals[e] - b_vals[e] for e in both])
+    out = mean_ci([a_vals[e] - b_vals[e] for e in both], difference=True)
     out["unit"] = "episodes"
     return out
 
@@ -602,7 +555,7 @@ def compare(variants: Sequence[Variant], cfg: ReportConfig) -> dict[str, Any]:
             ga, gb = a.geometry(rep, shared), base.geometry(rep, shared)
             _check_same_splits(ga, gb, f"geometry {rep}")
             d.setdefault("geometry", {})[rep] = {
-                stat: {**diff_stats([x - y for x, y in zip(_split_values(ga, stat), _split_values(gb, stat), strict=True)]), "unit": "splits"}
+                stat: mean_ci([x - y for x, y in zip(geometry_diag.split_values(ga, stat), geometry_diag.split_values(gb, stat), strict=True)], difference=True, unit="splits")
                 for stat in ("overlap", "energy")
             }
         for rep in common_reps("paired", [baseline, lb]):
@@ -617,7 +570,7 @@ def compare(variants: Sequence[Variant], cfg: ReportConfig) -> dict[str, Any]:
                 ra = getattr(a, fn_name)(rep, shared)
                 rb = getattr(base, fn_name)(rep, shared)
                 d.setdefault(command, {})[rep] = {
-                    stat: {**diff_stats([x - y for x, y in zip(_split_values(ra, stat), _split_values(rb, stat), strict=True)]), "unit": "splits"}
+                    stat: mean_ci([x - y for x, y in zip(geometry_diag.split_values(ra, stat), geometry_diag.split_values(rb, stat), strict=True)], difference=True, unit="splits")
                     for stat in stats
                 }
     per_task = _per_task(analyses, labels, baseline, shared, by_task, tasks is not None, cfg,
@@ -709,7 +662,7 @@ def _per_task(
                     keys = sorted(set(a) & set(b))
                     if keys:
                         entry["differences"].setdefault(lb, {})[scope] = {
-                            **diff_stats([a[k] - b[k] for k in keys]), "unit": entry["values"][lb][scope]["unit"]}
+                            **mean_ci([a[k] - b[k] for k in keys], difference=True), "unit": entry["values"][lb][scope]["unit"]}
             overall = entry["ordering"].get("all")
             task_scopes = [s for s, _ in scopes if s != "all"]
             computed = [s for s in task_scopes if s in entry["ordering"]]
@@ -813,7 +766,7 @@ def temporal_metrics_csv(documents: Mapping[str, Mapping[str, Any]], rep: str) -
         doc = docs.get("temporal")
         if doc is None or rep not in doc["results"]:
             continue
-        lines += temporal_csv(doc, rep, label).splitlines()[1:]
+        lines += temporal_diag.csv(doc, rep, label).splitlines()[1:]
     return "\n".join(lines) + "\n"
 
 
@@ -825,7 +778,12 @@ def _portable(path: str) -> str:
 
 def closed_loop_section(evaluation: str | os.PathLike[str], plots: Path) -> str:
     """The report's closed-loop section from an evaluate document: tables, checks and the plot."""
-    from copper_probe.reports.closed_loop import CAVEAT, closed_loop_checks, closed_loop_markdown, closed_loop_plot
+    from copper_probe.reports.closed_loop import (
+        CAVEAT,
+        closed_loop_checks,
+        closed_loop_markdown,
+        closed_loop_plot,
+    )
 
     path = Path(evaluation)
     try:
@@ -838,11 +796,11 @@ def closed_loop_section(evaluation: str | os.PathLike[str], plots: Path) -> str:
              "![closed-loop success per condition](plots/closed_loop.png)", ""]  # fmt: skip
     checks = closed_loop_checks(doc)
     if checks:
-        from copper_probe.reports.trained_demo import _fmt_stats, _verdict
+        from copper_probe.reports.trained_demo import _verdict
 
         lines += ["| claim | difference | mean [95% CI] | verdict |", "|---|---|---|---|"]
         for c in checks:
-            lines.append(f"| {c['claim']} | {c['difference']} (paper: {c['expect']} 0) | {_fmt_stats(c['stats'])} "
+            lines.append(f"| {c['claim']} | {c['difference']} (paper: {c['expect']} 0) | {signed_interval(c['stats'])} "
                          f"| **{_verdict(c['stats'], c['expect'])}** |")  # fmt: skip
         lines += ["", CAVEAT, ""]
     return "\n".join(lines)

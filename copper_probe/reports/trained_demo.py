@@ -27,6 +27,8 @@ from typing import Any
 
 from copper_probe._atomic import atomic_write_text
 from copper_probe.errors import UserInputError
+from copper_probe.formatting import signed_interval
+from copper_probe.metrics.stats import mean_ci
 from copper_probe.models.shipped import portable_path
 
 logger = logging.getLogger(__name__)
@@ -107,7 +109,6 @@ def _verdict(d: dict[str, Any] | None, expect: str) -> str:
 def _focus_check(focus: dict[str, Any] | None) -> dict[str, Any]:
     """The paper's qualitative claim, measured: z_t's attention mass on the task-relevant pixels of the
     first view, paired over episodes (no_future − full)."""
-    from copper_probe.reports.report import diff_stats
 
     claim = "joint-embedding prediction keeps z_t's attention on the task-relevant pixels (m^Z mass"
     stats, view = None, None
@@ -123,7 +124,7 @@ def _focus_check(focus: dict[str, Any] | None) -> dict[str, Any]:
             ma, mb = dict(zip(a["episode"], a["mass"], strict=True)), dict(zip(b["episode"], b["mass"], strict=True))
             both = sorted(set(ma) & set(mb))
             if both:
-                stats = {**diff_stats([ma[e] - mb[e] for e in both]), "unit": "episodes"}
+                stats = mean_ci([ma[e] - mb[e] for e in both], difference=True, unit="episodes")
     return {"claim": f"{claim}, {view or 'first view'})", "difference": "no_future − full", "expect": "<",
             "stats": stats}  # fmt: skip
 
@@ -132,7 +133,6 @@ def paper_orderings(comparison: dict[str, Any], documents: dict[str, dict[str, A
                     focus: dict[str, Any] | None = None) -> list[dict[str, Any]]:  # fmt: skip
     """The paper's two predictions (and, with ``focus``, its attention claim) as checks on the
     comparison (differences: variant − full)."""
-    from copper_probe.reports.report import diff_stats
 
     checks: list[dict[str, Any]] = []
     h = comparison["settings"]["main_horizon"]
@@ -151,7 +151,7 @@ def paper_orderings(comparison: dict[str, Any], documents: dict[str, dict[str, A
     if probe and "z" in probe["results"] and "v" in probe["results"]:
         zs = [float(s["r2"]) for s in probe["results"]["z"]["splits"]]
         vs = [float(s["r2"]) for s in probe["results"]["v"]["splits"]]
-        stats = {**diff_stats([b - a for a, b in zip(zs, vs, strict=True)]), "unit": "splits"}
+        stats = mean_ci([b - a for a, b in zip(zs, vs, strict=True)], difference=True, unit="splits")
         r2 = {"z": sum(zs) / len(zs), "v": sum(vs) / len(vs)}
     checks.append({"claim": "v_t carries more linearly decodable action information than z_t (full)",
                    "difference": "R²(v) − R²(z)", "expect": ">", "stats": stats, "r2": r2})  # fmt: skip
@@ -168,14 +168,6 @@ def paper_orderings(comparison: dict[str, Any], documents: dict[str, dict[str, A
     return checks
 
 
-def _fmt_stats(s: dict[str, Any] | None) -> str:
-    if s is None:
-        return "n/a"
-    if s.get("low") is None:
-        return f"{s['mean']:+.4f} (n = {s['n']})"
-    return f"{s['mean']:+.4f} [{s['low']:+.4f}, {s['high']:+.4f}] (n = {s['n']} {s.get('unit', '')})"
-
-
 def findings_markdown(checks: list[dict[str, Any]], evaluation: dict[str, Any] | None, summary: dict[str, Any]) -> str:
     """FINDINGS.md: the orderings with their intervals, then whether the policies act."""
     from copper_probe.training.evaluate import format_table
@@ -190,7 +182,7 @@ def findings_markdown(checks: list[dict[str, Any]], evaluation: dict[str, Any] |
              "probe tables state; `copper-probe report` uses PROTOCOL.md's 19 and 5.)",
              "", "| claim | difference | mean [95% CI] | verdict |", "|---|---|---|---|"]  # fmt: skip
     for c in checks:
-        lines.append(f"| {c['claim']} | {c['difference']} (paper: {c['expect']} 0) | {_fmt_stats(c['stats'])} | "
+        lines.append(f"| {c['claim']} | {c['difference']} (paper: {c['expect']} 0) | {signed_interval(c['stats'])} | "
                      f"**{c['verdict']}** |")  # fmt: skip
     lines += ["", "The full tables, per-task values and plots: [report/REPORT.md](report/REPORT.md).", ""]
     if evaluation is not None:
@@ -204,7 +196,11 @@ def findings_markdown(checks: list[dict[str, Any]], evaluation: dict[str, Any] |
                   "", "```", format_table(evaluation), "```", ""]  # fmt: skip
         lines += [_acting_summary(evaluation), ""]
         if evaluation.get("conditions") and len(evaluation["conditions"]) > 1:
-            from copper_probe.reports.closed_loop import CAVEAT, closed_loop_checks, closed_loop_markdown
+            from copper_probe.reports.closed_loop import (
+                CAVEAT,
+                closed_loop_checks,
+                closed_loop_markdown,
+            )
 
             lines += ["## The paper's headline in closed loop", "",
                       "The same rollouts (same scene seeds) with every observation the policy sees perturbed "
@@ -216,7 +212,7 @@ def findings_markdown(checks: list[dict[str, Any]], evaluation: dict[str, Any] |
                       "| claim | difference | mean [95% CI] | verdict |", "|---|---|---|---|"]  # fmt: skip
             for c in closed_loop_checks(evaluation):
                 lines.append(f"| {c['claim']} | {c['difference']} (paper: {c['expect']} 0) | "
-                             f"{_fmt_stats(c['stats'])} | **{_verdict(c['stats'], c['expect'])}** |")  # fmt: skip
+                             f"{signed_interval(c['stats'])} | **{_verdict(c['stats'], c['expect'])}** |")  # fmt: skip
             lines += ["", CAVEAT, ""]
     return "\n".join(lines)
 
@@ -338,9 +334,12 @@ def _record(exports: dict[str, Path], ds: Path, out: Path, per_task: int) -> str
     """full beside no_future on the first episode of each task (the dataset is task-major), with the
     segmentation masks and the attention-focus series."""
     from copper_probe.data.masks import open_masks
-    from copper_probe.viz.focus import FocusConfig
-    from copper_probe.viz.recording import AttentionRecordingConfig, write_attention_recording
     from copper_probe.extractors.attention import load_attention_export
+    from copper_probe.diagnostics.focus import FocusConfig
+    from copper_probe.viz.recording import (
+        AttentionRecordingConfig,
+        write_attention_recording,
+    )
 
     names = ["full", "no_future"] if "no_future" in exports else ["full"]
     sources = [load_attention_export(exports[n]) for n in names]

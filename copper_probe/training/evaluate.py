@@ -28,6 +28,8 @@ import torch
 
 from copper_probe.data.perturbations import PERTURBATION_NAMES
 from copper_probe.errors import UserInputError
+from copper_probe.formatting import text_table
+from copper_probe.metrics.stats import mean_ci
 
 logger = logging.getLogger(__name__)
 
@@ -96,8 +98,16 @@ class PolicyRunner:
             NormalizationStats,
         )
         from copper_probe.models.policy import decoder_layout
-        from copper_probe.models.text_encoder import TEXT_EMBEDDINGS_FILE, PrecomputedTextEmbeddings, TextEncoderConfig
-        from copper_probe.training.trainer import BLIND_VARIANTS, TRAINING_FILE, pixel_world_encoder
+        from copper_probe.models.text_encoder import (
+            TEXT_EMBEDDINGS_FILE,
+            PrecomputedTextEmbeddings,
+            TextEncoderConfig,
+        )
+        from copper_probe.training.trainer import (
+            BLIND_VARIANTS,
+            TRAINING_FILE,
+            pixel_world_encoder,
+        )
 
         self.path = Path(checkpoint)
         record_file = self.path / TRAINING_FILE
@@ -164,13 +174,6 @@ class PolicyRunner:
         return out.actions.numpy(), out.normalized.numpy()
 
 
-def _ci(values: Sequence[float]) -> dict[str, Any]:
-    """{"mean", "sd", "n", "ci95"} over episodes (Student-t half-width; None for one episode)."""
-    from copper_probe.metrics.stats import ci95_halfwidth, summarize
-
-    return {**summarize(values), "ci95": ci95_halfwidth(values)}
-
-
 def chunk_error(runner: PolicyRunner, dataset: str | Path | None, ecfg: EvalConfig,
                 work_dir: str | Path | None = None) -> dict[str, Any]:  # fmt: skip
     """Held-out action-chunk MSE (normalised units) with the two references.
@@ -198,7 +201,7 @@ def chunk_error(runner: PolicyRunner, dataset: str | Path | None, ecfg: EvalConf
         per_ep["mean"].append(float(np.mean(truth**2)))
         per_ep["hold_state"].append(float(np.mean((hold - truth) ** 2)))
     return {"episodes": held, "frames_per_episode_stride": ecfg.chunk_stride, "source": source,
-            **{k: {**_ci(v), "per_episode": v} for k, v in per_ep.items()}}  # fmt: skip
+            **{k: {**mean_ci(v), "per_episode": v} for k, v in per_ep.items()}}  # fmt: skip
 
 
 def remade_dataset(runner: PolicyRunner) -> Path:
@@ -354,7 +357,7 @@ def wilson_interval(successes: int, n: int) -> list[float] | None:
 def _paired_drop(clean: Sequence[bool], other: Sequence[bool]) -> dict[str, Any]:
     """clean − condition success over the same scenes: mean, Student-t 95% half-width, n."""
     diffs = [float(a) - float(b) for a, b in zip(clean, other, strict=True)]
-    return _ci(diffs)
+    return mean_ci(diffs)
 
 
 def closed_loop(runner: PolicyRunner, ecfg: EvalConfig, show_progress: bool = False) -> dict[str, Any]:
@@ -494,7 +497,7 @@ def format_table(result: dict[str, Any]) -> str:
             cells.append(f"{r['successes']}/{r['rollouts']}" if r else "-")
         cells.append(f"{cl['successes']}/{cl['rollouts']}" if cl else "-")
         rows.append(cells)
-    text = _table(header, rows)
+    text = text_table(header, rows, numbers_right=False)
     conditions = result.get("conditions") or ["clean"]
     if len(conditions) > 1:
         header = ["variant", *conditions]
@@ -514,12 +517,7 @@ def format_table(result: dict[str, Any]) -> str:
                 cells.append(cell)
             rows.append(cells)
         text += "\n\nsuccess rate [95% Wilson interval] per condition; drop = clean − condition on the same scenes\n"
-        text += _table(header, rows)
+        text += text_table(header, rows, numbers_right=False)
     return text
 
 
-def _table(header: list[str], rows: list[list[str]]) -> str:
-    widths = [max(len(h), *(len(r[i]) for r in rows)) for i, h in enumerate(header)]
-    lines = ["  ".join(h.ljust(w) for h, w in zip(header, widths)), "  ".join("-" * w for w in widths)]
-    lines += ["  ".join(c.ljust(w) for c, w in zip(r, widths)) for r in rows]
-    return "\n".join(lines)

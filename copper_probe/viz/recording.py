@@ -210,10 +210,10 @@ class EpisodeMasks:
     """One episode's segmentation masks and what the focus series need of them."""
 
     masks: Sequence[torch.Tensor]  # per view (model order) uint8 [T, H, W] at the frame size
-    views: Sequence[Any]  # per view a copper_probe.viz.focus.ViewFrame (camera, frame size, model crop)
+    views: Sequence[Any]  # per view a copper_probe.diagnostics.focus.ViewFrame (camera, frame size, model crop)
     classes: Sequence[str]  # class names, index = class id
     regions: Mapping[str, Sequence[int]]  # region name -> class ids (copper_probe.metrics.focus.mask_regions)
-    focus: Any  # the copper_probe.viz.focus.FocusConfig of the series
+    focus: Any  # the copper_probe.diagnostics.focus.FocusConfig of the series
 
 
 # Colours of the mask classes in the viewer, by class id (cycled); a class named "background" is transparent.
@@ -234,7 +234,7 @@ def _log_focus(rec: Any, base: str, name: str, kind: str, layout: ViewLayout, pa
     """Mass and IoU of one map per view and region (present regions only); the baselines once per view."""
     import rerun as rr
 
-    from copper_probe.viz.focus import frame_views_focus
+    from copper_probe.diagnostics.focus import frame_views_focus
 
     focus = frame_views_focus(patch_map, layout, [m[f] for m in masks.masks], masks.views, masks.regions, masks.focus)
     for view, ff in zip(layout.view_names, focus, strict=True):
@@ -335,7 +335,7 @@ def write_attention_recording(
             dataset in the same order; with them (or with ``focus``, which then reads
             ``<dataset>/masks``) the recording also holds each view's mask and the
             attention-focus series (module docstring).
-        focus: the ``copper_probe.viz.focus.FocusConfig`` of the series (default: q = 10,
+        focus: the ``copper_probe.diagnostics.focus.FocusConfig`` of the series (default: q = 10,
             unsmoothed maps, as ``copper-probe focus`` measures).
 
     Returns:
@@ -411,7 +411,7 @@ def _focus_setup(source: AttentionExport, roots: Sequence[Path], plan: Mapping[i
                  masks: Sequence[Any] | None, focus: Any) -> dict[str, Any]:  # fmt: skip
     """The mask folders, the recording-id key of the focus settings and a loader of each episode's masks."""
     from copper_probe.metrics.focus import mask_regions
-    from copper_probe.viz.focus import (
+    from copper_probe.diagnostics.focus import (
         FocusConfig,
         dataset_frames,
         default_masks,

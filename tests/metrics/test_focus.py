@@ -19,13 +19,11 @@ from copper_probe.metrics.focus import (
     mass_shares,
     random_iou,
     region_masks,
-    summarize_ci,
     top_count,
     top_region,
     view_image_maps,
     view_shares,
 )
-from copper_probe.metrics.stats import ci95_halfwidth, summarize
 from copper_probe.io.layout import ViewLayout
 
 REGIONS = mask_regions(MASK_CLASSES)
@@ -194,12 +192,3 @@ def test_episode_means_leave_out_frames_without_the_region():
     assert math.isnan(float(none["mass"][1])) and int(none["frames"][1]) == 0
 
 
-def test_the_ci_is_the_student_t_interval_of_stats():
-    values = [0.2, 0.4, 0.9]
-    s = summarize_ci(values)
-    assert s["mean"] == pytest.approx(0.5) and s["n"] == 3
-    assert s["sd"] == summarize(values)["sd"] and s["ci95"] == ci95_halfwidth(values)
-    # t_{0.975, 2} = 4.302653 (published tables); sd = sqrt(0.13).
-    assert s["ci95"] == pytest.approx(4.302653 * math.sqrt(0.13) / math.sqrt(3), rel=1e-6)
-    assert summarize_ci([0.7]) == {"mean": 0.7, "sd": None, "ci95": None, "n": 1}
-    assert summarize_ci([]) == {"mean": None, "sd": None, "ci95": None, "n": 0}

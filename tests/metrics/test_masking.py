@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 
 import pytest
 import torch
@@ -13,7 +12,6 @@ from copper_probe.metrics.masking import (
     check_fill,
     chunk_mse,
     control_rng,
-    difference_ci,
     dilate,
     episode_means,
     fill_colour,
@@ -23,7 +21,6 @@ from copper_probe.metrics.masking import (
     representation_shift,
 )
 from copper_probe.metrics.paired import pair_distances
-from copper_probe.metrics.stats import ci95_halfwidth
 
 
 def _frame(h: int = 12, w: int = 16, colour=(40, 90, 200)) -> torch.Tensor:
@@ -152,11 +149,6 @@ def test_chunk_mse_and_episode_aggregation():
     assert chunk_mse(clean, moved).tolist() == [0.0, 0.5, 0.0]
     assert episode_means(torch.tensor([1.0, 5.0, 3.0]), torch.tensor([True, False, True])) == 2.0
     assert episode_means(torch.tensor([1.0]), torch.tensor([False])) is None
-    d = difference_ci([1.0, 2.0, 3.0])
-    assert d["mean"] == 2.0 and d["ci95"] == pytest.approx(ci95_halfwidth([1.0, 2.0, 3.0]))
-    assert d["low"] == pytest.approx(2.0 - 4.302652729749464 / math.sqrt(3)) and d["excludes_zero"] is False
-    assert difference_ci([1.0, 1.1, 1.2])["excludes_zero"] is True
-    assert difference_ci([0.4])["excludes_zero"] is None and difference_ci([])["n"] == 0
 
 
 def test_bad_inputs_are_user_errors():

@@ -60,3 +60,38 @@ def test_summarize_rejects_empty_and_nan():
         summarize([])
     with pytest.raises(ValueError, match="non-finite"):
         summarize([1.0, math.nan])
+
+
+def test_mean_ci_is_the_student_t_interval_of_summarize():
+    from copper_probe.metrics.stats import ATTENTION_KEYS, mean_ci
+
+    values = [0.2, 0.4, 0.9]
+    s = mean_ci(values)
+    assert list(s) == ["mean", "sd", "n", "ci95"]
+    assert s["mean"] == pytest.approx(0.5) and s["n"] == 3
+    assert s["sd"] == summarize(values)["sd"] and s["ci95"] == ci95_halfwidth(values)
+    # t_{0.975, 2} = 4.302653 (published tables); sd = sqrt(0.13).
+    assert s["ci95"] == pytest.approx(4.302653 * math.sqrt(0.13) / math.sqrt(3), rel=1e-6)
+    assert mean_ci([0.7], keys=ATTENTION_KEYS) == {"mean": 0.7, "sd": None, "ci95": None, "n": 1}
+    assert list(mean_ci([0.7], keys=ATTENTION_KEYS)) == ["mean", "sd", "ci95", "n"]
+    assert mean_ci([], allow_empty=True) == {"mean": None, "sd": None, "n": 0, "ci95": None}
+    with pytest.raises(ValueError, match="cannot summarise zero values"):
+        mean_ci([])
+    with pytest.raises(ValueError, match="non-finite"):
+        mean_ci([1.0, float("nan")])
+
+
+def test_mean_ci_of_differences_gives_the_interval_and_whether_it_excludes_zero():
+    from copper_probe.metrics.stats import mean_ci
+
+    d = mean_ci([1.0, 2.0, 3.0], difference=True, unit="episodes")
+    assert list(d) == ["mean", "sd", "n", "ci95", "low", "high", "excludes_zero", "unit"]
+    assert d["mean"] == 2.0 and d["sd"] == 1.0 and d["n"] == 3 and d["unit"] == "episodes"
+    assert d["ci95"] == pytest.approx(4.302652729749464 / math.sqrt(3), rel=1e-9)
+    assert d["low"] == pytest.approx(2.0 - d["ci95"]) and d["high"] == pytest.approx(2.0 + d["ci95"])
+    assert d["excludes_zero"] is False  # 2 ± 2.48
+    assert mean_ci([1.0, 1.1, 1.2], difference=True)["excludes_zero"] is True
+    assert mean_ci([-1.0, 1.0], difference=True)["excludes_zero"] is False
+    one = mean_ci([0.5], difference=True)
+    assert one["ci95"] is None and one["low"] is None and one["excludes_zero"] is None
+    assert mean_ci([], difference=True, allow_empty=True)["n"] == 0

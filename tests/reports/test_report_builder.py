@@ -20,7 +20,6 @@ from copper_probe.reports.report import (
     ReportConfig,
     build_report,
     dataset_identity,
-    diff_stats,
     subset_table,
 )
 
@@ -168,16 +167,6 @@ def test_tasks_that_disagree_between_inputs_are_refused(tmp_path):
     with pytest.raises(UserInputError, match=r"episode 0 is task 0 in shaped but task 1 in unshaped; the inputs do not"):
         build_report([variant_file(tmp_path, "shaped"), swapped], tmp_path / "r", FAST)
     assert listing(tmp_path) == sorted([*before, "shaped.npz"])
-
-
-def test_diff_stats_is_the_student_t_interval():
-    d = diff_stats([1.0, 2.0, 3.0])
-    assert d["mean"] == 2.0 and d["sd"] == 1.0 and d["n"] == 3
-    assert d["ci95"] == pytest.approx(4.302652729749464 / math.sqrt(3), rel=1e-9)
-    assert d["excludes_zero"] is False  # 2 ± 2.48
-    assert diff_stats([1.0, 1.1, 1.2])["excludes_zero"] is True
-    assert diff_stats([0.5])["ci95"] is None and diff_stats([0.5])["excludes_zero"] is None
-    assert diff_stats([-1.0, 1.0])["excludes_zero"] is False
 
 
 def test_subset_table_keeps_rows_views_and_gives_equal_splits():

@@ -101,10 +101,12 @@ def exported(tmp_path_factory):
 
 @pytest.mark.slow  # two tiny trainings and extractions, then a report with patch masking: about 15 s
 def test_focus_and_patch_masking_sections_equal_the_direct_calls(exported, tmp_path):
-    from copper_probe.extractors.masking import MaskingConfig, mask_patches_document
-    from copper_probe.reports.masking import masking_markdown
-    from copper_probe.viz.focus import focus_document, focus_markdown
+    from copper_probe.diagnostics import focus as focus_diag
+    from copper_probe.diagnostics import masking as masking_diag
+    from copper_probe.diagnostics.focus import focus_document
+    from copper_probe.diagnostics.masking import mask_patches_document
     from copper_probe.extractors.attention import load_attention_export
+    from copper_probe.extractors.masking import MaskingConfig
 
     exports = [exported["full_export"], exported["no_future_export"]]
     cfg = ReportConfig(n_splits=2, random_draws=1, probes=False, rank=2, patch_masking=True)
@@ -115,7 +117,7 @@ def test_focus_and_patch_masking_sections_equal_the_direct_calls(exported, tmp_p
     sources = [load_attention_export(e) for e in exports]
     direct = json.loads(json.dumps(focus_document(sources)))
     assert focus == direct and list(focus["results"]) == ["full", "no_future"]
-    assert "\n".join(focus_markdown(direct)) in md
+    assert "\n".join(focus_diag.markdown(direct)) in md
     # Patch masking: mask_patches_document on the recorded checkpoints with the exports' sampling.
     masking = json.loads((tmp_path / "r" / "masking.json").read_text())
     direct = json.loads(json.dumps(mask_patches_document(
@@ -123,7 +125,7 @@ def test_focus_and_patch_masking_sections_equal_the_direct_calls(exported, tmp_p
         names=["full", "no_future"])))  # fmt: skip
     assert masking["results"] == direct["results"] and masking["settings"] == direct["settings"]
     assert [i["episodes"] for i in masking["inputs"]] == [[0, 1, 2, 3]] * 2
-    assert "\n".join(masking_markdown(direct)) in md
+    assert "\n".join(masking_diag.markdown(direct)) in md
     # Similarity of no_future to full on the shared frames.
     sim = comp["similarity"]["results"]["no_future"]
     ta, tb = load_representations(exports[1]), load_representations(exports[0])

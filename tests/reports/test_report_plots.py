@@ -9,7 +9,7 @@ from reportmakers import (
 
 from copper_probe.io.synthetic import SyntheticSpec, synthetic_table
 from copper_probe.metrics.geometry import GeometryConfig
-from copper_probe.reports.documents import geometry_document, temporal_document
+from copper_probe.diagnostics import geometry, temporal
 from copper_probe.reports.plots import (
     DPI,
     PAPER_STYLES,
@@ -28,8 +28,8 @@ def documents():
     for variant in ("full", "no_future"):
         t = synthetic_table(SyntheticSpec(variant="shaped" if variant == "full" else "unshaped", **SPEC))
         docs[variant] = {
-            "temporal": temporal_document(t, (1, 2, 4, 8, 16), reps=["z"], variant=variant),
-            "geometry": geometry_document(t, GeometryConfig(n_splits=2, random_draws=1, ranks=(1, 2, 4, 8)), variant=variant),
+            "temporal": temporal.run(t, temporal.TemporalOptions((1, 2, 4, 8, 16), rep=("z",)), variant=variant),
+            "geometry": geometry.document(t, GeometryConfig(n_splits=2, random_draws=1, ranks=(1, 2, 4, 8)), variant=variant),
         }
     fake_r2 = {"z": {"r2": {"mean": 0.8, "sd": 0.05, "n": 2}}, "v": {"r2": {"mean": 0.9, "sd": None, "n": 1}}}
     docs["full"]["probe_action"] = {"results": fake_r2}

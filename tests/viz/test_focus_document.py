@@ -1,4 +1,4 @@
-"""The focus document on small exports with known attention (copper_probe.viz.focus)."""
+"""The focus document on small exports with known attention (copper_probe.diagnostics.focus)."""
 
 from __future__ import annotations
 
@@ -13,8 +13,14 @@ from viz_fixtures import write_attention_export, write_frames_dataset
 
 from copper_probe.data.episodes import resize_views
 from copper_probe.data.masks import open_masks
+from copper_probe.diagnostics import focus as focus_diag
+from copper_probe.diagnostics.focus import (
+    FocusConfig,
+    center_crop_box,
+    crop,
+    focus_document,
+)
 from copper_probe.errors import UserInputError
-from copper_probe.viz.focus import FocusConfig, center_crop_box, crop, focus_document, focus_markdown, focus_table
 from copper_probe.extractors.attention import load_attention_export
 
 
@@ -68,9 +74,9 @@ def test_two_variants_closed_form_values(world):
     assert doc["results"]["full"]["cam_high"]["attention_v"]["target"]["mass"] == {
         "mean": None, "sd": None, "ci95": None, "n": 0}  # fmt: skip
     json.dumps(doc, allow_nan=False)  # NaN-free
-    table = focus_table(doc)
+    table = focus_diag.text(doc)
     assert "no_future" in table and "1.000 ± 0.000" in table
-    md = focus_markdown(doc)
+    md = focus_diag.markdown(doc)
     assert md[0].startswith("## Attention focus (top 10% region") and md[4].startswith("| variant | map | view |")
 
 

@@ -33,7 +33,12 @@ from tqdm import tqdm
 
 from copper_probe import __version__
 from copper_probe.data.masks import MaskSet, open_masks
+from copper_probe.diagnostics.base import option
 from copper_probe.errors import UserInputError
+from copper_probe.extractors.attention import MAP_KINDS, AttentionExport
+from copper_probe.formatting import pm, text_table
+from copper_probe.io.episode_ids import split_episode_id
+from copper_probe.io.layout import ViewLayout
 from copper_probe.metrics.focus import (
     DEFAULT_Q,
     RELEVANT_CLASSES,
@@ -43,28 +48,38 @@ from copper_probe.metrics.focus import (
     episode_focus,
     frame_focus,
     mask_regions,
-    summarize_ci,
     view_image_maps,
     view_shares,
 )
 from copper_probe.metrics.maps import SIGMA_PX
-from copper_probe.io.layout import ViewLayout
-from copper_probe.io.episode_ids import split_episode_id
-from copper_probe.extractors.attention import MAP_KINDS, AttentionExport
+from copper_probe.metrics.stats import ATTENTION_KEYS, mean_ci
+from copper_probe.parsing import episode_list, str_list
 
 logger = logging.getLogger(__name__)
 
 FOCUS_COMMAND = "focus"
+
+NAME = FOCUS_COMMAND
+HELP = "attention focus: share of m^Z / m^V mass and top-q% IoU on segmentation-mask classes"
 
 
 @dataclasses.dataclass(frozen=True)
 class FocusConfig:
     """What ``copper-probe focus`` measures."""
 
-    q: float = DEFAULT_Q  # percent of a view's pixels in the top attention region, in (0, 100]
-    smooth: bool = False  # measure the figures' smoothed map (Gaussian, σ = 6 px) instead of the resized one
-    relevant: tuple[str, ...] | None = None  # classes of the task-relevant union; None: RELEVANT_CLASSES present
-    episodes: tuple[int, ...] | None = None  # export episode ids to measure; None: every episode with attention
+    # percent of a view's pixels in the top attention region, in (0, 100]
+    q: float = option(DEFAULT_Q, "--q", show=lambda v: f"{v:g}",
+                      help="top-q% of each view's pixels form the region (default {default})")
+    # measure the figures' smoothed map (Gaussian, σ = 6 px) instead of the resized one
+    smooth: bool = option(False, "--smooth",
+                          help="measure the figures' smoothed map (Gaussian, sigma = 6 px), not the resized one")
+    # classes of the task-relevant union; None: RELEVANT_CLASSES present
+    relevant: tuple[str, ...] | None = option(None, "--relevant", parse=str_list, metavar="A,B",
+                                              help="classes of the task-relevant union (default: "
+                                              "manipulated_object,target,gripper)")
+    # export episode ids to measure; None: every episode with attention
+    episodes: tuple[int, ...] | None = option(None, "--episodes", parse=episode_list, action="extend",
+                                              help="export episode ids, e.g. '0,3' (default: every episode with attention)")
 
     def __post_init__(self) -> None:
         check_q(self.q)
@@ -218,11 +233,11 @@ def _region_entry(per_episode: Mapping[int, dict[str, torch.Tensor]], r: int) ->
     diff_mass = [m - a for m, a in zip(col["mass"], col["area"], strict=True)]
     diff_iou = [i - b for i, b in zip(col["iou"], col["random_iou"], strict=True)]
     return {
-        "mass": summarize_ci(col["mass"]),
-        "iou": summarize_ci(col["iou"]),
-        "baseline": {"mass": summarize_ci(col["area"]), "iou": summarize_ci(col["random_iou"])},
-        "mass_minus_baseline": summarize_ci(diff_mass),
-        "iou_minus_baseline": summarize_ci(diff_iou),
+        "mass": mean_ci(col["mass"], allow_empty=True, keys=ATTENTION_KEYS),
+        "iou": mean_ci(col["iou"], allow_empty=True, keys=ATTENTION_KEYS),
+        "baseline": {"mass": mean_ci(col["area"], allow_empty=True, keys=ATTENTION_KEYS), "iou": mean_ci(col["random_iou"], allow_empty=True, keys=ATTENTION_KEYS)},
+        "mass_minus_baseline": mean_ci(diff_mass, allow_empty=True, keys=ATTENTION_KEYS),
+        "iou_minus_baseline": mean_ci(diff_iou, allow_empty=True, keys=ATTENTION_KEYS),
         "frames": sum(int(v["frames"][r]) for _, v in rows),
         "per_episode": {
             "episode": [e for e, _ in rows],
@@ -301,7 +316,7 @@ def _source_focus(src: AttentionExport, name: str, chosen: Sequence[int], roots:
             a = acc[(view, kind)]
             per_episode = {ep: episode_focus(ff) for ep, ff in a.frames.items()}
             res[view][kind] = {r: _region_entry(per_episode, i) for i, r in enumerate(region_names)}
-            shares_out[view][kind] = summarize_ci([sum(s) / len(s) for _, s in sorted(a.shares.items())])
+            shares_out[view][kind] = mean_ci([sum(s) / len(s) for _, s in sorted(a.shares.items())], allow_empty=True, keys=ATTENTION_KEYS)
             counts[view][kind] = {"frames": sum(len(x) for x in a.frames.values()),
                                   "frames_without_mass": a.without_mass}  # fmt: skip
     return res, shares_out, counts
@@ -415,24 +430,14 @@ def _input_record(src: AttentionExport, name: str) -> dict[str, Any]:
 
 
 # ---------------------------------------------------------------------- tables
-def _ci(s: Mapping[str, Any] | None) -> str:
-    if not s or s.get("mean") is None:
-        return "—"
-    return f"{s['mean']:.3f}" if s.get("ci95") is None else f"{s['mean']:.3f} ± {s['ci95']:.3f}"
-
-
-def _mean(s: Mapping[str, Any] | None) -> str:
-    return "—" if not s or s.get("mean") is None else f"{s['mean']:.3f}"
-
-
 def _rows(doc: Mapping[str, Any]) -> list[list[str]]:
     rows = []
     for name, views in doc["results"].items():
         for view, kinds in views.items():
             for kind, regions in kinds.items():
                 for region, e in regions.items():
-                    rows.append([name, kind, view, region, str(e["mass"]["n"]), _ci(e["mass"]),
-                                 _mean(e["baseline"]["mass"]), _ci(e["iou"]), _mean(e["baseline"]["iou"])])  # fmt: skip
+                    rows.append([name, kind, view, region, str(e["mass"]["n"]), pm(e["mass"], spread="ci95"),
+                                 pm(e["baseline"]["mass"], spread="none"), pm(e["iou"], spread="ci95"), pm(e["baseline"]["iou"], spread="none")])  # fmt: skip
     return rows
 
 
@@ -440,18 +445,16 @@ FOCUS_HEADERS = ("variant", "map", "view", "region", "episodes", "mass (95% CI)"
                  "random IoU")  # fmt: skip
 
 
-def focus_table(doc: Mapping[str, Any]) -> str:
+def text(doc: Mapping[str, Any]) -> str:
     """The focus document as a plain-text table (one row per variant, map, view and region)."""
-    from copper_probe.reports.tables import render
-
     regions = doc["settings"]["regions"]
     union = f"; {TASK_RELEVANT} = {' + '.join(regions[TASK_RELEVANT])}" if TASK_RELEVANT in regions else ""
     head = (f"Attention focus — top {doc['q']:g}% region, mean ± 95% CI over episodes (random-map baselines "
             f"beside){union}")  # fmt: skip
-    return "\n".join([head, "", render(FOCUS_HEADERS, _rows(doc))])
+    return "\n".join([head, "", text_table(FOCUS_HEADERS, _rows(doc))])
 
 
-def focus_markdown(doc: Mapping[str, Any]) -> list[str]:
+def markdown(doc: Mapping[str, Any]) -> list[str]:
     """The focus document as Markdown lines: a heading, a note and one table (for reports)."""
     regions = doc["settings"]["regions"]
     union = f" `{TASK_RELEVANT}` = {' + '.join(regions[TASK_RELEVANT])}." if TASK_RELEVANT in regions else ""

@@ -1,4 +1,4 @@
-"""The ``similarity`` result document and its text table.
+"""``similarity``: linear CKA (plain, debiased) and Procrustes distance between two exports.
 
 Layout (the single-input documents' keys, with the two inputs side by side)::
 
@@ -18,12 +18,48 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 from copper_probe import __version__
+from copper_probe.diagnostics.base import option
 from copper_probe.errors import UserInputError
+from copper_probe.formatting import num, pm, text_table
 from copper_probe.io.table import POOLED_REPS, RepresentationTable
-from copper_probe.metrics.similarity import METRICS, SimilarityConfig, table_similarity
-from copper_probe.reports.tables import _fmt, _stat, render
+from copper_probe.metrics.similarity import METRICS, ROUTES, SPACES, SimilarityConfig, table_similarity
+from copper_probe.parsing import str_list
 
+NAME = "similarity"
+HELP = "linear CKA (plain, debiased) and Procrustes distance between two exports"
 DEFAULT_REPS = ("z", "v")
+_D = SimilarityConfig()
+
+
+@dataclasses.dataclass(frozen=True)
+class SimilarityOptions:
+    """What ``similarity`` measures (the defaults are :class:`SimilarityConfig`'s)."""
+
+    rep: tuple[str, ...] | None = option(None, "--rep", parse=str_list,
+                                          help="representations (default: z,v where both hold them)")
+    space: str = option(_D.space, "--space", choices=SPACES,
+                        help="flat: one vector per frame (default); channel: each token a sample")
+    route: str = option(_D.route, "--route", choices=ROUTES,
+                        help="features: D×D sums over row chunks; gram: n×n kernels; auto: the smaller (default)")
+    chunk_rows: int | None = option(_D.chunk_rows, "--chunk-rows", parse=int,
+                                    help="rows per chunk (default: about 256 MiB of float64)")
+    permutations: int = option(_D.permutations, "--permutations",
+                               help="permutations of EXPORT_B's frames for a baseline (default {default}: none)")
+    seed: int = option(_D.seed, "--seed", help="seed of the permutations (default {default})")
+    device: str = option(_D.device, "--device", help="torch device for the sums (default {default})")
+
+    def __post_init__(self) -> None:
+        self.config()  # the metrics' checks, before any input is read
+
+    def config(self) -> SimilarityConfig:
+        """The metrics' settings."""
+        return SimilarityConfig(space=self.space, route=self.route, chunk_rows=self.chunk_rows,
+                                permutations=self.permutations, seed=self.seed, device=self.device)  # fmt: skip
+
+
+def run(a: RepresentationTable, b: RepresentationTable, options: SimilarityOptions = SimilarityOptions()) -> dict[str, Any]:
+    """The ``similarity`` result of two inputs holding the same frames."""
+    return similarity_document(a, b, options.rep, options.config())
 
 
 def _input_record(table: RepresentationTable) -> dict[str, Any]:
@@ -82,7 +118,7 @@ def similarity_document(a: RepresentationTable, b: RepresentationTable, reps: Se
     }
 
 
-def similarity_table(doc: Mapping[str, Any]) -> str:
+def text(doc: Mapping[str, Any]) -> str:
     """The terminal table of a similarity document."""
     a, b = doc["inputs"]["a"], doc["inputs"]["b"]
     va, vb = doc["variant"]["a"] or "unnamed", doc["variant"]["b"] or "unnamed"
@@ -95,11 +131,11 @@ def similarity_table(doc: Mapping[str, Any]) -> str:
     rows = []
     for rep, res in doc["results"].items():
         row = [rep, str(res["dims"][0]), str(res["dims"][1]), str(res["samples"]), res["route"],
-               *(_fmt(res[m], 4) for m in METRICS)]  # fmt: skip
+               *(num(res[m], 4) for m in METRICS)]  # fmt: skip
         if with_base:
-            row += [_stat(res["baseline"][m], 4) if res["baseline"] else "—" for m in METRICS]
+            row += [pm(res["baseline"][m], 4) if res["baseline"] else "—" for m in METRICS]
         rows.append(row)
-    out.append(render(headers, rows))
+    out.append(text_table(headers, rows))
     out.append("")
     out.append("CKA 1 and Procrustes 0: the same representation up to rotation and scale; "
                "debiased CKA near 0: unrelated.")  # fmt: skip
