@@ -128,7 +128,7 @@ def capture_job(extract, *args, **kwargs):
 def bench_tiny(frames: int) -> dict:
     from copper_probe.extractors.copper import ExtractOptions, extract_checkpoint
     from copper_probe.extractors.sampling import SamplingConfig
-    from copper_probe.models.checkpoint import init_checkpoint
+    from copper_probe.training.init import init_checkpoint
 
     cams = (("cam_high", 64, 64), ("cam_left_wrist", 32, 32), ("cam_right_wrist", 32, 32))
     ds = write_dataset(ROOT / f"tiny_ds_{frames}", cams, episodes=8, length=frames)

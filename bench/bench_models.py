@@ -75,7 +75,7 @@ def write_checkpoint(path: Path, seed: int = 0) -> dict:
 
 
 def measure_inspect(path: Path) -> dict:
-    from copper_probe.models.checkpoint import inspect_checkpoint
+    from copper_probe.models.inspect import inspect_checkpoint
 
     t0 = time.perf_counter()
     info = inspect_checkpoint(path)

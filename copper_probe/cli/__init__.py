@@ -16,6 +16,7 @@ import importlib
 import logging
 import signal
 import sys
+import traceback
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -77,11 +78,32 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_OneLineParser)
     for name in COMMAND_MODULES:
         importlib.import_module(name).register(sub)
+    parser.set_defaults(_commands=sub.choices)
     return parser
+
+
+def flag_names(args: argparse.Namespace) -> dict[str, str]:
+    """field (argparse ``dest``) -> the flag that fills it, for the command ``args`` parsed."""
+    command = getattr(args, "_commands", {}).get(getattr(args, "command", None))
+    if command is None:
+        return {}
+    out = {}
+    for action in command._actions:
+        if action.option_strings:
+            longs = [o for o in action.option_strings if o.startswith("--")]
+            out[action.dest] = (longs or action.option_strings)[0]
+    return out
+
+
+def _user_message(exc: UserInputError, args: argparse.Namespace | None) -> str:
+    if exc.field is not None and args is not None:
+        return exc.describe(flag_names(args).get(exc.field))
+    return str(exc)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the CLI; returns the process exit code."""
+    args: argparse.Namespace | None = None
     try:
         parser = build_parser()
         args = parser.parse_args(argv)
@@ -103,11 +125,20 @@ def main(argv: Sequence[str] | None = None) -> int:
         logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
         return int(args.func(args) or 0)
     except UserInputError as exc:
-        print(f"copper-probe: error: {exc}", file=sys.stderr)
+        print(f"copper-probe: error: {_user_message(exc, args)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("copper-probe: interrupted", file=sys.stderr)
         return 130
+    except Exception as exc:  # an internal failure, not the user's: exit 1 (PROTOCOL.md section 8)
+        verbose = bool(args is not None and getattr(args, "verbose", 0))
+        if verbose:
+            traceback.print_exc()
+        where = f" in '{args.command}'" if args is not None and getattr(args, "command", None) else ""
+        print(f"copper-probe: internal error{where}: {type(exc).__name__}: {exc} — this is a bug in copper-probe, "
+              f"not in your input; {'the traceback is above' if verbose else 'rerun with -v for the traceback'} "
+              "and report it", file=sys.stderr)  # fmt: skip
+        return 1
 
 
 def entry() -> None:

@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import argparse
-import json
 from typing import Any
+
+from copper_probe.cli.output import STDOUT, add_json_flag, emit
 
 
 def describe(root: str) -> dict[str, Any]:
@@ -63,8 +64,7 @@ def _text(summary: dict[str, Any]) -> str:
 
 def _run(args: argparse.Namespace) -> int:
     summary = describe(args.dataset)
-    print(json.dumps(summary, indent=2) if args.json else _text(summary))
-    return 0
+    return emit(summary, None if args.json == STDOUT else _text(summary), args)
 
 
 def register(subparsers: Any) -> None:
@@ -78,5 +78,5 @@ def register(subparsers: Any) -> None:
         ),
     )
     p.add_argument("dataset", metavar="DS", help="dataset folder (the one holding meta/info.json)")
-    p.add_argument("--json", action="store_true", help="print JSON (keys version, fps, tasks, cameras, episodes, ...)")
+    add_json_flag(p, "the summary (keys version, fps, tasks, cameras, episodes, ...)")
     p.set_defaults(func=_run)

@@ -1,4 +1,4 @@
-"""``copper-probe demo``: the embedded default run (see :mod:`copper_probe.reports.trained_demo`)."""
+"""``copper-probe demo``: the embedded default run (see :mod:`copper_probe.workflows.demo`)."""
 
 from __future__ import annotations
 
@@ -29,7 +29,7 @@ def register(sub: Any) -> None:
 def run(args: argparse.Namespace) -> int:
     progress = sys.stderr.isatty()
     if args.synthetic:
-        from copper_probe.reports.demo import run_synthetic_demo
+        from copper_probe.workflows.synthetic_demo import run_synthetic_demo
 
         result = run_synthetic_demo(args.out, seed=args.seed, episodes_per_task=args.episodes_per_task or 5,
                                     frames=args.frames or 48, show_progress=progress)  # fmt: skip
@@ -37,7 +37,7 @@ def run(args: argparse.Namespace) -> int:
         for variant, docs in result["documents"].items():
             print(f"{variant}: " + ", ".join(docs.values()))
         return 0
-    from copper_probe.reports.trained_demo import DemoConfig, run_demo
+    from copper_probe.workflows.demo import DemoConfig, run_demo
 
     cfg = DemoConfig(seed=args.seed, episodes_per_task=args.episodes_per_task or 10, frames=args.frames or 64,
                      recording=not args.no_recording)  # fmt: skip

@@ -15,7 +15,7 @@ from typing import Any
 
 from copper_probe._atomic import atomic_write_text
 from copper_probe.cli.extract import add_extraction_args, options_from_args
-from copper_probe.cli.output import add_json_flag, emit
+from copper_probe.cli.output import add_json_flag, emit, json_file
 from copper_probe.diagnostics import TABLE_DIAGNOSTICS, Diagnostic
 from copper_probe.diagnostics import geometry as geometry_diag
 from copper_probe.diagnostics import temporal as temporal_diag
@@ -63,6 +63,7 @@ def load_input(args: argparse.Namespace) -> RepresentationTable:
 def _runner(diag: Diagnostic) -> Any:
     def run(args: argparse.Namespace) -> int:
         options = from_args(diag.options, args)
+        json_file(args)
         before = _CHECKS.get(diag.name)
         if before is not None:
             before(args, options)

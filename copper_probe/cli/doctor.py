@@ -9,9 +9,9 @@ error, else 0.
 from __future__ import annotations
 
 import argparse
-import json
 from typing import Any
 
+from copper_probe.cli.output import STDOUT, add_json_flag, emit
 from copper_probe.parsing import str_list
 
 
@@ -34,7 +34,7 @@ def register(sub: Any) -> None:
                    help="frames per episode with attention kept, for the size estimate (default 6)")
     p.add_argument("--sim", action="store_true", help="the run simulates: MuJoCo that cannot render is an error")
     p.add_argument("--device", help="torch device the run will use (default: not checked)")
-    p.add_argument("--json", action="store_true", help="print JSON instead of lines")
+    add_json_flag(p, "the checks")
     p.set_defaults(func=run_doctor_cmd)
 
 
@@ -55,11 +55,7 @@ def run_doctor_cmd(args: argparse.Namespace) -> int:
     )  # fmt: skip
     checks = run_doctor(args.checkpoint, args.dataset, args.export, opts)
     doc = doctor_document(checks)
-    if args.json:
-        print(json.dumps(doc, indent=2))
-    else:
-        for c in checks:
-            print(c.line())
-        n = doc["counts"]
-        print(f"{n['error']} error(s), {n['warning']} warning(s), {n['ok']} ok")
+    n = doc["counts"]
+    lines = [c.line() for c in checks] + [f"{n['error']} error(s), {n['warning']} warning(s), {n['ok']} ok"]
+    emit(doc, None if args.json == STDOUT else "\n".join(lines), args)
     return int(doc["exit_code"])

@@ -7,10 +7,10 @@ as their input (``add_extraction_args`` / ``options_from_args``).
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 from typing import Any
 
+from copper_probe.cli.output import STDOUT, add_json_flag, emit
 from copper_probe.errors import UserInputError
 from copper_probe.parsing import str_list
 
@@ -94,7 +94,7 @@ def register(subparsers: Any) -> None:
     p.add_argument("--variant-names", type=str_list, help="with several checkpoints: one name each (default: folder names)")
     p.add_argument("--feature-file", metavar="FILE", help="also write the flat feature file (.npz / .safetensors)")
     p.add_argument("--overwrite", action="store_true", help="start again in an --out that holds another extraction")
-    p.add_argument("--json", action="store_true", help="print the run summary as JSON")
+    add_json_flag(p, "the run summary")
     add_extraction_args(p)
     p.set_defaults(func=run_extract)
 
@@ -141,14 +141,13 @@ def run_extract(args: argparse.Namespace) -> int:
         summaries.append(summary)
     if ranks.rank != 0:
         return 0
-    if args.json:
-        print(json.dumps(summaries if series else summaries[0], indent=2, sort_keys=True))
-    else:
-        for s in summaries:
-            if s.get("reused"):
-                print(f"{s['out']}: already complete (same checkpoint and settings); nothing extracted")
-            else:
-                print(f"{s['out']}: {s['rows']} rows in {s['seconds']} s ({s['frames_per_second']} frames/s; "
-                      f"model {s['stages']['model']} s, waiting for frames {s['stages']['wait_input']} s, "
-                      f"write {s['stages']['write']} s)")  # fmt: skip
-    return 0
+    lines = []
+    for s in summaries:
+        if s.get("reused"):
+            lines.append(f"{s['out']}: already complete (same checkpoint and settings); nothing extracted")
+        else:
+            lines.append(f"{s['out']}: {s['rows']} rows in {s['seconds']} s ({s['frames_per_second']} frames/s; "
+                         f"model {s['stages']['model']} s, waiting for frames {s['stages']['wait_input']} s, "
+                         f"write {s['stages']['write']} s)")  # fmt: skip
+    return emit(summaries if series else summaries[0], None if args.json == STDOUT else "\n".join(lines), args,
+                sort_keys=True)  # fmt: skip

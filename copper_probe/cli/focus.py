@@ -7,7 +7,7 @@ from pathlib import Path
 from typing import Any
 
 from copper_probe.cli.extract import add_extraction_args, options_from_args
-from copper_probe.cli.output import add_json_flag, emit
+from copper_probe.cli.output import add_json_flag, emit, json_file
 from copper_probe.data.masks import open_masks
 from copper_probe.diagnostics import focus as focus_diag
 from copper_probe.diagnostics.base import add_flags, from_args
@@ -52,6 +52,7 @@ def _source(path: Path, args: argparse.Namespace) -> Any:
 
 def run_focus(args: argparse.Namespace) -> int:
     cfg = from_args(focus_diag.FocusConfig, args)
+    json_file(args)
     if args.export_dir and len(args.sources) > 1:
         raise UserInputError("--export-dir names one export; pass it with a single checkpoint")
     masks = [open_masks(m) for m in args.masks] if args.masks else None

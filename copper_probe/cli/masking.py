@@ -8,7 +8,7 @@ from typing import Any
 
 import torch
 
-from copper_probe.cli.output import add_json_flag, emit
+from copper_probe.cli.output import add_json_flag, emit, json_file
 from copper_probe.diagnostics import masking as masking_diag
 from copper_probe.diagnostics.base import add_flags, from_args
 from copper_probe.errors import UserInputError
@@ -81,5 +81,6 @@ def config_from_args(args: argparse.Namespace) -> Any:
 
 def run_masking(args: argparse.Namespace) -> int:
     cfg = config_from_args(args)
+    json_file(args)
     doc = masking_diag.mask_patches_document(args.checkpoints, args.dataset, cfg, masks=args.masks, names=args.names)
     return emit(doc, masking_diag.text(doc), args)

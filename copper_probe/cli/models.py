@@ -6,6 +6,8 @@ import argparse
 import json
 from typing import Any
 
+from copper_probe.cli.output import STDOUT, add_json_flag, emit, json_file
+
 _DTYPES = ("float32", "bfloat16", "float16")
 _VERIFY_DTYPES = ("float32", "bfloat16")
 
@@ -26,7 +28,7 @@ def register(subparsers: Any) -> None:
     p.add_argument("checkpoint", nargs="?", help="policy.pt or a toolkit checkpoint folder")
     p.add_argument("--preset", help="preset name (alone: the preset built on the meta device)")
     p.add_argument("--variant", help="override the variant (full, no_future, no_vision, ...)")
-    p.add_argument("--json", action="store_true", help="print JSON instead of text")
+    add_json_flag(p, "what the checkpoint holds")
     _encoder_flags(p)
     p.set_defaults(func=_inspect)
 
@@ -59,50 +61,51 @@ def register(subparsers: Any) -> None:
                    help="how frames reach the checkpoint's view sizes (default direct)")
     p.add_argument("--dtype", choices=_VERIFY_DTYPES, default="float32", help="dtype both implementations run in")
     _encoder_flags(p)
-    p.add_argument("--json", action="store_true", help="print JSON")
+    add_json_flag(p, "the comparison")
     p.set_defaults(func=_verify)
 
 
 def _inspect(args: argparse.Namespace) -> int:
-    from copper_probe.models.checkpoint import inspect_checkpoint
+    from copper_probe.models.inspect import inspect_checkpoint
 
+    json_file(args)
     info = inspect_checkpoint(args.checkpoint, args.preset, args.variant, world_encoder=args.world_encoder,
                               text_encoder=args.text_encoder, text_tokenizer=args.text_tokenizer,
                               text_embeddings=args.text_embeddings)  # fmt: skip
-    if args.json:
-        print(json.dumps(info, indent=2, sort_keys=True))
-        return 0
-    print(f"source:        {info['source'] or '(preset on the meta device)'}  [{info['format']}]")
-    print(f"preset:        {info['preset']}   variant: {info['variant']}   untrained: {info['untrained']}")
-    print(f"dtype:         {info['dtype']}  {info['dtypes']}")
-    print(f"parameters:    {info['parameters']['total']:,} (+ {info['buffers']:,} buffer elements, "
-          f"{info['tensors']} tensors)")  # fmt: skip
+    if args.json == STDOUT:
+        return emit(info, None, args, sort_keys=True)
+    lines: list[str] = []
+    lines.append(f"source:        {info['source'] or '(preset on the meta device)'}  [{info['format']}]")
+    lines.append(f"preset:        {info['preset']}   variant: {info['variant']}   untrained: {info['untrained']}")
+    lines.append(f"dtype:         {info['dtype']}  {info['dtypes']}")
+    lines.append(f"parameters:    {info['parameters']['total']:,} (+ {info['buffers']:,} buffer elements, "
+                 f"{info['tensors']} tensors)")  # fmt: skip
     for part, n in info["parameters"]["per_part"].items():
-        print(f"  {part:<30} {n:>15,}")
-    print(f"K = {info['K']}   |v_t| = {info['v_tokens']}   N_f = {info['N_f']}   "
-          f"horizon = {info['action_horizon']}   token budget = {info['token_budget']}")  # fmt: skip
-    print(f"canvas:        {info['canvas'][0]}x{info['canvas'][1]} patches")
+        lines.append(f"  {part:<30} {n:>15,}")
+    lines.append(f"K = {info['K']}   |v_t| = {info['v_tokens']}   N_f = {info['N_f']}   "
+                 f"horizon = {info['action_horizon']}   token budget = {info['token_budget']}")  # fmt: skip
+    lines.append(f"canvas:        {info['canvas'][0]}x{info['canvas'][1]} patches")
     for v in info["views"]:
-        print(f"  view {v['key']}: {v['height']}x{v['width']} px, grid {v['grid'][0]}x{v['grid'][1]}, "
-              f"origin {tuple(v['origin'])}")  # fmt: skip
-    print(f"key check:     {info['key_check']}")
+        lines.append(f"  view {v['key']}: {v['height']}x{v['width']} px, grid {v['grid'][0]}x{v['grid'][1]}, "
+                     f"origin {tuple(v['origin'])}")  # fmt: skip
+    lines.append(f"key check:     {info['key_check']}")
     missing = info["extraction"]["missing_parts"]
-    print(f"extraction:    {'missing ' + ', '.join(missing) if missing else 'all parts present'}")
+    lines.append(f"extraction:    {'missing ' + ', '.join(missing) if missing else 'all parts present'}")
     for item in info["extraction"]["external"]:
         if item["kind"] == "pixels":
-            print(f"  uses the {item['what']}: no file needed")
+            lines.append(f"  uses the {item['what']}: no file needed")
             continue
         given = " (given)" if item["source"] == "flag" else ""
         where = (f"found at {item['found']}{given}" if item["found"]
                  else f"not found (the release keeps it at {item['release_path']})")  # fmt: skip
-        print(f"  also needs the {item['what']}: {where}")
-    return 0
+        lines.append(f"  also needs the {item['what']}: {where}")
+    return emit(info, "\n".join(lines), args, sort_keys=True)
 
 
 def _init(args: argparse.Namespace) -> int:
     import torch
 
-    from copper_probe.models.checkpoint import init_checkpoint
+    from copper_probe.training.init import init_checkpoint
 
     out = init_checkpoint(args.preset, args.out, seed=args.seed, dataset=args.dataset, variant=args.variant,
                           dtype=getattr(torch, args.dtype))  # fmt: skip
@@ -126,7 +129,7 @@ def _convert(args: argparse.Namespace) -> int:
 
 
 def _verify(args: argparse.Namespace) -> int:
-    from copper_probe.models.checkpoint import VERIFY_DTYPES, verify_against_reference
+    from copper_probe.extractors.verify import VERIFY_DTYPES, verify_against_reference
 
     result = verify_against_reference(
         args.checkpoint, args.reference, preset=args.preset, seed=args.seed, dataset=args.dataset,
@@ -134,16 +137,16 @@ def _verify(args: argparse.Namespace) -> int:
         world_encoder=args.world_encoder, text_encoder=args.text_encoder, text_tokenizer=args.text_tokenizer,
         text_embeddings=args.text_embeddings, dtype=VERIFY_DTYPES[args.dtype],
     )  # fmt: skip
-    if args.json:
-        print(json.dumps(result, indent=2, sort_keys=True))
-        return 0
-    print(f"checkpoint: {result['checkpoint']}   reference: {result['reference']}")
-    print(f"inputs: {result['inputs']}   dtype: {result['dtype']}   batch: {result['batch']}")
+    if args.json == STDOUT:
+        return emit(result, None, args, sort_keys=True)
+    lines: list[str] = []
+    lines.append(f"checkpoint: {result['checkpoint']}   reference: {result['reference']}")
+    lines.append(f"inputs: {result['inputs']}   dtype: {result['dtype']}   batch: {result['batch']}")
     for key in ("dataset", "world_encoder", "text", "dino", "seed"):
         if key in result:
             value = result[key]
-            print(f"{key}: {json.dumps(value, sort_keys=True) if isinstance(value, dict) else value}")
+            lines.append(f"{key}: {json.dumps(value, sort_keys=True) if isinstance(value, dict) else value}")
     for key in ("z_max_abs_diff", "attn_max_abs_diff", "v_max_abs_diff", "coords_max_abs_diff"):
         if key in result:
-            print(f"{key}: {result[key]:.3e}")
-    return 0
+            lines.append(f"{key}: {result[key]:.3e}")
+    return emit(result, "\n".join(lines), args, sort_keys=True)

@@ -44,7 +44,8 @@ def register(sub: Any) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from copper_probe.reports.report import ReportConfig, build_report
+    from copper_probe.reports.report import ReportConfig
+    from copper_probe.workflows.report import run_report
 
     cfg = ReportConfig(
         horizons=tuple(args.horizons),
@@ -65,7 +66,7 @@ def run(args: argparse.Namespace) -> int:
         device=args.device,
         evaluation=args.evaluation,
     )
-    result = build_report(args.inputs, args.out, cfg)
+    result = run_report(args.inputs, args.out, cfg)
     print(f"report: {result['report']}")
     print(f"html: {result['html']}")
     if result["csv"]:

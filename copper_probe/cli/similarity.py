@@ -11,7 +11,7 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from copper_probe.cli.output import add_json_flag, emit
+from copper_probe.cli.output import add_json_flag, emit, json_file
 from copper_probe.diagnostics import similarity as similarity_diag
 from copper_probe.diagnostics.base import add_flags, from_args
 from copper_probe.io import load_representations
@@ -28,5 +28,6 @@ def register(sub: Any) -> None:
 
 def run_similarity(args: argparse.Namespace) -> int:
     options = from_args(similarity_diag.SimilarityOptions, args)
+    json_file(args)
     doc = similarity_diag.run(load_representations(args.input_a), load_representations(args.input_b), options)
     return emit(doc, similarity_diag.text(doc), args)

@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from typing import Any
+
+from copper_probe.cli.output import add_json_flag, emit, json_file
 
 # Kept in step with copper_probe.training.trainer.VARIANTS; repeated so --help imports no torch.
 _VARIANTS = ("full", "no_future", "no_vision", "no_future_no_vision", "no_world", "state_only")
@@ -73,7 +74,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--chunk-stride", type=int, default=4, help="held-out frames between scored chunks (default 4)")
     e.add_argument("--seed", type=int, default=0, help="seed of the decoder's start noise (default 0)")
     e.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
-    e.add_argument("--json", dest="json_out", default=None, help="also write the results to this JSON file")
+    add_json_flag(e, "the results")
     e.set_defaults(func=run_evaluate)
 
 
@@ -99,8 +100,9 @@ def run_train(args: argparse.Namespace) -> int:
 def run_evaluate(args: argparse.Namespace) -> int:
     import torch
 
-    from copper_probe._atomic import atomic_write_text, check_writable
-    from copper_probe.training.evaluate import EvalConfig, evaluate_many, format_table
+    from copper_probe._atomic import check_writable
+    from copper_probe.training.evaluate import EvalConfig, evaluate_many
+    from copper_probe.reports.closed_loop import format_table
 
     torch.set_num_threads(max(1, args.threads))
     from copper_probe.models.shipped import resolve_checkpoint
@@ -113,14 +115,14 @@ def run_evaluate(args: argparse.Namespace) -> int:
                       execute=args.execute, chunk_stride=args.chunk_stride, seed=args.seed,
                       perturbations=perturbations, perturbation_seed=args.perturbation_seed,
                       surgery=args.surgery, surgery_mode=args.surgery_mode, surgery_rank=args.surgery_rank)  # fmt: skip
-    if args.json_out:
-        check_writable(args.json_out)
+    target = json_file(args)
+    if target:
+        check_writable(target)
     checkpoints = [resolve_checkpoint(c) for c in args.checkpoints]
     result: dict[str, Any] = evaluate_many(checkpoints, ecfg, dataset=args.dataset,
                                            show_progress=sys.stderr.isatty(),
                                            chunks=not args.closed_loop_only)  # fmt: skip
-    print(format_table(result))
-    if args.json_out:
-        atomic_write_text(args.json_out, json.dumps(result, indent=2, sort_keys=True) + "\n")
-        print(f"wrote {args.json_out}")
+    emit(result, format_table(result), args, sort_keys=True)
+    if target:
+        print(f"wrote {target}")
     return 0

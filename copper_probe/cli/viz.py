@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 from copper_probe.cli.extract import add_extraction_args
+from copper_probe.cli.output import STDOUT, add_json_flag, emit, json_file
 from copper_probe.errors import UserInputError
 from copper_probe.parsing import episode_list, port
 
@@ -54,7 +54,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--bind", default="127.0.0.1", help="address --serve listens on (default: 127.0.0.1)")
     p.add_argument("--port", type=port, default=9090, help="web viewer port of --serve (default: 9090)")
     p.add_argument("--grpc-port", type=port, default=9876, help="gRPC port of --serve (default: 9876)")
-    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    add_json_flag(p, "the summary")
     # --dataset (the frames of an export, or what a checkpoint is extracted on) comes with these options.
     add_extraction_args(p)
     p.set_defaults(func=run_attention)
@@ -108,6 +108,7 @@ def run_attention(args: argparse.Namespace) -> int:
     if args.steps < 1:
         raise UserInputError(f"--steps must be >= 1, got {args.steps}; or pass --all-steps")
     check_writable(args.out)
+    json_file(args)
     if args.serve:
         check_port_free(args.bind, args.port)
         check_port_free(args.bind, args.grpc_port)
@@ -135,12 +136,10 @@ def run_attention(args: argparse.Namespace) -> int:
         masks, focus = [open_masks(m) for m in args.masks], FocusConfig(q=args.focus_q)
     # A checkpoint is extracted on --dataset, so its export lists the same datasets in the same order.
     summary = write_attention_recording(sources, args.out, cfg, datasets=args.dataset, masks=masks, focus=focus)
-    if args.json:
-        print(json.dumps(summary, indent=2))
-    else:
-        drawn = sum(len(s) for s in summary["steps"].values())
-        print(f"wrote {summary['recording']}: {len(summary['steps'])} episode(s), {drawn} step(s), "
-              f"sources {', '.join(s['name'] for s in summary['sources'])}")  # fmt: skip
+    drawn = sum(len(s) for s in summary["steps"].values())
+    emit(summary, None if args.json == STDOUT else (
+        f"wrote {summary['recording']}: {len(summary['steps'])} episode(s), {drawn} step(s), "
+        f"sources {', '.join(s['name'] for s in summary['sources'])}"), args)  # fmt: skip
     if args.spawn or args.serve:
         proc = open_viewer(args.out, serve=args.serve, bind=args.bind, port=args.port, grpc_port=args.grpc_port)
         if args.serve:

@@ -475,7 +475,7 @@ class LeRobotDataset:
         """Full camera keys for ``cameras`` (full keys or suffixes); all cameras when None."""
         if cameras is None:
             return list(self.cameras)
-        from copper_probe.data.episodes import map_cameras
+        from copper_probe.data.cameras import map_cameras
 
         return map_cameras(list(self.cameras), cameras)
 

@@ -176,14 +176,14 @@ def title(doc: Mapping[str, Any], what: str) -> str:
     return f"{what} — {doc['input'].get('path', '')} ({variant}, {len(doc['episodes'])} episodes)"
 
 
-def document_text(doc: Mapping[str, Any]) -> str:
+def document_text(doc: Any, sort_keys: bool = False) -> str:
     """The document as the toolkit writes it: deterministic, indented, no NaN."""
-    return json.dumps(doc, indent=2, allow_nan=False) + "\n"
+    return json.dumps(doc, indent=2, allow_nan=False, sort_keys=sort_keys) + "\n"
 
 
-def write_json(doc: Mapping[str, Any], dest: str | os.PathLike[str]) -> str:
+def write_json(doc: Any, dest: str | os.PathLike[str], sort_keys: bool = False) -> str:
     """Serialise ``doc`` deterministically; ``-`` returns the text for stdout, else writes atomically."""
-    text = document_text(doc)
+    text = document_text(doc, sort_keys)
     if str(dest) != "-":
         try:
             atomic_write_text(Path(dest), text)

@@ -99,7 +99,7 @@ class ViewFrame:
 
 def center_crop_box(height: int, width: int, h: int, w: int) -> tuple[int, int, int, int]:
     """(top, left, crop height, crop width): the largest centred crop of aspect h:w, as
-    :func:`copper_probe.data.episodes.resize_views` cuts it in ``center_crop`` mode."""
+    :func:`copper_probe.models.processor.resize_views` cuts it in ``center_crop`` mode."""
     crop_h, crop_w = (height, round(height * w / h)) if height * w <= width * h else (round(width * h / w), width)
     return (height - crop_h) // 2, (width - crop_w) // 2, crop_h, crop_w
 

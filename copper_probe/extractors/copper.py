@@ -128,7 +128,7 @@ def map_views(cfg: Any, ds: Any, cameras: Sequence[str] | None) -> list[str]:
     Raises:
         UserInputError: a view has no camera, or the counts differ.
     """
-    from copper_probe.data.episodes import map_cameras
+    from copper_probe.data.cameras import map_cameras
 
     views = [v.key for v in cfg.views]
     available = list(ds.cameras)
@@ -362,7 +362,7 @@ class CopperEncoder:
         return self._text
 
     def _views(self, images: dict[str, np.ndarray]) -> list[torch.Tensor]:
-        from copper_probe.data.episodes import preprocess_views
+        from copper_probe.models.processor import preprocess_views
 
         sizes = [(v.height, v.width) for v in self.cfg.views]
         views = preprocess_views(images, self.cameras, sizes, self.opts.resize)  # [B, 3, h, w] each
@@ -370,7 +370,7 @@ class CopperEncoder:
 
     def encode(self, batch: FrameBatch) -> EncodedBatch:
         """z [B,K,d], v [B,L,d_v] (and f [B,N,C], f_k [B,K,C]); coords per row; attention maps per row."""
-        from copper_probe.data.episodes import vjepa_clip
+        from copper_probe.models.processor import vjepa_clip
 
         cfg, opts = self.cfg, self.opts
         views = self._views(batch.images)

@@ -62,7 +62,7 @@ Adapter = Callable[[FrameBatch], Any]
 def frames_as_float(batch: FrameBatch, camera: str, size: tuple[int, int] | None = None,
                     low: float = -1.0) -> torch.Tensor:  # fmt: skip
     """One camera of a batch as float [B, 3, H, W] in [low, 1], resized (bilinear, antialias) to ``size``."""
-    from copper_probe.data.episodes import resize_views
+    from copper_probe.models.processor import resize_views
 
     if camera not in batch.images:
         raise UserInputError(f"the adapter asked for camera {camera!r}; the batch has {', '.join(batch.images)}")

@@ -174,7 +174,7 @@ def top_count(pixels: int, q: float) -> int:
 
 def check_q(q: float) -> None:
     if not (isinstance(q, (int, float)) and 0.0 < float(q) <= 100.0):
-        raise UserInputError(f"q (the top-q% attention region) must lie in (0, 100], got {q!r}; pass e.g. --q 10")
+        raise UserInputError.setting("FocusConfig", "q", q, "a percentage of the view's pixels in (0, 100] (the top-q% region)", "e.g. 10")
 
 
 def top_region(att: torch.Tensor, q: float = DEFAULT_Q) -> torch.Tensor:

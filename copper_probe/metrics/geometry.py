@@ -54,15 +54,15 @@ class GeometryConfig:
 
     def __post_init__(self) -> None:
         if self.rank < 1:
-            raise UserInputError(f"--rank must be >= 1, got {self.rank}")
+            raise UserInputError.setting("GeometryConfig", "rank", self.rank, "an integer >= 1")
         if self.ranks is not None and (not self.ranks or any(k < 1 for k in self.ranks)):
-            raise UserInputError(f"--ranks must be positive integers, got {list(self.ranks)}")
+            raise UserInputError.setting("GeometryConfig", "ranks", list(self.ranks), "positive integers")
         if self.space not in SPACES:
-            raise UserInputError(f"--space must be one of {', '.join(SPACES)}, got '{self.space}'")
+            raise UserInputError.setting("GeometryConfig", "space", self.space, f"one of {', '.join(SPACES)}")
         if self.temporal_pairs not in TEMPORAL_PAIRS:
-            raise UserInputError(f"--temporal-pairs must be one of {', '.join(TEMPORAL_PAIRS)}, got '{self.temporal_pairs}'")
+            raise UserInputError.setting("GeometryConfig", "temporal_pairs", self.temporal_pairs, f"one of {', '.join(TEMPORAL_PAIRS)}")
         if self.random_draws < 1:
-            raise UserInputError(f"random draws must be >= 1, got {self.random_draws}")
+            raise UserInputError.setting("GeometryConfig", "random_draws", self.random_draws, "an integer >= 1")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -301,12 +301,12 @@ def surgery_bases(table: RepresentationTable, rep: str = "z", cfg: GeometryConfi
         draw), each float32 [d, R] with orthonormal columns, R the largest swept rank.
     """
     if cfg.space != "channel":
-        raise UserInputError("--export-bases works in the channel space only (the layout surgery applies); drop --space flat")
+        raise UserInputError.setting("GeometryConfig", "space", cfg.space, "channel (surgery bases exist in the channel space only: the token space that surgery projects)")
     cv = change_vectors(table, rep, cfg)
     ranks = sorted(set(cfg.ranks if cfg.ranks is not None else DEFAULT_RANKS) | {cfg.rank})
     feasible = min(cv.dim, cv.temporal.shape[0], cv.nuisance.shape[0])
     if cfg.rank > feasible or (cfg.ranks is not None and max(ranks) > feasible):
-        raise UserInputError(f"bases of rank {max(ranks)} need more data (at most {feasible}); pass smaller --ranks")
+        raise UserInputError.setting("GeometryConfig", "ranks", max(ranks), f"at most {feasible}: bases of a higher rank need more data", "pass smaller ranks")
     r_max = max(k for k in ranks if k <= feasible)
     sampled = torch.unique(table.require_perturbed(rep).row)
     mean = rep_tokens(rep, table.reps[rep][sampled]).to(torch.float64).mean(dim=(0, 1))  # (d,)

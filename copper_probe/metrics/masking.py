@@ -81,11 +81,11 @@ def check_region(region: torch.Tensor, size: tuple[int, int], what: str = "regio
 def check_fill(fill: str, dilate_px: int, blur_sigma: float) -> None:
     """Validate the removal settings (one-line errors that name the option)."""
     if fill not in FILL_MODES:
-        raise UserInputError(f"--fill must be one of {', '.join(FILL_MODES)}, got {fill!r}")
+        raise UserInputError.setting("MaskingConfig", "fill", fill, f"one of {', '.join(FILL_MODES)}")
     if isinstance(dilate_px, bool) or not isinstance(dilate_px, int) or dilate_px < 0:
-        raise UserInputError(f"--dilate must be an integer number of pixels >= 0, got {dilate_px!r}")
+        raise UserInputError.setting("MaskingConfig", "dilate", dilate_px, "an integer number of pixels >= 0")
     if not (isinstance(blur_sigma, (int, float)) and 0.0 < float(blur_sigma) <= 1.0):
-        raise UserInputError(f"--blur-sigma is a share of the shorter image side in (0, 1], got {blur_sigma!r}")
+        raise UserInputError.setting("MaskingConfig", "blur_sigma", blur_sigma, "a share of the shorter image side in (0, 1]")
 
 
 # ---------------------------------------------------------------------- regions
@@ -140,7 +140,7 @@ def inpaint(image: torch.Tensor, region: torch.Tensor, fill: str = DEFAULT_FILL,
     if background is not None:
         check_region(background, tuple(region.shape), "background")
     if fill not in FILL_MODES:
-        raise UserInputError(f"--fill must be one of {', '.join(FILL_MODES)}, got {fill!r}")
+        raise UserInputError.setting("MaskingConfig", "fill", fill, f"one of {', '.join(FILL_MODES)}")
     out = image.clone()
     if not bool(region.any()):
         return out

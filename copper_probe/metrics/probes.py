@@ -62,7 +62,7 @@ def parse_rep(rep: str) -> list[str]:
     """``"z+v"`` -> ``["z", "v"]``."""
     parts = [p.strip() for p in rep.split("+")]
     if not all(parts) or len(set(parts)) != len(parts):
-        raise UserInputError(f"--rep '{rep}' is not a representation or a '+'-joined list of distinct ones (e.g. z+v)")
+        raise UserInputError.setting("probe", "rep", rep, "a representation or a '+'-joined list of distinct ones (e.g. z+v)")
     return parts
 
 

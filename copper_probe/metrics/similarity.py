@@ -107,19 +107,19 @@ class SimilarityConfig:
 
     def __post_init__(self) -> None:
         if self.space not in SPACES:
-            raise UserInputError(f"--space must be one of {', '.join(SPACES)}, got '{self.space}'")
+            raise UserInputError.setting("SimilarityConfig", "space", self.space, f"one of {', '.join(SPACES)}")
         if self.route not in ROUTES:
-            raise UserInputError(f"--route must be one of {', '.join(ROUTES)}, got '{self.route}'")
+            raise UserInputError.setting("SimilarityConfig", "route", self.route, f"one of {', '.join(ROUTES)}")
         if self.chunk_rows is not None and self.chunk_rows < 1:
-            raise UserInputError(f"--chunk-rows must be >= 1, got {self.chunk_rows}")
+            raise UserInputError.setting("SimilarityConfig", "chunk_rows", self.chunk_rows, "an integer >= 1")
         if self.permutations < 0:
-            raise UserInputError(f"--permutations must be >= 0, got {self.permutations}")
+            raise UserInputError.setting("SimilarityConfig", "permutations", self.permutations, "an integer >= 0")
         try:
             dev = torch.device(self.device)
         except RuntimeError:
-            raise UserInputError(f"--device {self.device!r} is not a torch device; pass cpu, cuda or cuda:N") from None
+            raise UserInputError.setting("SimilarityConfig", "device", self.device, "a torch device: cpu, cuda or cuda:N") from None
         if dev.type == "cuda" and not torch.cuda.is_available():
-            raise UserInputError(f"--device {self.device} requested but torch sees no CUDA device; pass --device cpu")
+            raise UserInputError.setting("SimilarityConfig", "device", self.device, "a device torch sees (it sees no CUDA device)", "pass cpu")
 
 
 # ---- validation ---------------------------------------------------------------------

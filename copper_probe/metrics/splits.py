@@ -68,9 +68,9 @@ def episode_splits(
         UserInputError: bad arguments, or fewer than 1 test / 2 training episodes.
     """
     if n_splits < 1:
-        raise UserInputError(f"--splits must be >= 1, got {n_splits}")
+        raise UserInputError.setting("splits", "n_splits", n_splits, "an integer >= 1")
     if not 0.0 < test_fraction < 1.0:
-        raise UserInputError(f"test fraction must lie in (0, 1), got {test_fraction}")
+        raise UserInputError.setting("splits", "test_fraction", test_fraction, "a share in (0, 1)")
     by_task: dict[int, list[int]] = {}
     for ep, t in tasks_of.items():
         by_task.setdefault(int(t), []).append(int(ep))

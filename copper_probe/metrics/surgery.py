@@ -67,8 +67,8 @@ def load_bases(path: str | os.PathLike[str]) -> dict[str, torch.Tensor]:
 def apply_surgery(z: torch.Tensor, bases: Mapping[str, torch.Tensor], mode: str, rank: int) -> torch.Tensor:
     """Project the leading ``rank`` directions of the ``mode`` basis out of z [..., d]."""
     if mode not in SURGERY_MODES:
-        raise UserInputError(f"--surgery-mode must be one of {', '.join(SURGERY_MODES)}, got '{mode}'")
+        raise UserInputError.setting("surgery", "surgery_mode", mode, f"one of {', '.join(SURGERY_MODES)}")
     basis = bases[f"{mode}_basis"]
     if not 1 <= rank <= basis.shape[1]:
-        raise UserInputError(f"--surgery-rank must lie in 1..{basis.shape[1]} (the bases' rank), got {rank}")
+        raise UserInputError.setting("surgery", "surgery_rank", rank, f"an integer in 1..{basis.shape[1]} (the bases' rank)")
     return project_out(z, bases["mean"], basis[:, :rank])

@@ -36,9 +36,9 @@ def check_horizons(horizons: Sequence[int]) -> tuple[int, ...]:
     """Distinct positive integer horizons in increasing order."""
     hs = tuple(int(h) for h in horizons)
     if not hs or any(h < 1 for h in hs):
-        raise UserInputError(f"horizons must be positive integers, got {list(horizons)}; e.g. --horizons 1,2,4,8,16")
+        raise UserInputError.setting("temporal", "horizons", list(horizons), "positive integers", "e.g. 1,2,4,8,16")
     if len(set(hs)) != len(hs):
-        raise UserInputError(f"horizons must be distinct, got {list(horizons)}")
+        raise UserInputError.setting("temporal", "horizons", list(horizons), "distinct horizons")
     return tuple(sorted(hs))
 
 
@@ -74,7 +74,7 @@ def episode_temporal(
     """
     hs = check_horizons(horizons)
     if stride < 1:
-        raise UserInputError(f"--stride must be >= 1, got {stride}")
+        raise UserInputError.setting("temporal", "stride", stride, "an integer >= 1")
     if rep.ndim != 2 or rep.shape[0] != episode.shape[0] or frame.shape != episode.shape:
         raise ValueError(f"rep [N, D], episode [N], frame [N] expected, got {list(rep.shape)}, {list(episode.shape)}, {list(frame.shape)}")
     out: list[EpisodeTemporal] = []

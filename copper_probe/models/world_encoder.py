@@ -42,9 +42,6 @@ import importlib
 import logging
 import math
 import os
-import pickle
-import re
-import zipfile
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -55,6 +52,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from copper_probe.errors import UserInputError
+from copper_probe.io.torch_files import safe_torch_load
 
 logger = logging.getLogger(__name__)
 
@@ -373,65 +371,6 @@ class VJEPA21ViT(nn.Module):
 # --------------------------------------------------------------------------------------
 
 
-# numpy scalars and dtypes are plain data; training checkpoints often carry them in
-# their bookkeeping entries (loss, lr). Nothing else is allowed to unpickle. numpy 2
-# moved ``numpy.core`` to ``numpy._core``; files written under either name load.
-def _numpy_safe_globals() -> list[object]:
-    try:
-        import numpy as np
-    except ImportError:
-        return []
-    found: list[object] = [np.dtype]
-    scalar = None
-    for module_name in ("numpy._core.multiarray", "numpy.core.multiarray"):
-        with contextlib.suppress(ImportError, AttributeError):
-            scalar = importlib.import_module(module_name).scalar
-            break
-    if scalar is not None:
-        found += [(scalar, "numpy._core.multiarray.scalar"), (scalar, "numpy.core.multiarray.scalar")]
-    dtypes = getattr(np, "dtypes", None)
-    found += [
-        getattr(dtypes, name)
-        for name in ("Float64DType", "Float32DType", "Float16DType", "Int64DType", "Int32DType", "BoolDType")
-        if hasattr(dtypes, name)
-    ]
-    return found
-
-
-def safe_torch_load(path: Path, what: str) -> object:
-    """Load a torch file without executing code: weights_only, mmap when the format allows.
-
-    Raises:
-        UserInputError: the file is missing, truncated, not a torch file, or needs a
-            Python global outside the allow-list (the message names it).
-    """
-    if not path.is_file():
-        raise UserInputError(f"{what} not found: expected a file at {path}; check the path")
-    with torch.serialization.safe_globals(_numpy_safe_globals()):
-        try:
-            try:
-                return torch.load(path, map_location="cpu", weights_only=True, mmap=True)
-            except RuntimeError as err:
-                # Only torch's zip format can be memory-mapped; the legacy format loads plainly.
-                if "mmap can only be used" not in str(err):
-                    raise
-                return torch.load(path, map_location="cpu", weights_only=True)
-        except pickle.UnpicklingError as err:
-            named = re.search(r"GLOBAL ([\w.]+)", str(err))
-            needs = f"the Python global {named.group(1)}" if named else "Python objects"
-            raise UserInputError(
-                f"{what} {path} is not plain tensor data: it needs {needs}, which safe loading refuses; "
-                "in an environment you trust, re-save it as tensors and dicts only "
-                "(torch.save({'ema_encoder': payload['ema_encoder']}, new_path))"
-            ) from None
-        except (RuntimeError, EOFError, zipfile.BadZipFile, OSError, ValueError) as err:
-            detail = str(err).splitlines()[0][:120] if str(err) else "no detail"
-            raise UserInputError(
-                f"{what} {path} could not be read as a torch checkpoint ({type(err).__name__}: {detail}); "
-                "the file is truncated or of another format: download or copy it again"
-            ) from None
-
-
 def _strip_prefixes(state: Mapping[str, object], path: Path) -> dict[str, torch.Tensor]:
     """Remove a leading ``module.`` then ``backbone.``, as the release does; refuse non-tensors."""
     out: dict[str, torch.Tensor] = {}
@@ -492,7 +431,7 @@ def load_vjepa2_1(
             ``arch`` (with a one-line diff).
     """
     file = Path(path)
-    payload = safe_torch_load(file, "V-JEPA 2.1 checkpoint")
+    payload = safe_torch_load(file, "V-JEPA 2.1 checkpoint", resave="torch.save({'ema_encoder': payload['ema_encoder']}, new_path)")
     if not isinstance(payload, Mapping) or checkpoint_key not in payload:
         keys = sorted(str(k) for k in payload) if isinstance(payload, Mapping) else type(payload).__name__
         raise UserInputError(

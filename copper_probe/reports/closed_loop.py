@@ -12,6 +12,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+from copper_probe.formatting import text_table
 from copper_probe.metrics.stats import mean_ci
 from copper_probe.reports.plots import DPI, _save, variant_styles
 
@@ -180,3 +181,51 @@ def closed_loop_checks(doc: Mapping[str, Any]) -> list[dict[str, Any]]:
                            "stats": _paired(surgery["nuisance"], surgery["temporal"], ["clean", *shifted],
                                             drop=False)})  # fmt: skip
     return checks
+
+
+def format_table(result: dict[str, Any]) -> str:
+    """The evaluation as text tables: one row per variant; with conditions, success per condition."""
+    rows = []
+    tasks: list[str] = []
+    for v in result["variants"].values():
+        for t in v.get("closed_loop", {}).get("tasks", {}):
+            if t not in tasks:
+                tasks.append(t)
+    header = ["variant", "steps", "chunk MSE (held-out)", "ref: mean", "ref: hold state", *tasks, "success"]
+    for name, v in result["variants"].items():
+        ce = v.get("chunk_error")
+        cells = [name, str(v["steps"])]
+        if ce is not None:
+            half = ce["policy"]["ci95"]
+            cells += [f"{ce['policy']['mean']:.3f}" + (f" ± {half:.3f}" if half is not None else ""),
+                      f"{ce['mean']['mean']:.3f}", f"{ce['hold_state']['mean']:.3f}"]  # fmt: skip
+        else:
+            cells += ["-", "-", "-"]
+        cl = v.get("closed_loop")
+        for t in tasks:
+            r = cl["tasks"].get(t) if cl else None
+            cells.append(f"{r['successes']}/{r['rollouts']}" if r else "-")
+        cells.append(f"{cl['successes']}/{cl['rollouts']}" if cl else "-")
+        rows.append(cells)
+    text = text_table(header, rows, numbers_right=False)
+    conditions = result.get("conditions") or ["clean"]
+    if len(conditions) > 1:
+        header = ["variant", *conditions]
+        rows = []
+        for name, v in result["variants"].items():
+            cl = v.get("closed_loop") or {}
+            cells = [name]
+            for c in conditions:
+                r = (cl.get("conditions") or {}).get(c)
+                if r is None:
+                    cells.append("-")
+                    continue
+                lo, hi = r["rate_ci95"]
+                cell = f"{r['rate']:.2f} [{lo:.2f}, {hi:.2f}]"
+                if "drop_from_clean" in r:
+                    cell += f" drop {r['drop_from_clean']['mean']:+.2f}"
+                cells.append(cell)
+            rows.append(cells)
+        text += "\n\nsuccess rate [95% Wilson interval] per condition; drop = clean − condition on the same scenes\n"
+        text += text_table(header, rows, numbers_right=False)
+    return text

@@ -73,7 +73,6 @@ from copper_probe.reports.measures import (
     FOCUS_JSON,
     MASKING_JSON,
     focus_section,
-    masking_section,
     similarity_section,
 )
 
@@ -796,12 +795,12 @@ def closed_loop_section(evaluation: str | os.PathLike[str], plots: Path) -> str:
              "![closed-loop success per condition](plots/closed_loop.png)", ""]  # fmt: skip
     checks = closed_loop_checks(doc)
     if checks:
-        from copper_probe.reports.trained_demo import _verdict
+        from copper_probe.reports.findings import verdict
 
         lines += ["| claim | difference | mean [95% CI] | verdict |", "|---|---|---|---|"]
         for c in checks:
             lines.append(f"| {c['claim']} | {c['difference']} (paper: {c['expect']} 0) | {signed_interval(c['stats'])} "
-                         f"| **{_verdict(c['stats'], c['expect'])}** |")  # fmt: skip
+                         f"| **{verdict(c['stats'], c['expect'])}** |")  # fmt: skip
         lines += ["", CAVEAT, ""]
     return "\n".join(lines)
 
@@ -810,6 +809,7 @@ def build_report(
     inputs: Sequence[str | os.PathLike[str]],
     out: str | os.PathLike[str],
     cfg: ReportConfig = ReportConfig(),
+    patch_masking: Callable[[Sequence[Variant], Sequence[str] | None, str], dict[str, Any]] | None = None,
 ) -> dict[str, Any]:
     """Compute the comparison of ``inputs`` and write the report folder ``out``.
 
@@ -817,6 +817,11 @@ def build_report(
     ``comparison.json``, ``<variant>/<command>.json``, ``plots/*.png`` and, when the
     inputs allow, ``focus.json`` (exports with attention and masks) and ``masking.json``
     (with ``cfg.patch_masking``); see :mod:`copper_probe.reports.measures`.
+
+    Args:
+        patch_masking: with ``cfg.patch_masking``, the runner of the patch-masking document
+            (``(variants, masks, device) -> document``); it reruns checkpoints, so it comes
+            from :mod:`copper_probe.workflows.report`, which calls this with it.
 
     Returns:
         ``{"out", "report", "html", "csv", "comparison", "documents": {label: {command: path}}, "plots",
@@ -829,6 +834,8 @@ def build_report(
     from copper_probe.reports.markdown import report_markdown
     from copper_probe.reports.plots import write_plots
 
+    if cfg.patch_masking and patch_masking is None:
+        raise TypeError("cfg.patch_masking needs a patch_masking runner: call copper_probe.workflows.report.run_report")
     out = Path(out)
     _check_out(out, cfg.overwrite)
     variants = load_variants(inputs, cfg.allow_mixed)
@@ -837,7 +844,7 @@ def build_report(
         result = compare(variants, cfg)
         documents, comparison = result["documents"], result["comparison"]
         focus = focus_section(variants, cfg.masks, comparison["notes"])
-        masking = masking_section(variants, cfg.masks, cfg.device) if cfg.patch_masking else None
+        masking = patch_masking(variants, cfg.masks, cfg.device) if cfg.patch_masking and patch_masking else None
         extras = {"focus": focus, "masking": masking}
         for name, doc in ((FOCUS_JSON, focus), (MASKING_JSON, masking)):
             if doc is not None:

@@ -109,7 +109,7 @@ def load_training_data(
     """
     from tqdm import tqdm
 
-    from copper_probe.data.episodes import preprocess_views
+    from copper_probe.models.processor import preprocess_views
 
     if not episodes:
         raise UserInputError("training data: expected at least one episode, got none")

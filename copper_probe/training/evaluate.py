@@ -28,7 +28,6 @@ import torch
 
 from copper_probe.data.perturbations import PERTURBATION_NAMES
 from copper_probe.errors import UserInputError
-from copper_probe.formatting import text_table
 from copper_probe.metrics.stats import mean_ci
 
 logger = logging.getLogger(__name__)
@@ -154,7 +153,7 @@ class PolicyRunner:
     def act(self, images: dict[str, np.ndarray], state: np.ndarray, instruction: str, seed: int,
             row_seeds: Sequence[int] | None = None) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
         """(physical actions [B, H, A], normalised chunk [B, H, A]) for frames {key: uint8 [B, h, w, 3]}, state [B, P]."""
-        from copper_probe.data.episodes import preprocess_views
+        from copper_probe.models.processor import preprocess_views
         from copper_probe.training.data import apply_zscore
 
         cfg = self.cfg
@@ -220,7 +219,7 @@ def remade_dataset(runner: PolicyRunner) -> Path:
 def heldout_episodes(runner: PolicyRunner, dataset: str | Path | None) -> Any:
     """Yield (instruction, length, {model camera key: uint8 [T, H, W, 3]}, state [T, P], action [T, A])
     for each held-out episode, from ``dataset`` or remade from the training record's recipe."""
-    from copper_probe.data.episodes import map_cameras
+    from copper_probe.data.cameras import map_cameras
     from copper_probe.data.lerobot import open_dataset
 
     held = runner.record["heldout_episodes"]
@@ -471,53 +470,5 @@ def _portable(path: str | Path) -> str:
     from copper_probe.models.shipped import shipped_name
 
     return shipped_name(path) or str(path)
-
-
-def format_table(result: dict[str, Any]) -> str:
-    """The evaluation as text tables: one row per variant; with conditions, success per condition."""
-    rows = []
-    tasks: list[str] = []
-    for v in result["variants"].values():
-        for t in v.get("closed_loop", {}).get("tasks", {}):
-            if t not in tasks:
-                tasks.append(t)
-    header = ["variant", "steps", "chunk MSE (held-out)", "ref: mean", "ref: hold state", *tasks, "success"]
-    for name, v in result["variants"].items():
-        ce = v.get("chunk_error")
-        cells = [name, str(v["steps"])]
-        if ce is not None:
-            half = ce["policy"]["ci95"]
-            cells += [f"{ce['policy']['mean']:.3f}" + (f" ± {half:.3f}" if half is not None else ""),
-                      f"{ce['mean']['mean']:.3f}", f"{ce['hold_state']['mean']:.3f}"]  # fmt: skip
-        else:
-            cells += ["-", "-", "-"]
-        cl = v.get("closed_loop")
-        for t in tasks:
-            r = cl["tasks"].get(t) if cl else None
-            cells.append(f"{r['successes']}/{r['rollouts']}" if r else "-")
-        cells.append(f"{cl['successes']}/{cl['rollouts']}" if cl else "-")
-        rows.append(cells)
-    text = text_table(header, rows, numbers_right=False)
-    conditions = result.get("conditions") or ["clean"]
-    if len(conditions) > 1:
-        header = ["variant", *conditions]
-        rows = []
-        for name, v in result["variants"].items():
-            cl = v.get("closed_loop") or {}
-            cells = [name]
-            for c in conditions:
-                r = (cl.get("conditions") or {}).get(c)
-                if r is None:
-                    cells.append("-")
-                    continue
-                lo, hi = r["rate_ci95"]
-                cell = f"{r['rate']:.2f} [{lo:.2f}, {hi:.2f}]"
-                if "drop_from_clean" in r:
-                    cell += f" drop {r['drop_from_clean']['mean']:+.2f}"
-                cells.append(cell)
-            rows.append(cells)
-        text += "\n\nsuccess rate [95% Wilson interval] per condition; drop = clean − condition on the same scenes\n"
-        text += text_table(header, rows, numbers_right=False)
-    return text
 
 

@@ -369,7 +369,7 @@ def train(dataset: str | Path, out: str | Path, tcfg: TrainConfig, *, resume: bo
 
     from tqdm import tqdm
 
-    from copper_probe.data.episodes import map_cameras
+    from copper_probe.data.cameras import map_cameras
     from copper_probe.data.lerobot import open_dataset
     from copper_probe.models.flow import ActionDecoderParts, FlowActionDecoder, FlowConfig
     from copper_probe.models.policy import decoder_layout

@@ -24,7 +24,8 @@ def setup(tmp_path_factory):
     """A tiny checkpoint, its dataset (2 episodes), text embeddings and an export extracted from them."""
     from copper_probe.extractors.copper import ExtractOptions, extract_checkpoint
     from copper_probe.extractors.sampling import SamplingConfig
-    from copper_probe.models.checkpoint import checkpoint_hash, init_checkpoint
+    from copper_probe.models.checkpoint import checkpoint_hash
+    from copper_probe.training.init import init_checkpoint
 
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
@@ -139,7 +140,8 @@ def test_dataset_cameras_that_match_no_view_are_an_error_until_mapped(setup, cap
 def test_an_export_of_another_checkpoint_is_an_error_line(setup, capsys):
     from copper_probe.io import write_export
     from copper_probe.io.synthetic import SyntheticSpec, synthetic_table
-    from copper_probe.models.checkpoint import checkpoint_hash, init_checkpoint
+    from copper_probe.models.checkpoint import checkpoint_hash
+    from copper_probe.training.init import init_checkpoint
 
     s = setup
     other = init_checkpoint("tiny-robotwin", s["tmp"] / "other_ckpt", seed=4, dataset=s["ds"])

@@ -92,4 +92,4 @@ def test_different_frames_and_bad_flags_are_one_line_exit_2(pair, tmp_path, caps
     rc, _, err = _run(capsys, "similarity", a, tmp_path / "nope.npz")
     assert rc == 2 and "does not exist" in err and err.count("\n") == 1
     rc, _, err = _run(capsys, "similarity", a, fewer, "--chunk-rows", "0")
-    assert rc == 2 and err == "copper-probe: error: --chunk-rows must be >= 1, got 0\n"
+    assert rc == 2 and err == "copper-probe: error: --chunk-rows: expected an integer >= 1, got 0\n"

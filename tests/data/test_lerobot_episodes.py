@@ -10,18 +10,9 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from copper_probe.data.episodes import (
-    SELECTION_RNG,
-    VIEW_SIZES,
-    map_cameras,
-    preprocess_views,
-    preset_cameras,
-    resize_views,
-    select_episodes,
-    to_model_range,
-    vjepa_clip,
-    vjepa_clip_frame_ids,
-)
+from copper_probe.data.episodes import SELECTION_RNG, select_episodes
+from copper_probe.models.processor import preprocess_views, resize_views, to_model_range, vjepa_clip, vjepa_clip_frame_ids
+from copper_probe.data.cameras import VIEW_SIZES, map_cameras, preset_cameras
 from copper_probe.data.lerobot import EpisodeInfo, open_dataset
 from copper_probe.errors import UserInputError
 

@@ -57,7 +57,7 @@ def write_text_file(path: Path, width: int = 24, length: int = 8, tasks=TASKS, s
 
 def tiny_setup(tmp: Path, **dataset_kw) -> tuple[Path, Path, Path]:
     """(checkpoint folder, dataset root, text embeddings file) under ``tmp``."""
-    from copper_probe.models.checkpoint import init_checkpoint
+    from copper_probe.training.init import init_checkpoint
 
     ds = write_tiny_dataset(tmp / "ds", **dataset_kw)
     ckpt = init_checkpoint("tiny-robotwin", tmp / "ckpt", seed=3, dataset=ds)

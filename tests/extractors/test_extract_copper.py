@@ -16,7 +16,7 @@ from copper_probe.errors import UserInputError
 from copper_probe.extractors.copper import ExtractOptions, extract_checkpoint
 from copper_probe.extractors.sampling import SamplingConfig
 from copper_probe.io import load_export, load_representations
-from copper_probe.models.checkpoint import init_checkpoint
+from copper_probe.training.init import init_checkpoint
 
 FPE = 4  # sampled frames per episode: small, and still enough for geometry and probes
 BASE = ["--threads", "1", "--frames-per-episode", str(FPE)]
@@ -395,7 +395,8 @@ def test_umt5_embeds_each_instruction_once_and_caches_it(setup, tmp_path, monkey
 
 def test_released_width_needs_the_vjepa_file(setup, tmp_path):
     _, ds, text, _ = setup
-    from copper_probe.models.checkpoint import lerobot_cameras, write_toolkit
+    from copper_probe.models.checkpoint import write_toolkit
+    from copper_probe.training.init import lerobot_cameras
     from copper_probe.models.config import tiny_preset
     from copper_probe.models.policy import CopperPolicy
 

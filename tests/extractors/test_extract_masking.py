@@ -193,7 +193,7 @@ def test_bad_masks_and_arguments(world, tmp_path, capsys):
         mask_patches_document([world["full"]], [world["ds"]], MaskingConfig(sampling=SAMPLING, regions=("cup",)))
     with pytest.raises(UserInputError, match=r"2 mask folder\(s\) for 1 dataset\(s\)"):
         mask_patches_document([world["full"]], [world["ds"]], FAST, masks=[small, small])
-    with pytest.raises(UserInputError, match="--dilate must be an integer number of pixels >= 0"):
+    with pytest.raises(UserInputError, match="MaskingConfig.dilate: expected an integer number of pixels >= 0"):
         MaskingConfig(dilate=-1)
     before = sorted(p.name for p in tmp_path.iterdir())
     for argv, match in (

@@ -142,7 +142,7 @@ def test_top_count():
     assert top_count(4096, 10) == 410
     assert top_count(5, 10) == 1 and top_count(5, 100) == 5
     for q in (0, -1, 100.5, float("nan")):
-        with pytest.raises(UserInputError, match=r"must lie in \(0, 100\]"):
+        with pytest.raises(UserInputError, match=r"FocusConfig.q: expected a percentage of the view's pixels in \(0, 100\]"):
             top_count(10, q)
 
 

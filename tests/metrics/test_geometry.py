@@ -118,11 +118,11 @@ def test_zero_perturbation_changes_are_skipped_and_counted():
 
 
 def test_config_validation():
-    with pytest.raises(UserInputError, match="--rank must be >= 1"):
+    with pytest.raises(UserInputError, match="GeometryConfig.rank: expected an integer >= 1, got 0"):
         GeometryConfig(rank=0)
-    with pytest.raises(UserInputError, match="--space must be one of channel, flat"):
+    with pytest.raises(UserInputError, match="GeometryConfig.space: expected one of channel, flat"):
         GeometryConfig(space="tokens")
-    with pytest.raises(UserInputError, match="--temporal-pairs must be one of"):
+    with pytest.raises(UserInputError, match="GeometryConfig.temporal_pairs: expected one of sampled, all"):
         GeometryConfig(temporal_pairs="some")
 
 

@@ -157,9 +157,9 @@ def test_bad_inputs_are_user_errors():
         inpaint(image, torch.zeros(5, 6, dtype=torch.bool))
     with pytest.raises(UserInputError, match="uint8 \\[H, W, 3\\]"):
         inpaint(image.float(), torch.zeros(6, 6, dtype=torch.bool))
-    with pytest.raises(UserInputError, match="--fill must be one of median, blur"):
+    with pytest.raises(UserInputError, match="MaskingConfig.fill: expected one of median, blur"):
         inpaint(image, torch.zeros(6, 6, dtype=torch.bool), "grey")
-    with pytest.raises(UserInputError, match="--dilate must be an integer number of pixels >= 0"):
+    with pytest.raises(UserInputError, match="MaskingConfig.dilate: expected an integer number of pixels >= 0"):
         check_fill("median", -1, 0.05)
-    with pytest.raises(UserInputError, match=r"--blur-sigma is a share of the shorter image side in \(0, 1\]"):
+    with pytest.raises(UserInputError, match=r"MaskingConfig.blur_sigma: expected a share of the shorter image side in \(0, 1\]"):
         check_fill("blur", 2, 0.0)

@@ -122,7 +122,7 @@ def test_probe_errors():
         nuisance_probe(t, "z", FAST)
     with pytest.raises(UserInputError, match="'v' is not in"):
         action_probe(t, "z+v", FAST)
-    with pytest.raises(UserInputError, match="not a representation or a"):
+    with pytest.raises(UserInputError, match="expected a representation or a"):
         parse_rep("z+")
     with pytest.raises(UserInputError, match="strengths must be positive"):
         ProbeConfig(alphas=(0.0,))

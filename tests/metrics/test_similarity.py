@@ -237,15 +237,15 @@ def test_bad_input_is_one_clear_error():
         linear_cka(constant, x)
     with pytest.raises(UserInputError, match=r"rows of Y must be an int64 \[n\] index"):
         similarity(x, x, rows_y=torch.arange(10).int())
-    with pytest.raises(UserInputError, match=r"--space must be one of flat, channel, got 'tokens'"):
+    with pytest.raises(UserInputError, match=r"SimilarityConfig.space: expected one of flat, channel, got 'tokens'"):
         SimilarityConfig(space="tokens")
-    with pytest.raises(UserInputError, match=r"--route must be one of auto, features, gram, got 'svd'"):
+    with pytest.raises(UserInputError, match=r"SimilarityConfig.route: expected one of auto, features, gram, got 'svd'"):
         SimilarityConfig(route="svd")
-    with pytest.raises(UserInputError, match=r"--chunk-rows must be >= 1, got 0"):
+    with pytest.raises(UserInputError, match=r"SimilarityConfig.chunk_rows: expected an integer >= 1, got 0"):
         SimilarityConfig(chunk_rows=0)
-    with pytest.raises(UserInputError, match=r"--permutations must be >= 0, got -1"):
+    with pytest.raises(UserInputError, match=r"SimilarityConfig.permutations: expected an integer >= 0, got -1"):
         SimilarityConfig(permutations=-1)
-    with pytest.raises(UserInputError, match=r"--device 'gpu0' is not a torch device"):
+    with pytest.raises(UserInputError, match=r"SimilarityConfig.device: expected a torch device: cpu, cuda or cuda:N, got 'gpu0'"):
         SimilarityConfig(device="gpu0")
     acc = SimilarityAccumulator(3, 3)
     with pytest.raises(UserInputError, match=r"a chunk must be x \[c, 3\] and y \[c, 3\] with the same c, "

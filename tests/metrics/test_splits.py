@@ -49,9 +49,9 @@ def test_too_few_episodes():
 
 
 def test_bad_arguments():
-    with pytest.raises(UserInputError, match="--splits must be >= 1"):
+    with pytest.raises(UserInputError, match="splits.n_splits: expected an integer >= 1, got 0"):
         episode_splits(_tasks({0: 5}), n_splits=0)
-    with pytest.raises(UserInputError, match=r"test fraction must lie in \(0, 1\)"):
+    with pytest.raises(UserInputError, match=r"splits.test_fraction: expected a share in \(0, 1\)"):
         episode_splits(_tasks({0: 5}), test_fraction=1.0)
 
 

@@ -87,7 +87,7 @@ def test_bad_horizons_and_stride():
         episode_temporal(t.reps["z"], t.episode, t.frame, [0, 1])
     with pytest.raises(UserInputError, match="distinct"):
         episode_temporal(t.reps["z"], t.episode, t.frame, [1, 1])
-    with pytest.raises(UserInputError, match="--stride must be >= 1"):
+    with pytest.raises(UserInputError, match="temporal.stride: expected an integer >= 1, got 0"):
         episode_temporal(t.reps["z"], t.episode, t.frame, [1], stride=0)
 
 

@@ -128,12 +128,12 @@ def test_pickle_with_arbitrary_globals_does_not_execute(tmp_path):
     marker = tmp_path / "pwned"
     evil = tmp_path / "evil.pt"
     torch.save({"state_dict": {"a": torch.zeros(1)}, "model_config": _Trap(str(marker))}, evil)
-    with pytest.raises(UserInputError, match="needs io.open to unpickle, which is not loaded"):
+    with pytest.raises(UserInputError, match="needs the Python global io.open, which safe loading refuses"):
         read_released(evil)
     assert not marker.exists()
     legacy = tmp_path / "legacy.pt"
     legacy.write_bytes(pickle.dumps({"state_dict": _Trap(str(marker))}, protocol=2))
-    with pytest.raises(UserInputError, match="not a readable torch zip checkpoint"):
+    with pytest.raises(UserInputError, match="could not be read as a torch checkpoint"):
         read_released(legacy)
     assert not marker.exists()
 
@@ -184,7 +184,7 @@ def test_dit_alias_that_differs_from_mot_is_an_error(released, tmp_path):
 
 
 def test_checkpoint_without_the_needed_modules_is_an_error(tmp_path):
-    from copper_probe.models.checkpoint import init_checkpoint
+    from copper_probe.training.init import init_checkpoint
 
     folder = init_checkpoint("tiny-libero", tmp_path / "nv", seed=0, variant="no_vision")
     with pytest.raises(UserInputError, match="no current_spatial_dino_encoder, abstract_grid_sampler, which 'v' needs"):

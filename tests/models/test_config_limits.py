@@ -11,7 +11,7 @@ from copper_probe.models.config import PolicyConfig, tiny_preset
 
 
 def _write(tmp_path, **changes):
-    from copper_probe.models.checkpoint import init_checkpoint
+    from copper_probe.training.init import init_checkpoint
 
     ckpt = init_checkpoint("tiny-robotwin", tmp_path / "ck", seed=0)
     doc = json.loads((ckpt / "config.json").read_text())

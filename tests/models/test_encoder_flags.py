@@ -12,7 +12,7 @@ from copper_ckpt_helpers import write_tiny_released
 
 from copper_probe.cli import main
 from copper_probe.errors import UserInputError
-from copper_probe.models.checkpoint import inspect_checkpoint
+from copper_probe.models.inspect import inspect_checkpoint
 from copper_probe.models.pretrained import TextEncoderFiles, resolve_encoders
 from copper_probe.models.text_encoder import save_text_embeddings
 

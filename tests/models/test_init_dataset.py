@@ -3,7 +3,7 @@ import json
 import numpy as np
 
 from copper_probe.data.lerobot_write import write_dataset
-from copper_probe.models.checkpoint import init_checkpoint
+from copper_probe.training.init import init_checkpoint
 
 
 def test_init_from_a_dataset_rounds_sizes_to_the_patch_and_records_the_dataset(tmp_path):

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from copper_probe.reports.closed_loop import closed_loop_checks, closed_loop_markdown, closed_loop_plot
-from copper_probe.reports.trained_demo import _verdict
+from copper_probe.reports.findings import verdict
 from copper_probe.training.evaluate import wilson_interval
 
 TASKS = ("lift_cube", "touch_green")
@@ -51,8 +51,8 @@ def test_robust_full_against_fragile_no_future_reproduces():
     robust, surgery, temporal = checks
     # The scene is the unit: n = scenes, each averaged over the two shifted conditions.
     assert robust["stats"]["mean"] == 1.0 and robust["stats"]["n"] == len(TASKS) * len(SEEDS)
-    assert _verdict(robust["stats"], robust["expect"]) == "reproduces"
-    assert surgery["stats"]["mean"] == 1.0 and _verdict(surgery["stats"], ">") == "reproduces"
+    assert verdict(robust["stats"], robust["expect"]) == "reproduces"
+    assert surgery["stats"]["mean"] == 1.0 and verdict(surgery["stats"], ">") == "reproduces"
     assert temporal["stats"]["mean"] == 1.0 and temporal["stats"]["n"] == len(TASKS) * len(SEEDS)
     assert temporal["stats"]["unit"] == "scenes (mean over 3 conditions)"
 
@@ -66,10 +66,10 @@ def test_one_scene_is_one_unit_whatever_the_conditions():
 
 def test_the_opposite_and_the_unresolved():
     opposite = closed_loop_checks(_doc(lambda c, t, s: c == "clean", lambda c, t, s: True))[0]
-    assert opposite["stats"]["mean"] == -1.0 and _verdict(opposite["stats"], ">") == "opposite"
+    assert opposite["stats"]["mean"] == -1.0 and verdict(opposite["stats"], ">") == "opposite"
     nothing = closed_loop_checks(_doc(lambda c, t, s: False, lambda c, t, s: False))[0]
     assert nothing["stats"]["mean"] == 0.0
-    assert _verdict(nothing["stats"], ">").startswith("not resolved")
+    assert verdict(nothing["stats"], ">").startswith("not resolved")
 
 
 def test_tables_and_plot(tmp_path):

@@ -201,9 +201,9 @@ def test_mixed_datasets_are_refused_unless_allowed(tmp_path):
 
 
 def test_bad_settings_are_user_errors():
-    with pytest.raises(UserInputError, match="horizons must be positive"):
+    with pytest.raises(UserInputError, match="temporal.horizons: expected positive integers"):
         ReportConfig(horizons=(0, 4))
-    with pytest.raises(UserInputError, match="--rank must be >= 1"):
+    with pytest.raises(UserInputError, match="GeometryConfig.rank: expected an integer >= 1"):
         ReportConfig(rank=0)
     with pytest.raises(UserInputError, match="--splits must be >= 1"):
         ReportConfig(n_splits=0)
@@ -211,7 +211,7 @@ def test_bad_settings_are_user_errors():
         ReportConfig(stride=0)
     with pytest.raises(UserInputError, match=r"--test-fraction must lie in \(0, 1\), got 1.0"):
         ReportConfig(test_fraction=1.0)
-    with pytest.raises(UserInputError, match="not a representation or a '\\+'-joined list"):
+    with pytest.raises(UserInputError, match="expected a representation or a '\\+'-joined list"):
         ReportConfig(reps=("z+",))
 
 

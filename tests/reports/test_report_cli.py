@@ -120,6 +120,6 @@ def test_an_out_folder_that_is_not_a_report(inputs, tmp_path, capsys):
 
 
 def test_bad_options(inputs, tmp_path, capsys):
-    _bad(capsys, tmp_path, [*inputs, "--out", tmp_path / "r", "--horizons", "0,2"], "horizons must be positive")
-    _bad(capsys, tmp_path, [*inputs, "--out", tmp_path / "r", "--rep", "z", "--rank", "0"], "--rank must be >= 1")
+    _bad(capsys, tmp_path, [*inputs, "--out", tmp_path / "r", "--horizons", "0,2"], "--horizons: expected positive integers")
+    _bad(capsys, tmp_path, [*inputs, "--out", tmp_path / "r", "--rep", "z", "--rank", "0"], "--rank: expected an integer >= 1")
     _bad(capsys, tmp_path, [*inputs], "the following arguments are required: --out")

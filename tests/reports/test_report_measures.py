@@ -17,10 +17,11 @@ from copper_probe.io import load_representations
 from copper_probe.metrics.similarity import table_similarity
 from copper_probe.reports.measures import shared_frame_tables
 from copper_probe.reports.report import ReportConfig, build_report, subset_table
+from copper_probe.workflows.report import run_report
 
 
 def _report(tmp_path, inputs, cfg=FAST, name="r"):
-    result = build_report(inputs, tmp_path / name, cfg)
+    result = run_report(inputs, tmp_path / name, cfg)
     comp = json.loads((tmp_path / name / "comparison.json").read_text())
     return result, comp, (tmp_path / name / "REPORT.md").read_text()
 
@@ -66,8 +67,11 @@ def test_similarity_can_be_turned_off_and_patch_masking_needs_a_checkpoint(tmp_p
     cfg = ReportConfig(n_splits=3, random_draws=2, probes=False, patch_masking=True)
     with pytest.raises(UserInputError, match=r"--patch-masking runs each input's checkpoint, but .*shaped.npz records "
                                              "none"):  # fmt: skip
-        build_report([a, b], tmp_path / "masked", cfg)
+        run_report([a, b], tmp_path / "masked", cfg)
     assert not (tmp_path / "masked").exists()
+    # Rendering alone cannot rerun checkpoints: the report needs the workflow's runner for patch masking.
+    with pytest.raises(TypeError, match="patch_masking runner"):
+        build_report([a, b], tmp_path / "masked", cfg)
 
 
 # ---------------------------------------------------------------------- exports of trained checkpoints

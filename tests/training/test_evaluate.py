@@ -91,7 +91,7 @@ def test_cli_prints_the_table_and_writes_json(trained, tmp_path, capsys):
 
 
 def test_bad_inputs(trained, tmp_path, capsys):
-    from copper_probe.models.checkpoint import init_checkpoint
+    from copper_probe.training.init import init_checkpoint
 
     plain = init_checkpoint("tiny-robotwin", tmp_path / "plain", seed=0)
     with pytest.raises(UserInputError, match="has no training.json; evaluate takes checkpoints written by"):

@@ -26,7 +26,8 @@ def world(tmp_path_factory):
     from copper_probe.data.sim.generate import SimulateConfig, write_simulated_dataset
     from copper_probe.extractors.copper import ExtractOptions, extract_checkpoint
     from copper_probe.extractors.sampling import SamplingConfig
-    from copper_probe.models.checkpoint import init_checkpoint, read_checkpoint, resolve_config
+    from copper_probe.models.checkpoint import read_checkpoint, resolve_config
+    from copper_probe.training.init import init_checkpoint
     from copper_probe.models.text_encoder import save_text_embeddings
 
     threads = torch.get_num_threads()
@@ -148,7 +149,7 @@ def test_bad_masks_and_arguments(world, tmp_path, capsys):
     rc, _, err = _run(capsys, str(world["export"]), "--relevant", "cup")
     assert rc == 2 and "unknown mask class 'cup'" in err
     rc, _, err = _run(capsys, str(world["export"]), "--q", "0")
-    assert rc == 2 and "must lie in (0, 100]" in err
+    assert rc == 2 and "--q: expected a percentage of the view's pixels in (0, 100]" in err
     rc, _, err = _run(capsys, str(world["export"]), "--episodes", "9")
     assert rc == 2 and "episode 9 has no attention" in err
     rc, _, err = _run(capsys, str(world["export"]), "--masks", str(tmp_path / "none"))

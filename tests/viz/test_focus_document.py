@@ -11,7 +11,7 @@ import torch.nn.functional as F
 from test_focus_recording import CLASSES, write_masks
 from viz_fixtures import write_attention_export, write_frames_dataset
 
-from copper_probe.data.episodes import resize_views
+from copper_probe.models.processor import resize_views
 from copper_probe.data.masks import open_masks
 from copper_probe.diagnostics import focus as focus_diag
 from copper_probe.diagnostics.focus import (

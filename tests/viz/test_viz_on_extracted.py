@@ -20,11 +20,8 @@ pytestmark = pytest.mark.slow  # two tiny extractions: about 20 s on the 2-core 
 def extracted(tmp_path_factory):
     from copper_probe.extractors.copper import ExtractOptions, extract_checkpoint
     from copper_probe.extractors.sampling import SamplingConfig
-    from copper_probe.models.checkpoint import (
-        init_checkpoint,
-        read_checkpoint,
-        resolve_config,
-    )
+    from copper_probe.models.checkpoint import read_checkpoint, resolve_config
+    from copper_probe.training.init import init_checkpoint
     from copper_probe.models.text_encoder import save_text_embeddings
 
     threads = torch.get_num_threads()

@@ -4,7 +4,7 @@ Representations with planted geometry (:mod:`copper_probe.io.synthetic`): a
 ``shaped`` variant whose perturbation changes are orthogonal to its temporal
 changes and an ``unshaped`` one whose perturbation changes lie inside them. The
 report therefore has known answers: overlap and energy near 0 versus near 1. The
-default demo, on the shipped trained variants, is :mod:`copper_probe.reports.trained_demo`.
+default demo, on the shipped trained variants, is :mod:`copper_probe.workflows.demo`.
 """
 
 from __future__ import annotations

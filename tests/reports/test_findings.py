@@ -5,7 +5,8 @@ from __future__ import annotations
 import pytest
 
 from copper_probe.errors import UserInputError
-from copper_probe.reports.trained_demo import DemoConfig, _verdict, paper_orderings, shipped_variants
+from copper_probe.reports.findings import verdict, paper_orderings
+from copper_probe.workflows.demo import DemoConfig, shipped_variants
 
 
 def _d(mean: float, half: float | None, n: int = 5) -> dict:
@@ -15,12 +16,12 @@ def _d(mean: float, half: float | None, n: int = 5) -> dict:
 
 
 def test_verdict_needs_the_whole_interval_on_the_paper_side():
-    assert _verdict(_d(0.3, 0.1), ">") == "reproduces"
-    assert _verdict(_d(-0.3, 0.1), ">") == "opposite"
-    assert _verdict(_d(0.05, 0.1), ">").startswith("not resolved")
-    assert _verdict(_d(-0.3, 0.1), "<") == "reproduces"
-    assert _verdict(_d(0.3, None, n=1), ">").startswith("not resolved (too few")
-    assert _verdict(None, ">").startswith("not resolved")
+    assert verdict(_d(0.3, 0.1), ">") == "reproduces"
+    assert verdict(_d(-0.3, 0.1), ">") == "opposite"
+    assert verdict(_d(0.05, 0.1), ">").startswith("not resolved")
+    assert verdict(_d(-0.3, 0.1), "<") == "reproduces"
+    assert verdict(_d(0.3, None, n=1), ">").startswith("not resolved (too few")
+    assert verdict(None, ">").startswith("not resolved")
 
 
 def test_paper_orderings_read_the_comparison():
@@ -50,7 +51,7 @@ def test_paper_orderings_read_the_comparison():
 
 
 def test_the_focus_check_pairs_episodes():
-    from copper_probe.reports.trained_demo import _focus_check
+    from copper_probe.reports.findings import _focus_check
 
     def doc(masses):
         return {"cam": {"attention_z": {"task_relevant": {"per_episode": {"episode": [0, 1, 2, 3], "mass": masses}}}}}
@@ -59,7 +60,7 @@ def test_the_focus_check_pairs_episodes():
     check = _focus_check(focus)
     assert check["claim"].endswith("(m^Z mass, cam)") and check["stats"]["n"] == 4
     assert check["stats"]["mean"] == pytest.approx(-0.25)
-    assert _verdict(check["stats"], check["expect"]) == "reproduces"
+    assert verdict(check["stats"], check["expect"]) == "reproduces"
     checks = paper_orderings({"settings": {"main_horizon": 8, "rank": 8}, "differences": {}}, {}, focus)
     assert len(checks) == 5 and checks[4]["verdict"] == "reproduces"
     assert _focus_check({"results": {"full": doc([0.5] * 4)}})["stats"] is None
@@ -74,7 +75,7 @@ def test_demo_config_and_variant_errors(tmp_path):
         DemoConfig(frames=20)
     with pytest.raises(UserInputError, match="no trained variants in .*tools/train_variants.sh"):
         shipped_variants(tmp_path)
-    from copper_probe.reports.trained_demo import _check_out
+    from copper_probe.workflows.demo import _check_out
 
     (tmp_path / "f").write_text("x")
     with pytest.raises(UserInputError, match="is a file; give a folder"):
