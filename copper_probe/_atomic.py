@@ -8,6 +8,8 @@ import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
+from copper_probe.errors import UserInputError
+
 
 def _umask() -> int:
     mask = os.umask(0)
@@ -53,7 +55,6 @@ def atomic_write_text(path: str | os.PathLike[str], text: str) -> None:
 
 def check_writable(path: str | os.PathLike[str], flag: str = "--json") -> None:
     """A one-line error now, before any work, when ``path`` cannot be written as a file."""
-    from copper_probe.errors import UserInputError
 
     target = Path(path)
     if target.is_dir():

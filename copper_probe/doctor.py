@@ -42,7 +42,24 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from copper_probe import __version__
+from copper_probe.data.lerobot import open_dataset
+from copper_probe.data.sim._gl import _probe
 from copper_probe.errors import UserInputError
+from copper_probe.extractors.cache import cache_root, cached_checkpoint_hash
+from copper_probe.extractors.copper import check_sizes, map_views
+from copper_probe.io.export import MANIFEST, read_manifest
+from copper_probe.models.checkpoint import check_keys as strict_keys
+from copper_probe.models.checkpoint import read_checkpoint, resolve_config
+from copper_probe.models.pretrained import (
+    beside_text_embeddings,
+    find_encoders,
+    plan_world_encoder,
+)
+from copper_probe.models.text_encoder import (
+    PrecomputedTextEmbeddings,
+    TextEncoderConfig,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -105,7 +122,6 @@ def _bytes(n: float) -> str:
 # ---- the checks ---------------------------------------------------------------------------
 def check_checkpoint(path: str | os.PathLike[str], preset: str | None) -> tuple[Check, Any, Any]:
     """(check, raw checkpoint or None, resolved config or None)."""
-    from copper_probe.models.checkpoint import read_checkpoint, resolve_config
 
     try:
         raw = read_checkpoint(path)
@@ -118,8 +134,6 @@ def check_checkpoint(path: str | os.PathLike[str], preset: str | None) -> tuple[
 
 
 def check_keys(raw: Any, cfg: Any) -> Check:
-    from copper_probe.models.checkpoint import check_keys as strict_keys
-
     try:
         strict_keys(raw, cfg)
     except _CAUGHT as exc:
@@ -130,25 +144,17 @@ def check_keys(raw: Any, cfg: Any) -> Check:
 
 def check_world_encoder(checkpoint: str | os.PathLike[str], cfg: Any, choice: str) -> Check:
     """The world encoder ``extract --world-encoder choice`` would use, found or not."""
-    from copper_probe.models.pretrained import find_encoders
-    from copper_probe.models.world_encoder import VIT_LARGE
 
     if not cfg.use_world:
         return Check("world encoder", "ok", f"variant {cfg.variant} has no world input; none is needed")
-    if choice == "auto":
-        if cfg.world_encoder == "vjepa2_1" and cfg.world_dim == VIT_LARGE.embed_dim:
-            choice = "vjepa2_1"
-        elif cfg.world_encoder in ("vjepa2_1", "pixels"):
-            choice = "pixels"
-        else:
-            return Check("world encoder", "error", f"the checkpoint's world encoder is {cfg.world_encoder!r}, which "
-                                                   "extract cannot build; pass --world-encoder pixels or a V-JEPA file, "
-                                                   "or extract with copper_probe.extractors.generic")  # fmt: skip
-    if choice == "pixels":
+    try:
+        plan = plan_world_encoder(cfg.world_encoder, cfg.world_dim, choice)
+    except UserInputError as exc:
+        return Check("world encoder", "error", _first_line(exc))
+    if plan.kind == "pixels":
         return Check("world encoder", "ok", f"pixel patches projected to width {cfg.world_dim} (no file needed)")
     try:
-        found = find_encoders(checkpoint, world_encoder=None if choice == "vjepa2_1" else choice,
-                              need_world=True, need_text=False).world_encoder  # fmt: skip
+        found = find_encoders(checkpoint, world_encoder=plan.path, need_world=True, need_text=False).world_encoder
     except _CAUGHT as exc:
         return Check("world encoder", "error", _first_line(exc))
     return Check("world encoder", "ok", f"V-JEPA 2.1 ViT-L at {found}")
@@ -157,15 +163,9 @@ def check_world_encoder(checkpoint: str | os.PathLike[str], cfg: Any, choice: st
 def check_text(checkpoint: str | os.PathLike[str], cfg: Any, opts: DoctorOptions,
                instructions: Sequence[str] | None) -> Check:  # fmt: skip
     """Precomputed embeddings that hold every instruction, or a umT5 folder."""
-    from copper_probe.models.pretrained import find_encoders
-    from copper_probe.models.text_encoder import PrecomputedTextEmbeddings, TextEncoderConfig
 
-    from copper_probe.models.text_encoder import TEXT_EMBEDDINGS_FILE
 
-    embeddings = opts.text_embeddings
-    beside = Path(checkpoint) / TEXT_EMBEDDINGS_FILE
-    if embeddings is None and opts.text_encoder is None and Path(checkpoint).is_dir() and beside.is_file():
-        embeddings = str(beside)  # the checkpoint's own, as extraction uses them
+    embeddings = beside_text_embeddings(checkpoint, opts.text_embeddings, opts.text_encoder)  # as extraction does
     if embeddings is not None:
         overflow = "truncate" if cfg.preset.endswith("libero") else "error"
         try:
@@ -188,7 +188,6 @@ def check_text(checkpoint: str | os.PathLike[str], cfg: Any, opts: DoctorOptions
 
 def check_dataset(root: str | os.PathLike[str]) -> tuple[Check, Any]:
     """(check, the opened dataset or None)."""
-    from copper_probe.data.lerobot import open_dataset
 
     try:
         ds = open_dataset(root)
@@ -201,7 +200,6 @@ def check_dataset(root: str | os.PathLike[str]) -> tuple[Check, Any]:
 
 def check_cameras(cfg: Any, ds: Any, opts: DoctorOptions) -> Check:
     """Every view has a camera the resize accepts, and the first frame of each decodes."""
-    from copper_probe.extractors.copper import check_sizes, map_views
 
     try:
         keys = map_views(cfg, ds, list(opts.cameras) if opts.cameras else None)
@@ -230,8 +228,6 @@ def check_cameras(cfg: Any, ds: Any, opts: DoctorOptions) -> Check:
 def check_export(export: str | os.PathLike[str], checkpoint: str | os.PathLike[str] | None, preset: str | None,
                  opened: bool) -> Check:  # fmt: skip
     """The export is complete and, with a checkpoint that opened, was extracted from it."""
-    from copper_probe.extractors.cache import cached_checkpoint_hash
-    from copper_probe.io.export import MANIFEST, read_manifest
 
     root = Path(export)
     try:
@@ -293,7 +289,6 @@ def _existing(path: Path) -> Path:
 
 def check_disk(cfg: Any, datasets: Sequence[Any], opts: DoctorOptions) -> Check:
     """Free space where the export goes against its estimated size (when a checkpoint and dataset tell it)."""
-    from copper_probe.extractors.cache import cache_root
 
     target = Path(opts.out) if opts.out else cache_root() / "exports"
     where = _existing(target)
@@ -317,7 +312,6 @@ def check_disk(cfg: Any, datasets: Sequence[Any], opts: DoctorOptions) -> Check:
 @functools.cache
 def _render_probe(backend: str, env_key: tuple[tuple[str, str], ...]) -> str | None:
     """None if MuJoCo renders with ``backend`` in a fresh process (cached per environment)."""
-    from copper_probe.data.sim._gl import _probe
 
     return _probe(backend)
 
@@ -409,7 +403,6 @@ def run_doctor(checkpoint: str | os.PathLike[str] | None = None, datasets: Seque
 
 def doctor_document(checks: Sequence[Check]) -> dict[str, Any]:
     """The ``--json`` output: every check and the counts per status."""
-    from copper_probe import __version__
 
     counts = {s: sum(c.status == s for c in checks) for s in STATUSES}
     return {

@@ -21,7 +21,9 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from copper_probe import __version__
+from copper_probe._device import check_device
 from copper_probe.errors import UserInputError
+from copper_probe.models.shipped import shipped_names, variants_root
 
 # One module per group of subcommands; each adds its parsers in ``register``.
 COMMAND_MODULES: tuple[str, ...] = (
@@ -47,7 +49,6 @@ CHECKPOINT_ARGS: tuple[str, ...] = ("checkpoint", "checkpoints", "input")
 
 def _shipped_or_given(value: object) -> object:
     """A shipped variant's folder for its bare name when no such path exists; anything else as given."""
-    from copper_probe.models.shipped import shipped_names, variants_root
 
     if isinstance(value, list):
         return [_shipped_or_given(v) for v in value]
@@ -112,8 +113,6 @@ def main(argv: Sequence[str] | None = None) -> int:
             return 2
         if isinstance(getattr(args, "device", None), str) and args.command != "doctor":
             # doctor reports an unusable device as one of its checks; every other command stops here.
-            from copper_probe._device import check_device
-
             check_device(args.device)
         for name in CHECKPOINT_ARGS:
             if getattr(args, name, None) is not None:

@@ -6,11 +6,11 @@ import argparse
 from typing import Any
 
 from copper_probe.cli.output import STDOUT, add_json_flag, emit
+from copper_probe.data.lerobot import open_dataset
 
 
 def describe(root: str) -> dict[str, Any]:
     """A JSON-able summary of the dataset at ``root``: version, fps, tasks, cameras, episodes, shapes."""
-    from copper_probe.data.lerobot import open_dataset
 
     ds = open_dataset(root)
     return {

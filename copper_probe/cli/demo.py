@@ -6,6 +6,9 @@ import argparse
 import sys
 from typing import Any
 
+from copper_probe.workflows.demo import DemoConfig, run_demo
+from copper_probe.workflows.synthetic_demo import run_synthetic_demo
+
 
 def register(sub: Any) -> None:
     p = sub.add_parser(
@@ -29,15 +32,12 @@ def register(sub: Any) -> None:
 def run(args: argparse.Namespace) -> int:
     progress = sys.stderr.isatty()
     if args.synthetic:
-        from copper_probe.workflows.synthetic_demo import run_synthetic_demo
-
         result = run_synthetic_demo(args.out, seed=args.seed, episodes_per_task=args.episodes_per_task or 5,
                                     frames=args.frames or 48, show_progress=progress)  # fmt: skip
         print(f"report: {result['report']}")
         for variant, docs in result["documents"].items():
             print(f"{variant}: " + ", ".join(docs.values()))
         return 0
-    from copper_probe.workflows.demo import DemoConfig, run_demo
 
     cfg = DemoConfig(seed=args.seed, episodes_per_task=args.episodes_per_task or 10, frames=args.frames or 64,
                      recording=not args.no_recording)  # fmt: skip

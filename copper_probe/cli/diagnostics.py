@@ -24,6 +24,8 @@ from copper_probe.errors import UserInputError
 from copper_probe.extractors.resolve import checkpoint_representations, is_checkpoint
 from copper_probe.io import load_representations
 from copper_probe.io.table import RepresentationTable
+from copper_probe.metrics.geometry import surgery_bases
+from copper_probe.metrics.surgery import save_bases
 
 
 def _common(p: argparse.ArgumentParser) -> None:
@@ -89,8 +91,6 @@ def _geometry_bases(args: argparse.Namespace, options: geometry_diag.GeometryOpt
                     doc: dict[str, Any]) -> None:  # fmt: skip
     if not args.export_bases:
         return
-    from copper_probe.metrics.geometry import surgery_bases
-    from copper_probe.metrics.surgery import save_bases
 
     rep = doc["settings"]["reps"][0]
     doc["bases"] = save_bases(surgery_bases(table, rep, options.config()), args.export_bases, rep=rep)

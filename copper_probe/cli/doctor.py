@@ -12,6 +12,8 @@ import argparse
 from typing import Any
 
 from copper_probe.cli.output import STDOUT, add_json_flag, emit
+from copper_probe.doctor import DoctorOptions, doctor_document, run_doctor
+from copper_probe.errors import UserInputError
 from copper_probe.parsing import str_list
 
 
@@ -39,9 +41,6 @@ def register(sub: Any) -> None:
 
 
 def run_doctor_cmd(args: argparse.Namespace) -> int:
-    from copper_probe.doctor import DoctorOptions, doctor_document, run_doctor
-    from copper_probe.errors import UserInputError
-
     for flag, value in (("--stride", args.stride), ("--frames-per-episode", args.frames_per_episode)):
         if value < 1:
             raise UserInputError(f"{flag} must be >= 1, got {value}")

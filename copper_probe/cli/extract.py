@@ -12,6 +12,10 @@ from typing import Any
 
 from copper_probe.cli.output import STDOUT, add_json_flag, emit
 from copper_probe.errors import UserInputError
+from copper_probe.extractors.copper import ExtractOptions, extract_checkpoint
+from copper_probe.extractors.pipeline import torchrun_ranks
+from copper_probe.extractors.sampling import SamplingConfig
+from copper_probe.io import load_export, save_feature_file
 from copper_probe.parsing import str_list
 
 
@@ -60,8 +64,6 @@ def options_from_args(args: argparse.Namespace, variant: str | None = None) -> A
     """``ExtractOptions`` from parsed arguments."""
     import torch
 
-    from copper_probe.extractors.copper import ExtractOptions
-    from copper_probe.extractors.sampling import SamplingConfig
 
     if args.threads is not None:
         if args.threads < 1:
@@ -113,9 +115,6 @@ def series_names(checkpoints: list[str], names: tuple[str, ...] | None) -> list[
 
 
 def run_extract(args: argparse.Namespace) -> int:
-    from copper_probe.extractors.copper import extract_checkpoint
-    from copper_probe.extractors.pipeline import torchrun_ranks
-
     if not args.dataset:
         raise UserInputError("extract needs --dataset DS (a LeRobot dataset root; repeat for several)")
     if args.feature_file and Path(args.feature_file).suffix not in (".npz", ".safetensors"):
@@ -131,8 +130,6 @@ def run_extract(args: argparse.Namespace) -> int:
         summary = extract_checkpoint(ckpt, args.dataset, out, options_from_args(args, name), overwrite=args.overwrite,
                                      ranks=ranks)  # fmt: skip
         if args.feature_file and ranks.rank == 0:
-            from copper_probe.io import load_export, save_feature_file
-
             target = Path(args.feature_file)
             if series:
                 target = target.with_name(f"{target.stem}-{name}{target.suffix}")

@@ -7,6 +7,15 @@ import json
 from typing import Any
 
 from copper_probe.cli.output import STDOUT, add_json_flag, emit, json_file
+from copper_probe.extractors.verify import VERIFY_DTYPES, verify_against_reference
+from copper_probe.models.checkpoint import (
+    checkpoint_hash,
+    convert,
+    read_checkpoint,
+    resolve_config,
+)
+from copper_probe.models.inspect import inspect_checkpoint
+from copper_probe.training.init import init_checkpoint
 
 _DTYPES = ("float32", "bfloat16", "float16")
 _VERIFY_DTYPES = ("float32", "bfloat16")
@@ -66,8 +75,6 @@ def register(subparsers: Any) -> None:
 
 
 def _inspect(args: argparse.Namespace) -> int:
-    from copper_probe.models.inspect import inspect_checkpoint
-
     json_file(args)
     info = inspect_checkpoint(args.checkpoint, args.preset, args.variant, world_encoder=args.world_encoder,
                               text_encoder=args.text_encoder, text_tokenizer=args.text_tokenizer,
@@ -105,7 +112,6 @@ def _inspect(args: argparse.Namespace) -> int:
 def _init(args: argparse.Namespace) -> int:
     import torch
 
-    from copper_probe.training.init import init_checkpoint
 
     out = init_checkpoint(args.preset, args.out, seed=args.seed, dataset=args.dataset, variant=args.variant,
                           dtype=getattr(torch, args.dtype))  # fmt: skip
@@ -114,13 +120,6 @@ def _init(args: argparse.Namespace) -> int:
 
 
 def _convert(args: argparse.Namespace) -> int:
-    from copper_probe.models.checkpoint import (
-        checkpoint_hash,
-        convert,
-        read_checkpoint,
-        resolve_config,
-    )
-
     preset = resolve_config(read_checkpoint(args.src), args.preset).preset
     out = convert(args.src, args.dst, preset=args.preset)
     # The written file is hashed as read back, under the source's preset.
@@ -129,8 +128,6 @@ def _convert(args: argparse.Namespace) -> int:
 
 
 def _verify(args: argparse.Namespace) -> int:
-    from copper_probe.extractors.verify import VERIFY_DTYPES, verify_against_reference
-
     result = verify_against_reference(
         args.checkpoint, args.reference, preset=args.preset, seed=args.seed, dataset=args.dataset,
         frames=args.frames, episode=args.episode, cameras=args.cameras, resize=args.resize,

@@ -6,6 +6,8 @@ import argparse
 from typing import Any
 
 from copper_probe.parsing import int_list, str_list
+from copper_probe.reports.report import ReportConfig
+from copper_probe.workflows.report import run_report
 
 
 def register(sub: Any) -> None:
@@ -44,9 +46,6 @@ def register(sub: Any) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from copper_probe.reports.report import ReportConfig
-    from copper_probe.workflows.report import run_report
-
     cfg = ReportConfig(
         horizons=tuple(args.horizons),
         stride=args.stride,

@@ -6,6 +6,8 @@ import argparse
 import json
 import sys
 
+from copper_probe.data.sim.generate import SimulateConfig, write_simulated_dataset
+from copper_probe.data.sim.scene import TASKS
 from copper_probe.errors import UserInputError
 from copper_probe.parsing import image_size
 
@@ -63,8 +65,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Build the configuration, simulate, write, print a one-line summary."""
-    from copper_probe.data.sim.generate import SimulateConfig, write_simulated_dataset
-    from copper_probe.data.sim.scene import TASKS
 
     if args.list_tasks:
         width = max(len(t) for t in TASKS)

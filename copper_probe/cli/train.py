@@ -6,7 +6,12 @@ import argparse
 import sys
 from typing import Any
 
+from copper_probe._atomic import check_writable
 from copper_probe.cli.output import add_json_flag, emit, json_file
+from copper_probe.models.shipped import resolve_checkpoint
+from copper_probe.reports.closed_loop import format_table
+from copper_probe.training.evaluate import CONDITIONS, EvalConfig, evaluate_many
+from copper_probe.training.trainer import TrainConfig, train
 
 # Kept in step with copper_probe.training.trainer.VARIANTS; repeated so --help imports no torch.
 _VARIANTS = ("full", "no_future", "no_vision", "no_future_no_vision", "no_world", "state_only")
@@ -81,7 +86,6 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run_train(args: argparse.Namespace) -> int:
     import torch
 
-    from copper_probe.training.trainer import TrainConfig, train
 
     torch.set_num_threads(max(1, args.threads))
     tcfg = TrainConfig(variant=args.variant, steps=args.steps, batch_size=args.batch_size, lr=args.lr,
@@ -100,13 +104,8 @@ def run_train(args: argparse.Namespace) -> int:
 def run_evaluate(args: argparse.Namespace) -> int:
     import torch
 
-    from copper_probe._atomic import check_writable
-    from copper_probe.training.evaluate import EvalConfig, evaluate_many
-    from copper_probe.reports.closed_loop import format_table
 
     torch.set_num_threads(max(1, args.threads))
-    from copper_probe.models.shipped import resolve_checkpoint
-    from copper_probe.training.evaluate import CONDITIONS
 
     perturbations: tuple[str, ...] = ()
     if args.perturbations is not None:

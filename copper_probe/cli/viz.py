@@ -6,10 +6,23 @@ import argparse
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from copper_probe.cli.extract import add_extraction_args
+from copper_probe.cli.extract import add_extraction_args, options_from_args
 from copper_probe.cli.output import STDOUT, add_json_flag, emit, json_file
+from copper_probe.data.masks import open_masks
+from copper_probe.diagnostics.focus import FocusConfig
 from copper_probe.errors import UserInputError
+from copper_probe.extractors.attention import load_attention_export
+from copper_probe.extractors.resolve import checkpoint_representations, is_checkpoint
 from copper_probe.parsing import episode_list, port
+from copper_probe.viz.explorer import Explorer, load_variants
+from copper_probe.viz.recording import (
+    AttentionRecordingConfig,
+    check_port_free,
+    check_writable,
+    open_viewer,
+    stop_viewer,
+    write_attention_recording,
+)
 
 if TYPE_CHECKING:
     from copper_probe.extractors.attention import AttentionExport
@@ -81,30 +94,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def _attention_source(path: Path, args: argparse.Namespace) -> AttentionExport:
     """An export directory as it is, or a checkpoint extracted (or its cached export reused)."""
-    from copper_probe.extractors.attention import load_attention_export
-    from copper_probe.extractors.resolve import (
-        checkpoint_representations,
-        is_checkpoint,
-    )
 
     if not is_checkpoint(path):
         return load_attention_export(path)
-    from copper_probe.cli.extract import options_from_args
 
     table = checkpoint_representations(path, args.dataset, None, options_from_args(args))
     return load_attention_export(table.source["path"])
 
 
 def run_attention(args: argparse.Namespace) -> int:
-    from copper_probe.viz.recording import (
-        AttentionRecordingConfig,
-        check_port_free,
-        check_writable,
-        open_viewer,
-        stop_viewer,
-        write_attention_recording,
-    )
-
     if args.steps < 1:
         raise UserInputError(f"--steps must be >= 1, got {args.steps}; or pass --all-steps")
     check_writable(args.out)
@@ -130,9 +128,6 @@ def run_attention(args: argparse.Namespace) -> int:
         raise UserInputError(f"{exc}; pass each episode once") from None
     masks = focus = None
     if args.masks:
-        from copper_probe.data.masks import open_masks
-        from copper_probe.diagnostics.focus import FocusConfig
-
         masks, focus = [open_masks(m) for m in args.masks], FocusConfig(q=args.focus_q)
     # A checkpoint is extracted on --dataset, so its export lists the same datasets in the same order.
     summary = write_attention_recording(sources, args.out, cfg, datasets=args.dataset, masks=masks, focus=focus)
@@ -152,8 +147,6 @@ def run_attention(args: argparse.Namespace) -> int:
 
 
 def run_explore(args: argparse.Namespace) -> int:
-    from copper_probe.viz.explorer import Explorer, load_variants
-
     variants = load_variants(args.exports, datasets=args.dataset)
     explorer = Explorer(variants, host=args.host, port=args.port)
     print(f"explorer on http://{args.host}:{explorer.port} (Ctrl-C stops)")

@@ -32,6 +32,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from copper_probe.data.cameras import map_cameras
 from copper_probe.errors import UserInputError
 
 logger = logging.getLogger(__name__)
@@ -475,7 +476,6 @@ class LeRobotDataset:
         """Full camera keys for ``cameras`` (full keys or suffixes); all cameras when None."""
         if cameras is None:
             return list(self.cameras)
-        from copper_probe.data.cameras import map_cameras
 
         return map_cameras(list(self.cameras), cameras)
 

@@ -32,12 +32,14 @@ import torch
 from tqdm import tqdm
 
 from copper_probe import __version__
+from copper_probe.data.lerobot import open_dataset
 from copper_probe.data.masks import MaskSet, open_masks
 from copper_probe.diagnostics.base import option
 from copper_probe.errors import UserInputError
 from copper_probe.extractors.attention import MAP_KINDS, AttentionExport
 from copper_probe.formatting import pm, text_table
 from copper_probe.io.episode_ids import split_episode_id
+from copper_probe.io.export import read_manifest
 from copper_probe.io.layout import ViewLayout
 from copper_probe.metrics.focus import (
     DEFAULT_Q,
@@ -115,8 +117,6 @@ class DatasetFrames:
 
 
 def _provenance_layout(source: AttentionExport) -> tuple[list[dict[str, Any]], str]:
-    from copper_probe.io.export import read_manifest
-
     prov = read_manifest(source.path).get("provenance") or {}
     lay = prov.get("layout") or {}
     resize = str(lay.get("resize") or (prov.get("extraction") or {}).get("resize") or "direct")
@@ -129,7 +129,6 @@ def dataset_frames(source: AttentionExport, root: Path | None) -> DatasetFrames:
     Sizes come from the dataset when it is here, else from the export's layout (the
     model's view sizes, which are the frame sizes unless the extraction resized frames).
     """
-    from copper_probe.data.lerobot import open_dataset
 
     layout = source.require_layout()
     views_prov, resize = _provenance_layout(source)
@@ -415,8 +414,6 @@ FOCUS_READINGS: dict[str, str] = {
 
 
 def _input_record(src: AttentionExport, name: str) -> dict[str, Any]:
-    from copper_probe.io.export import read_manifest
-
     manifest = read_manifest(src.path)
     prov = manifest.get("provenance") or {}
     return {

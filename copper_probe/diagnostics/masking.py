@@ -18,9 +18,11 @@ from pathlib import Path
 from typing import Any
 
 from copper_probe import __version__
-from copper_probe.diagnostics.base import option
+from copper_probe.data.lerobot import open_dataset
 from copper_probe.data.masks import MaskSet
+from copper_probe.diagnostics.base import option
 from copper_probe.errors import UserInputError
+from copper_probe.extractors.copper import _dataset_record
 from copper_probe.extractors.masking import (
     CHANNELS,
     STATS,
@@ -136,8 +138,6 @@ def mask_patches_document(checkpoints: Sequence[str | os.PathLike[str]], dataset
     Raises:
         UserInputError: any bad input.
     """
-    from copper_probe.data.lerobot import open_dataset
-    from copper_probe.extractors.copper import _dataset_record
 
     if not checkpoints:
         raise UserInputError("mask-patches needs at least one checkpoint")

@@ -21,6 +21,8 @@ from typing import Any
 import torch
 
 from copper_probe.errors import UserInputError
+from copper_probe.io.export import export_sha256, read_manifest
+from copper_probe.io.features import file_sha256
 from copper_probe.io.layout import ViewLayout
 from copper_probe.metrics.maps import map_v, map_z
 
@@ -109,8 +111,6 @@ def load_attention_export(root: str | os.PathLike[str], *, verify: bool = True) 
     """
     from safetensors import SafetensorError, safe_open
 
-    from copper_probe.io.export import export_sha256, read_manifest
-    from copper_probe.io.features import file_sha256
 
     root = Path(root)
     if not root.is_dir():

@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from copper_probe._atomic import atomic_write_text
+from copper_probe.models.checkpoint import checkpoint_hash
 
 logger = logging.getLogger(__name__)
 
@@ -47,7 +48,6 @@ def _read_index(file: Path) -> dict[str, Any]:
 
 def cached_checkpoint_hash(path: str | os.PathLike[str], preset: str | None = None) -> str:
     """The checkpoint's content hash, from the cache when its files are unchanged."""
-    from copper_probe.models.checkpoint import checkpoint_hash
 
     p = Path(path).absolute()
     key = json.dumps([str(p), preset])

@@ -28,7 +28,15 @@ from typing import Any
 import numpy as np
 import torch
 
+from copper_probe.data.cameras import map_cameras
+from copper_probe.data.lerobot import open_dataset
+from copper_probe.data.perturbations import PERTURBATION_NAMES, PerturbationStrengths
 from copper_probe.errors import UserInputError
+from copper_probe.extractors.cache import (
+    cache_root,
+    cached_checkpoint_hash,
+    export_cache_dir,
+)
 from copper_probe.extractors.export_layout import EXTRA_KEYS
 from copper_probe.extractors.pipeline import (
     EncodedBatch,
@@ -39,7 +47,30 @@ from copper_probe.extractors.pipeline import (
     run_extraction,
 )
 from copper_probe.extractors.sampling import SamplingConfig, plan_datasets, shard_groups
+from copper_probe.io.features import file_sha256
+from copper_probe.metrics.surgery import apply_surgery, load_bases
+from copper_probe.models.checkpoint import load_policy, read_checkpoint
+from copper_probe.models.compactor import Compactor, band_layout
+from copper_probe.models.flow import ActionDecoderParts, FlowActionDecoder, FlowConfig
+from copper_probe.models.policy import decoder_layout
+from copper_probe.models.pretrained import (
+    beside_text_embeddings,
+    find_encoders,
+    plan_world_encoder,
+)
+from copper_probe.models.processor import preprocess_views, vjepa_clip
 from copper_probe.models.shipped import portable_path
+from copper_probe.models.text_encoder import (
+    PrecomputedTextEmbeddings,
+    TextEncoderConfig,
+    UMT5TextEncoder,
+    encoder_identity,
+)
+from copper_probe.models.world_encoder import (
+    WorldEncoderConfig,
+    build_world_encoder,
+    pixel_world_encoder,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -103,8 +134,6 @@ class ExtractOptions:
         if self.surgery is not None and self.surgery_rank < 1:
             raise UserInputError(f"--surgery-rank must be >= 1, got {self.surgery_rank}")
         if self.perturbations is not None:
-            from copper_probe.data.perturbations import PERTURBATION_NAMES
-
             unknown = [p for p in self.perturbations if p not in PERTURBATION_NAMES]
             if unknown:
                 raise UserInputError(
@@ -128,7 +157,6 @@ def map_views(cfg: Any, ds: Any, cameras: Sequence[str] | None) -> list[str]:
     Raises:
         UserInputError: a view has no camera, or the counts differ.
     """
-    from copper_probe.data.cameras import map_cameras
 
     views = [v.key for v in cfg.views]
     available = list(ds.cameras)
@@ -164,41 +192,13 @@ def check_sizes(cfg: Any, ds: Any, keys: Sequence[str], resize: str) -> None:
 
 
 def _world_encoder(cfg: Any, opts: ExtractOptions, checkpoint: Path, dtype: torch.dtype) -> tuple[Any, dict[str, Any]]:
-    from copper_probe.models.world_encoder import (
-        VIT_LARGE,
-        WorldEncoderConfig,
-        build_world_encoder,
-    )
-
     precision = "bfloat16" if dtype == torch.bfloat16 else "float32"
-    choice = opts.world_encoder
-    if choice == "auto":
-        if cfg.world_encoder == "vjepa2_1" and cfg.world_dim == VIT_LARGE.embed_dim:
-            choice = "vjepa2_1"
-        elif cfg.world_encoder in ("vjepa2_1", "pixels"):
-            choice = "pixels"
-        else:
-            raise UserInputError(
-                f"the checkpoint's world encoder is {cfg.world_encoder!r}; pass --world-encoder pixels or a V-JEPA file"
-            )
-    if choice == "pixels":
-        seed = int(cfg.init_seed or 0)
-        wcfg = WorldEncoderConfig(kind="pixels", pixel_projection="orthogonal", out_dim=cfg.world_dim, seed=seed,
-                                  pixel_position_dims=cfg.world_position_dims,
-                                  patch_size=cfg.image_patch_size)  # fmt: skip
-        reason = ("requested" if opts.world_encoder == "pixels"
-                  else f"world width {cfg.world_dim} is not V-JEPA 2.1 ViT-L's {VIT_LARGE.embed_dim}")  # fmt: skip
-        record = {"kind": "pixels", "projection": "orthogonal", "out_dim": cfg.world_dim, "seed": seed,
-                  "patch_size": cfg.image_patch_size, "reason": reason}  # fmt: skip
-        if cfg.world_position_dims:
-            record["position_dims"] = cfg.world_position_dims
-        logger.info("world encoder: pixel patches, orthogonal projection to %d (%s)", cfg.world_dim, reason)
+    plan = plan_world_encoder(cfg.world_encoder, cfg.world_dim, opts.world_encoder)
+    if plan.kind == "pixels":
+        wcfg, record = pixel_world_encoder(cfg, int(cfg.init_seed or 0), plan.reason)
+        logger.info("world encoder: pixel patches, orthogonal projection to %d (%s)", cfg.world_dim, plan.reason)
     else:
-        from copper_probe.io.features import file_sha256
-        from copper_probe.models.pretrained import find_encoders
-
-        path = None if choice == "vjepa2_1" else choice
-        found = find_encoders(checkpoint, world_encoder=path, need_world=True, need_text=False).world_encoder
+        found = find_encoders(checkpoint, world_encoder=plan.path, need_world=True, need_text=False).world_encoder
         wcfg = WorldEncoderConfig(kind="vjepa2_1", weights=str(found), precision=precision)
         record = {"kind": "vjepa2_1", "path": str(found), "sha256": file_sha256(found), "precision": precision}
     world = build_world_encoder(wcfg).to(opts.device)
@@ -212,26 +212,14 @@ def _text_source(cfg: Any, opts: ExtractOptions, checkpoint: Path, instructions:
     The record names the source without loading the encoder, so a matching export is
     found without the 11 GB umT5 ever being read.
     """
-    from copper_probe.models.text_encoder import (
-        TEXT_EMBEDDINGS_FILE,
-        PrecomputedTextEmbeddings,
-        TextEncoderConfig,
-        UMT5TextEncoder,
-        encoder_identity,
-    )
 
     distinct = sorted(set(instructions))
     overflow = opts.text_overflow or ("truncate" if cfg.preset.endswith("libero") else "error")
     tcfg = TextEncoderConfig(max_length=cfg.text_max_tokens, overflow=overflow, embed_dim=cfg.text_dim,
                              device=opts.device)  # fmt: skip
-    embeddings_file = opts.text_embeddings
-    beside = checkpoint / TEXT_EMBEDDINGS_FILE if checkpoint.is_dir() else None
-    if embeddings_file is None and opts.text_encoder is None and beside is not None and beside.is_file():
-        # A checkpoint trained here ships its (frozen) instruction embeddings beside its weights.
-        embeddings_file = str(beside)
+    # A checkpoint trained here ships its (frozen) instruction embeddings beside its weights.
+    embeddings_file = beside_text_embeddings(checkpoint, opts.text_embeddings, opts.text_encoder)
     if embeddings_file is not None:
-        from copper_probe.io.features import file_sha256
-
         precomputed = PrecomputedTextEmbeddings(embeddings_file, tcfg)
         precomputed.encode(distinct)  # a missing instruction is an error now, not after the model is loaded
         record = {"source": "precomputed", "path": portable_path(embeddings_file),
@@ -240,9 +228,6 @@ def _text_source(cfg: Any, opts: ExtractOptions, checkpoint: Path, instructions:
         def make() -> Any:
             return precomputed
     else:
-        from copper_probe.extractors.cache import cache_root
-        from copper_probe.models.pretrained import find_encoders
-
         try:
             files = find_encoders(checkpoint, text_encoder=opts.text_encoder, need_world=False).text_encoder
         except UserInputError as exc:
@@ -268,8 +253,6 @@ def _text_source(cfg: Any, opts: ExtractOptions, checkpoint: Path, instructions:
 
 def _ema_compactor(checkpoint: Path, cfg: Any, preset: str | None, dtype: torch.dtype, device: str) -> torch.nn.Module:
     """The frozen EMA compactor (``compactor_ema.*``), loaded strictly on its own."""
-    from copper_probe.models.checkpoint import read_checkpoint
-    from copper_probe.models.compactor import Compactor
 
     if not cfg.use_future:
         raise UserInputError(f"variant {cfg.variant!r} has no EMA compactor (no joint-embedding prediction); drop --z-source ema")
@@ -292,7 +275,6 @@ class CopperEncoder:
 
     def __init__(self, loaded: Any, world: Any, text: dict, cameras: list[str], opts: ExtractOptions,
                  bases: dict | None, ema: torch.nn.Module | None) -> None:  # fmt: skip
-        from copper_probe.models.compactor import band_layout
 
         self.policy = loaded.policy
         self.cfg = loaded.config
@@ -321,12 +303,6 @@ class CopperEncoder:
         its hidden states do not depend on the state token or the start noise; one Euler
         step (seed 0) is enough to run it.
         """
-        from copper_probe.models.flow import (
-            ActionDecoderParts,
-            FlowActionDecoder,
-            FlowConfig,
-        )
-        from copper_probe.models.policy import decoder_layout
 
         blocks = self.policy.mot.experts["video"].blocks
         if layer >= len(blocks):
@@ -362,15 +338,12 @@ class CopperEncoder:
         return self._text
 
     def _views(self, images: dict[str, np.ndarray]) -> list[torch.Tensor]:
-        from copper_probe.models.processor import preprocess_views
-
         sizes = [(v.height, v.width) for v in self.cfg.views]
         views = preprocess_views(images, self.cameras, sizes, self.opts.resize)  # [B, 3, h, w] each
         return [v.to(self.opts.device) for v in views]
 
     def encode(self, batch: FrameBatch) -> EncodedBatch:
         """z [B,K,d], v [B,L,d_v] (and f [B,N,C], f_k [B,K,C]); coords per row; attention maps per row."""
-        from copper_probe.models.processor import vjepa_clip
 
         cfg, opts = self.cfg, self.opts
         views = self._views(batch.images)
@@ -401,8 +374,6 @@ class CopperEncoder:
                 z = self._block_out[-1]
             z = z.float()
             if self.bases is not None:
-                from copper_probe.metrics.surgery import apply_surgery
-
                 z = apply_surgery(z.double(), self.bases, opts.surgery_mode, opts.surgery_rank).float()
             reps["z"] = z
         if cfg.use_vision and "v" in opts.reps:
@@ -432,8 +403,6 @@ class CopperEncoder:
 
 # ---- the command's work ---------------------------------------------------------------------
 def _dataset_record(ds: Any) -> dict[str, Any]:
-    from copper_probe.io.features import file_sha256
-
     info = Path(ds.root) / "meta" / "info.json"
     return {"path": str(ds.root), "info_sha256": file_sha256(info), "files_sha256": dataset_files_sha256(ds.root),
             "fps": ds.fps, "episodes_total": len(ds.episodes)}  # fmt: skip
@@ -509,13 +478,6 @@ def extract_checkpoint(checkpoint: str | os.PathLike[str], datasets: Sequence[st
     Raises:
         UserInputError: any bad input (cameras, sizes, encoders, output folder, ...).
     """
-    from copper_probe.data.lerobot import open_dataset
-    from copper_probe.data.perturbations import (
-        PERTURBATION_NAMES,
-        PerturbationStrengths,
-    )
-    from copper_probe.extractors.cache import cached_checkpoint_hash
-    from copper_probe.models.checkpoint import load_policy
 
     if not datasets:
         raise UserInputError("extraction needs at least one --dataset DS (a LeRobot dataset root)")
@@ -546,9 +508,6 @@ def extract_checkpoint(checkpoint: str | os.PathLike[str], datasets: Sequence[st
     bases = None
     surgery_record = None
     if opts.surgery is not None:
-        from copper_probe.io.features import file_sha256
-        from copper_probe.metrics.surgery import load_bases
-
         if not cfg.use_world:
             raise UserInputError(f"--surgery edits z, which variant {cfg.variant!r} does not have")
         bases = {k: v.to(opts.device) for k, v in load_bases(opts.surgery).items()}
@@ -621,8 +580,6 @@ def extract_checkpoint(checkpoint: str | os.PathLike[str], datasets: Sequence[st
         variant=variant, provenance=provenance, fingerprint=fingerprint,
     )  # fmt: skip
     if out is None:
-        from copper_probe.extractors.cache import export_cache_dir
-
         out = export_cache_dir(content, fp)
     summary = run_extraction(out, job, encoder, overwrite=overwrite, ranks=ranks, on_shard=on_shard)
     return {**summary, "out": str(out), "fingerprint": fp, "rows_planned": sum(len(p.frames) for p in plans)}

@@ -43,7 +43,10 @@ import numpy as np
 import torch
 from torch import nn
 
+from copper_probe.data.lerobot import open_dataset
+from copper_probe.data.perturbations import PERTURBATION_NAMES, PerturbationStrengths
 from copper_probe.errors import UserInputError
+from copper_probe.extractors.copper import _dataset_record
 from copper_probe.extractors.pipeline import (
     EncodedBatch,
     ExtractionJob,
@@ -53,6 +56,7 @@ from copper_probe.extractors.pipeline import (
     run_extraction,
 )
 from copper_probe.extractors.sampling import SamplingConfig, plan_datasets, shard_groups
+from copper_probe.models.processor import resize_views
 
 logger = logging.getLogger(__name__)
 
@@ -62,7 +66,6 @@ Adapter = Callable[[FrameBatch], Any]
 def frames_as_float(batch: FrameBatch, camera: str, size: tuple[int, int] | None = None,
                     low: float = -1.0) -> torch.Tensor:  # fmt: skip
     """One camera of a batch as float [B, 3, H, W] in [low, 1], resized (bilinear, antialias) to ``size``."""
-    from copper_probe.models.processor import resize_views
 
     if camera not in batch.images:
         raise UserInputError(f"the adapter asked for camera {camera!r}; the batch has {', '.join(batch.images)}")
@@ -199,12 +202,6 @@ def extract_model(model: GenericModel, datasets: Sequence[str | os.PathLike[str]
     Returns:
         The run summary (see ``run_extraction``) plus ``out`` and ``fingerprint``.
     """
-    from copper_probe.data.lerobot import open_dataset
-    from copper_probe.data.perturbations import (
-        PERTURBATION_NAMES,
-        PerturbationStrengths,
-    )
-    from copper_probe.extractors.copper import _dataset_record
 
     sampling = sampling if sampling is not None else SamplingConfig()
     if horizon < 1:

@@ -38,7 +38,17 @@ from tqdm import tqdm
 
 from copper_probe.data.masks import MaskSet, open_masks
 from copper_probe.errors import UserInputError
-from copper_probe.extractors.sampling import EpisodePlan, SamplingConfig
+from copper_probe.extractors.cache import cached_checkpoint_hash
+from copper_probe.extractors.copper import (
+    CopperEncoder,
+    ExtractOptions,
+    _text_source,
+    _world_encoder,
+    check_sizes,
+    map_views,
+)
+from copper_probe.extractors.pipeline import CLEAN, FrameBatch, FrameItem
+from copper_probe.extractors.sampling import EpisodePlan, SamplingConfig, plan_datasets
 from copper_probe.metrics.focus import mask_regions, region_masks
 from copper_probe.metrics.masking import (
     BACKGROUND_CLASS,
@@ -56,6 +66,14 @@ from copper_probe.metrics.masking import (
     representation_shift,
 )
 from copper_probe.metrics.stats import ATTENTION_KEYS, mean_ci
+from copper_probe.models.checkpoint import load_policy
+from copper_probe.models.flow import (
+    ActionDecoderParts,
+    FlowActionDecoder,
+    FlowConfig,
+    NormalizationStats,
+)
+from copper_probe.models.policy import decoder_layout
 
 logger = logging.getLogger(__name__)
 
@@ -103,7 +121,6 @@ class MaskingConfig:
 
     def extract_options(self) -> Any:
         """The extraction settings the encoder runs with (z and v, no attention, no perturbation)."""
-        from copper_probe.extractors.copper import ExtractOptions
 
         return ExtractOptions(sampling=self.sampling, reps=("z", "v"), device=self.device, dtype=self.dtype,
                               resize=self.resize, cameras=self.cameras, world_encoder=self.world_encoder,
@@ -129,15 +146,6 @@ class MaskingRunner:
         Args:
             plans_for: callable (horizon) -> episode plans, so the plans use this checkpoint's chunk length.
         """
-        from copper_probe.extractors.cache import cached_checkpoint_hash
-        from copper_probe.extractors.copper import (
-            CopperEncoder,
-            _text_source,
-            _world_encoder,
-            check_sizes,
-            map_views,
-        )
-        from copper_probe.models.checkpoint import load_policy
 
         opts = cfg.extract_options()
         self.path = Path(checkpoint)
@@ -165,21 +173,12 @@ class MaskingRunner:
         self.proprio = self._proprio_stats()
 
     def _decoder(self) -> Any:
-        from copper_probe.models.flow import (
-            ActionDecoderParts,
-            FlowActionDecoder,
-            FlowConfig,
-        )
-        from copper_probe.models.policy import decoder_layout
-
         if getattr(self.loaded.policy, "mot", None) is None:
             raise UserInputError(f"{self.path} holds no action decoder (MoT); pass --no-actions to measure z and v only")
         return FlowActionDecoder(ActionDecoderParts.from_policy(self.loaded.policy), decoder_layout(self.cfg),
                                  FlowConfig(num_steps=self.cfg.flow_steps))  # fmt: skip
 
     def _proprio_stats(self) -> Any:
-        from copper_probe.models.flow import NormalizationStats
-
         norm = self.loaded.normalization or {}
         return NormalizationStats.from_dict(norm["proprio"]) if "proprio" in norm else None
 
@@ -206,7 +205,6 @@ class MaskingRunner:
         The start noise of the chunks is drawn with ``decoder_seed + plan.episode_id`` for the whole batch,
         so the same frames decode with the same noise whatever was removed from them.
         """
-        from copper_probe.extractors.pipeline import CLEAN, FrameBatch, FrameItem
 
         batch = FrameBatch(items=[FrameItem(plan, int(t), CLEAN, False) for t in frames], images=dict(images),
                            previous=None if previous is None else dict(previous), state=state,
@@ -461,7 +459,6 @@ def mask_patches(checkpoint: str | os.PathLike[str], datasets: Sequence[Any], ma
     Raises:
         UserInputError: any bad input (checkpoint, cameras, masks, state).
     """
-    from copper_probe.extractors.sampling import plan_datasets
 
     selections: list[dict[str, Any]] = []
 

@@ -33,8 +33,13 @@ import torch
 
 from copper_probe import __version__
 from copper_probe._atomic import atomic_write_text
+from copper_probe.data.perturbations import apply_to_views
 from copper_probe.errors import UserInputError
 from copper_probe.extractors.sampling import EpisodePlan
+from copper_probe.io.export import MANIFEST, ExportWriter
+from copper_probe.io.features import file_sha256
+from copper_probe.io.safetensors_io import save_safetensors
+from copper_probe.io.table import REP_NAMES
 
 logger = logging.getLogger(__name__)
 
@@ -111,8 +116,6 @@ def fingerprint_hash(fingerprint: Mapping[str, Any]) -> str:
 
 # ---- frames -------------------------------------------------------------------------
 def _perturb(name: str, images: Sequence[np.ndarray], job: ExtractionJob, plan: EpisodePlan, frame: int) -> list[np.ndarray]:
-    from copper_probe.data.perturbations import apply_to_views
-
     return apply_to_views(name, images, job.strengths, seed=job.noise_seed, episode=plan.episode_id, frame=frame)
 
 
@@ -412,9 +415,6 @@ def run_extraction(out: str | os.PathLike[str], job: ExtractionJob, encoder: Bat
     """
     from tqdm import tqdm
 
-    from copper_probe.io.export import MANIFEST, ExportWriter
-    from copper_probe.io.features import file_sha256
-    from copper_probe.io.safetensors_io import save_safetensors
 
     ranks = ranks or Ranks()
     root = Path(out)
@@ -514,7 +514,6 @@ def run_extraction(out: str | os.PathLike[str], job: ExtractionJob, encoder: Bat
 def _first_shard_shapes(path: Path) -> dict[str, list[int]]:
     from safetensors import safe_open
 
-    from copper_probe.io.table import REP_NAMES
 
     with safe_open(str(path), framework="np") as fh:
         return {k: list(fh.get_slice(k).get_shape()[1:]) for k in REP_NAMES if k in set(fh.keys())}

@@ -16,7 +16,11 @@ from pathlib import Path
 from typing import Any
 
 from copper_probe.errors import UserInputError
+from copper_probe.extractors.cache import cached_checkpoint_hash, cached_exports
+from copper_probe.extractors.copper import extract_checkpoint
+from copper_probe.io.export import load_export
 from copper_probe.io.table import RepresentationTable
+from copper_probe.models.checkpoint import CONFIG_FILE, WEIGHTS_FILE, read_checkpoint
 
 logger = logging.getLogger(__name__)
 
@@ -27,7 +31,6 @@ _DATASET_KEYS = ("dataset_path", "dataset", "data_root")
 
 def is_checkpoint(path: str | os.PathLike[str]) -> bool:
     """A toolkit checkpoint folder (config.json + model.safetensors) or a torch ``.pt`` file."""
-    from copper_probe.models.checkpoint import CONFIG_FILE, WEIGHTS_FILE
 
     p = Path(path)
     if p.is_dir():
@@ -37,7 +40,6 @@ def is_checkpoint(path: str | os.PathLike[str]) -> bool:
 
 def recorded_datasets(checkpoint: str | os.PathLike[str]) -> list[str]:
     """Dataset roots the checkpoint's config names and that exist here (may be empty)."""
-    from copper_probe.models.checkpoint import read_checkpoint
 
     raw = read_checkpoint(checkpoint)
     merged = {**raw.model_config, **raw.config_overrides}
@@ -62,9 +64,6 @@ def checkpoint_representations(checkpoint: str | os.PathLike[str], datasets: Seq
         UserInputError: no dataset known, several cached exports to choose from, or
             any extraction error.
     """
-    from copper_probe.extractors.cache import cached_checkpoint_hash, cached_exports
-    from copper_probe.extractors.copper import extract_checkpoint
-    from copper_probe.io.export import load_export
 
     content = cached_checkpoint_hash(checkpoint, opts.preset)
     if not datasets:

@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from copper_probe.data.episodes import select_episodes
 from copper_probe.errors import UserInputError
 from copper_probe.io.episode_ids import EPISODE_ID_STRIDE, join_episode_id
 
@@ -148,7 +149,6 @@ def plan_datasets(datasets: Sequence[Any], horizon: int, cfg: SamplingConfig) ->
     Returns:
         (plans, one JSON-able selection record per dataset).
     """
-    from copper_probe.data.episodes import select_episodes
 
     if len(datasets) >= EPISODE_ID_STRIDE:
         raise UserInputError(f"at most {EPISODE_ID_STRIDE - 1} datasets at once, got {len(datasets)}")

@@ -15,10 +15,29 @@ from typing import Any
 
 import torch
 
+from copper_probe.data.cameras import map_cameras
+from copper_probe.data.lerobot import open_dataset
 from copper_probe.errors import UserInputError
+from copper_probe.models import pretrained
 from copper_probe.models.checkpoint import LoadedPolicy, load_policy
 from copper_probe.models.config import PolicyConfig
 from copper_probe.models.policy import CopperPolicy
+from copper_probe.models.processor import (
+    preprocess_views,
+    vjepa_clip,
+    vjepa_clip_frame_ids,
+)
+from copper_probe.models.text_encoder import (
+    PrecomputedTextEmbeddings,
+    TextEncoderConfig,
+    UMT5TextEncoder,
+)
+from copper_probe.models.world_encoder import (
+    VIT_LARGE,
+    WorldEncoderConfig,
+    build_world_encoder,
+    pixel_world_encoder,
+)
 
 
 def _reference_modules(reference: Path) -> tuple[Any, Any]:
@@ -80,7 +99,6 @@ def _random_inputs(cfg: PolicyConfig, seed: int, batch: int) -> VerifyInputs:
 
 def _dataset_cameras(cfg: PolicyConfig, ds: Any, cameras: Sequence[str] | None) -> list[str]:
     """The dataset camera key of each checkpoint view, in view order."""
-    from copper_probe.data.cameras import map_cameras
 
     views = [v.key for v in cfg.views]
     available = list(ds.cameras)
@@ -117,20 +135,9 @@ def _frame_ids(length: int, frames: int, episode: int) -> list[int]:
 def _verify_world_encoder(cfg: PolicyConfig, entry: Mapping[str, Any], seed: int,
                           dtype: torch.dtype) -> tuple[Any, dict[str, Any]]:  # fmt: skip
     """The frozen world encoder a resolved ``world`` entry names, and its record."""
-    from copper_probe.models.world_encoder import (
-        VIT_LARGE,
-        WorldEncoderConfig,
-        build_world_encoder,
-    )
 
     if entry["kind"] == "pixels":
-        wcfg = WorldEncoderConfig(kind="pixels", pixel_projection="orthogonal", out_dim=cfg.world_dim, seed=seed,
-                                  pixel_position_dims=cfg.world_position_dims,
-                                  patch_size=cfg.image_patch_size)  # fmt: skip
-        record = {"kind": "pixels", "projection": "orthogonal", "out_dim": cfg.world_dim, "seed": seed,
-                  "patch_size": cfg.image_patch_size}  # fmt: skip
-        if cfg.world_position_dims:
-            record["position_dims"] = cfg.world_position_dims
+        wcfg, record = pixel_world_encoder(cfg, seed)
         return build_world_encoder(wcfg), record
     if cfg.world_dim != VIT_LARGE.embed_dim:
         raise UserInputError(
@@ -146,11 +153,6 @@ def _verify_world_encoder(cfg: PolicyConfig, entry: Mapping[str, Any], seed: int
 def _verify_text(cfg: PolicyConfig, entry: Mapping[str, Any], tasks: Sequence[str]
                  ) -> tuple[torch.Tensor, torch.Tensor, dict[str, Any]]:  # fmt: skip
     """Text embeddings [B, L, D] and mask [B, L] of ``tasks`` from the resolved ``text`` entry."""
-    from copper_probe.models.text_encoder import (
-        PrecomputedTextEmbeddings,
-        TextEncoderConfig,
-        UMT5TextEncoder,
-    )
 
     # LIBERO's evaluation truncates long prompts; RoboTwin's refuses them.
     overflow = "truncate" if cfg.preset.endswith("libero") else "error"
@@ -177,8 +179,6 @@ def _dataset_inputs(loaded: LoadedPolicy, dataset: str | Path, frames: int, epis
     checkpoint's own current-frame encoder (the transformers class the released code
     uses too), so the comparison covers the compactor and the sampler.
     """
-    from copper_probe.models.processor import preprocess_views, vjepa_clip, vjepa_clip_frame_ids
-    from copper_probe.data.lerobot import open_dataset
 
     cfg, policy = loaded.config, loaded.policy
     ds = open_dataset(dataset)
@@ -309,7 +309,6 @@ def verify_against_reference(path: str | Path, reference: str | Path, preset: st
         UserInputError: ``reference`` is not the released code, encoder options come
             without ``dataset``, or an input (dataset, camera, encoder) is missing.
     """
-    from copper_probe.models import pretrained
 
     if dtype not in VERIFY_DTYPES.values():
         raise UserInputError(f"verify runs in float32 or bfloat16, got {dtype}; pick one of {sorted(VERIFY_DTYPES)}")
@@ -329,14 +328,13 @@ def verify_against_reference(path: str | Path, reference: str | Path, preset: st
     if dataset is None:
         inputs = _random_inputs(cfg, seed, batch)
     else:
-        if cfg.use_world and cfg.world_encoder == "module" and world_encoder is None:
-            raise UserInputError(
-                "the checkpoint's world encoder is a user module, which verify cannot build; pass "
-                "--world-encoder with a V-JEPA 2.1 file or 'pixels'"
-            )
-        default_world = pretrained.WORLD_PIXELS if cfg.world_encoder == "pixels" else None
+        world = None
+        if cfg.use_world:  # the world encoder extraction would use
+            plan = pretrained.plan_world_encoder(cfg.world_encoder, cfg.world_dim,
+                                                 None if world_encoder is None else str(world_encoder))  # fmt: skip
+            world = pretrained.WORLD_PIXELS if plan.kind == "pixels" else plan.path
         encoders = pretrained.resolve_encoders(
-            path, world_encoder if world_encoder is not None else default_world, text_encoder, text_tokenizer,
+            path, world, text_encoder, text_tokenizer,
             embeddings=text_embeddings, need_world=cfg.use_world, need_text=cfg.use_world,
         )  # fmt: skip
         inputs = _dataset_inputs(loaded, dataset, 4 if frames is None else frames, episode, cameras,

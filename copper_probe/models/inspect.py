@@ -14,6 +14,7 @@ from typing import Any
 import torch
 
 from copper_probe.errors import UserInputError
+from copper_probe.models import pretrained
 from copper_probe.models.checkpoint import (
     key_diff,
     read_checkpoint,
@@ -51,7 +52,6 @@ def _external_encoders(cfg: PolicyConfig, path: str | Path | None, world: str | 
     Explicit choices (``world`` ... ``embeddings``, as ``pretrained.resolve_encoders``
     takes them) win over the search; an explicit path that does not exist is an error.
     """
-    from copper_probe.models import pretrained
 
     if world is None and cfg.world_encoder == "pixels":
         world = pretrained.WORLD_PIXELS

@@ -18,9 +18,11 @@ import torch
 from torch import nn
 
 from copper_probe.errors import UserInputError
-from copper_probe.models.compactor import Compactor
+from copper_probe.models.compactor import QUERY_TYPE_H, Compactor, band_layout
 from copper_probe.models.config import PolicyConfig
 from copper_probe.models.dino import CurrentFrameEncoder
+from copper_probe.models.flow import TokenLayout
+from copper_probe.models.mot import MoTConfig, TwoExpertTransformer
 from copper_probe.models.sampler import GridSampler
 
 if TYPE_CHECKING:  # the MoT and decoder modules are imported only when built
@@ -65,8 +67,6 @@ def part_of(key: str) -> str:
 
 
 def _mot_config(cfg: PolicyConfig) -> MoTConfig:
-    from copper_probe.models.mot import MoTConfig
-
     return MoTConfig(
         hidden_dim=cfg.hidden_dim,
         num_layers=cfg.num_layers,
@@ -128,8 +128,6 @@ class CopperPolicy(nn.Module):
         self.current_spatial_dino_encoder = CurrentFrameEncoder(cfg) if want("current_spatial_dino_encoder") else None
         self.abstract_grid_sampler = GridSampler(cfg) if want("abstract_grid_sampler") else None
         if want("mot"):
-            from copper_probe.models.mot import TwoExpertTransformer
-
             self.mot = TwoExpertTransformer(_mot_config(cfg))
         else:
             self.mot = None
@@ -218,7 +216,6 @@ class CopperPolicy(nn.Module):
 
 def z_rope_positions(cfg: PolicyConfig) -> tuple[tuple[int, int], ...]:
     """Canvas (row, col) of each compact token for RoPE: view origin + (2s, 0) for H, (0, 2s) for V."""
-    from copper_probe.models.compactor import QUERY_TYPE_H, band_layout
 
     lay = band_layout(cfg)
     out = []
@@ -230,7 +227,6 @@ def z_rope_positions(cfg: PolicyConfig) -> tuple[tuple[int, int], ...]:
 
 def decoder_layout(cfg: PolicyConfig) -> TokenLayout:
     """The action decoder's ``TokenLayout`` for this config (the token budget's three groups)."""
-    from copper_probe.models.flow import TokenLayout
 
     # RoPE frame of future step k is (k + 1) * a, as in the release and TokenLayout.frames: a, 2a, ..., N_f * a.
     future_frames = tuple(k * cfg.action_per_frame for k in range(1, cfg.num_future_steps + 1)) or None

@@ -30,6 +30,7 @@ from pathlib import Path
 from typing import Any
 
 from copper_probe.errors import UserInputError
+from copper_probe.models.world_encoder import VIT_LARGE
 
 logger = logging.getLogger(__name__)
 
@@ -38,6 +39,7 @@ WORLD_ENCODER_FILE = "vjepa2_1_vitl_dist_vitG_384.pt"
 WORLD_ENCODER_PRESET = "vjepa2_1_vit_large_384"
 TEXT_ENCODER_PRESET = "wan22_ti2v_5b"
 RELEASE_WORLD_PATH = f"{PRETRAINED_DIRNAME}/world_encoder/{WORLD_ENCODER_PRESET}/{WORLD_ENCODER_FILE}"
+TEXT_EMBEDDINGS_FILE = "text_embeddings.safetensors"
 RELEASE_TEXT_PATH = f"{PRETRAINED_DIRNAME}/text_encoder/{TEXT_ENCODER_PRESET}/{{tokenizer,text_encoder}}/"
 
 
@@ -404,3 +406,47 @@ def _resolve_text(text: str | os.PathLike[str] | None, tokenizer: str | os.PathL
             raise
         return _entry(TEXT_WHAT, "umt5", None, source, RELEASE_TEXT_PATH, error=str(exc))
     return _entry(TEXT_WHAT, "umt5", files.model_dir, source, RELEASE_TEXT_PATH, files=files)
+
+
+# ---------------------------------------------------------------------- the encoder plan
+@dataclass(frozen=True)
+class WorldEncoderPlan:
+    """Which world encoder feeds a checkpoint: the one decision extraction, verify and doctor share."""
+
+    kind: str  # "pixels" or "vjepa2_1"
+    path: str | None  # the V-JEPA 2.1 file asked for (None: search beside the checkpoint, as the release does)
+    reason: str  # why, for records and messages
+
+
+def plan_world_encoder(world_encoder: str, world_dim: int, requested: str | None = "auto") -> WorldEncoderPlan:
+    """The world encoder for a checkpoint whose config names ``world_encoder`` at width ``world_dim``.
+
+    ``requested`` is what the user asked for: ``"auto"`` (or None), ``"pixels"``, or a
+    V-JEPA 2.1 file. ``auto`` takes V-JEPA 2.1 ViT-L when the checkpoint was trained on it
+    at its width (1024), else the pixel patches projected to the checkpoint's width.
+
+    Raises:
+        UserInputError: ``auto`` for a checkpoint whose world encoder is a user module.
+    """
+    choice = "auto" if requested is None else str(requested)
+    if choice == WORLD_PIXELS:
+        return WorldEncoderPlan("pixels", None, "requested")
+    if choice != "auto":
+        return WorldEncoderPlan("vjepa2_1", choice, "requested")
+    if world_encoder == "vjepa2_1" and world_dim == VIT_LARGE.embed_dim:
+        return WorldEncoderPlan("vjepa2_1", None, "the checkpoint was trained on V-JEPA 2.1 ViT-L")
+    if world_encoder in ("vjepa2_1", "pixels"):
+        return WorldEncoderPlan("pixels", None, f"world width {world_dim} is not V-JEPA 2.1 ViT-L's {VIT_LARGE.embed_dim}")
+    raise UserInputError(
+        f"the checkpoint's world encoder is {world_encoder!r}, which the toolkit cannot build; pass --world-encoder "
+        "pixels or a V-JEPA 2.1 file, or extract with copper_probe.extractors.generic"
+    )
+
+
+def beside_text_embeddings(checkpoint: str | os.PathLike[str], text_embeddings: str | None,
+                           text_encoder: str | None) -> str | None:  # fmt: skip
+    """The text embeddings to use: the ones given, else a checkpoint folder's own (when no umT5 is asked for)."""
+    if text_embeddings is not None or text_encoder is not None:
+        return text_embeddings
+    beside = Path(checkpoint) / TEXT_EMBEDDINGS_FILE
+    return str(beside) if Path(checkpoint).is_dir() and beside.is_file() else None

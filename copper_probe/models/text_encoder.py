@@ -57,7 +57,6 @@ OVERFLOW_MODES = ("truncate", "error")
 TEXT_DTYPES = {"bfloat16": torch.bfloat16, "float32": torch.float32}
 EMBEDDINGS_METADATA_KEY = "copper_probe.text_embeddings"
 # Precomputed embeddings a checkpoint folder may carry; extraction uses them when no text source is given.
-TEXT_EMBEDDINGS_FILE = "text_embeddings.safetensors"
 _CACHE_FORMAT = "copper-probe/text-embedding-cache/1"
 # Bytes read per weight file for the encoder identity: enough to tell fine-tuned
 # weights apart without reading 11 GB.

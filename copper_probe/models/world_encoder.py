@@ -45,7 +45,7 @@ import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Protocol
+from typing import Any, Protocol
 
 import torch
 import torch.nn.functional as F
@@ -767,3 +767,20 @@ def build_world_encoder(config: WorldEncoderConfig) -> WorldEncoder:
     else:
         backbone = _build_user_module(config)
     return WorldEncoder(config, backbone)
+
+
+def pixel_world_encoder(cfg: Any, seed: int, reason: str | None = None) -> tuple[WorldEncoderConfig, dict[str, Any]]:
+    """The pixel-patch world source for a policy config (fixed orthogonal projection to its world width).
+
+    Returns the encoder's config and the record extraction and ``verify`` write for it
+    (``reason``, when given, says why the pixel source was chosen).
+    """
+    wcfg = WorldEncoderConfig(kind="pixels", pixel_projection="orthogonal", out_dim=cfg.world_dim, seed=int(seed),
+                              pixel_position_dims=cfg.world_position_dims, patch_size=cfg.image_patch_size)  # fmt: skip
+    record: dict[str, Any] = {"kind": "pixels", "projection": "orthogonal", "out_dim": cfg.world_dim, "seed": int(seed),
+                              "patch_size": cfg.image_patch_size}  # fmt: skip
+    if reason is not None:
+        record["reason"] = reason
+    if cfg.world_position_dims:
+        record["position_dims"] = cfg.world_position_dims
+    return wcfg, record

@@ -13,7 +13,12 @@ from typing import Any
 
 from copper_probe.formatting import signed_interval
 from copper_probe.metrics.stats import mean_ci
-from copper_probe.reports.closed_loop import format_table
+from copper_probe.reports.closed_loop import (
+    CAVEAT,
+    closed_loop_checks,
+    closed_loop_markdown,
+    format_table,
+)
 
 
 def verdict(d: dict[str, Any] | None, expect: str) -> str:
@@ -120,12 +125,6 @@ def findings_markdown(checks: list[dict[str, Any]], evaluation: dict[str, Any] |
                   "", "```", format_table(evaluation), "```", ""]  # fmt: skip
         lines += [_acting_summary(evaluation), ""]
         if evaluation.get("conditions") and len(evaluation["conditions"]) > 1:
-            from copper_probe.reports.closed_loop import (
-                CAVEAT,
-                closed_loop_checks,
-                closed_loop_markdown,
-            )
-
             lines += ["## The paper's headline in closed loop", "",
                       "The same rollouts (same scene seeds) with every observation the policy sees perturbed "
                       "(PROTOCOL.md section 3's five image perturbations, by the function extraction applies) or "

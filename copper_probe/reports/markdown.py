@@ -9,6 +9,8 @@ from typing import Any
 from copper_probe.diagnostics import focus as focus_diag
 from copper_probe.diagnostics import masking as masking_diag
 from copper_probe.formatting import markdown_table, mean_pm, num, pm, small
+from copper_probe.metrics.probes import DEFAULT_ALPHAS
+from copper_probe.reports.measures import similarity_markdown
 
 
 def comparison_report(title: str, docs: Mapping[str, Mapping[str, Mapping[str, Any]]], preface: str = "") -> str:
@@ -233,7 +235,6 @@ def _paired_section(documents: Mapping[str, Mapping[str, Any]], comparison: Mapp
 
 def _probe_settings(doc: Mapping[str, Any]) -> list[str]:
     """One line stating the probe's strength grid and folds, and whether they are PROTOCOL.md's."""
-    from copper_probe.metrics.probes import DEFAULT_ALPHAS
 
     st = doc.get("settings") or {}
     alphas = list(st.get("alphas") or [])
@@ -345,7 +346,6 @@ def report_markdown(documents: Mapping[str, Mapping[str, Mapping[str, Any]]], co
         extras: ``focus`` and ``masking`` documents (:mod:`copper_probe.reports.measures`), each
             a section when present.
     """
-    from copper_probe.reports.measures import similarity_markdown
 
     labels = list(documents)
     out = ["# copper-probe report", "",

@@ -28,8 +28,21 @@ from typing import Any
 
 import torch
 
+from copper_probe.data.masks import open_masks
+from copper_probe.diagnostics.focus import FocusConfig, focus_document
 from copper_probe.errors import UserInputError
+from copper_probe.extractors.attention import (
+    _datasets_from_provenance,
+    load_attention_export,
+)
+from copper_probe.formatting import markdown_table, num
 from copper_probe.io.table import RepresentationTable
+from copper_probe.metrics.similarity import (
+    SimilarityConfig,
+    _dataset_names,
+    frame_keys,
+    table_similarity,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -42,7 +55,6 @@ MASKING_JSON = "masking.json"
 def shared_frame_tables(a: RepresentationTable, b: RepresentationTable
                         ) -> tuple[RepresentationTable, RepresentationTable]:  # fmt: skip
     """a and b cut to the clean frames both hold (matched as the similarity command matches them), in a's order."""
-    from copper_probe.metrics.similarity import _dataset_names, frame_keys
 
     by_name = _dataset_names(a) is not None and _dataset_names(b) is not None
     ka, kb = frame_keys(a, by_name), frame_keys(b, by_name)
@@ -69,7 +81,6 @@ def similarity_section(variants: Sequence[Any], baseline: str, notes: list[str])
     A representation one side lacks is skipped; one that cannot be compared (too few
     shared frames, a constant representation) is named in ``not_computed`` and the notes.
     """
-    from copper_probe.metrics.similarity import SimilarityConfig, table_similarity
 
     by_label = {v.label: v for v in variants}
     others = [v for v in variants if v.label != baseline]
@@ -109,7 +120,6 @@ def similarity_markdown(section: Mapping[str, Any] | None) -> list[str]:
     """Markdown lines of the similarity section (nothing when there is none)."""
     if not section or not section["results"]:
         return []
-    from copper_probe.formatting import markdown_table, num
 
     base = section["baseline"]
     out = [f"## Representation similarity to {base} (on the shared frames)", "",
@@ -137,12 +147,6 @@ def focus_section(variants: Sequence[Any], masks: Sequence[str] | None, notes: l
     Raises:
         UserInputError: ``masks`` given but unreadable, or masks that do not fit the frames.
     """
-    from copper_probe.data.masks import open_masks
-    from copper_probe.extractors.attention import (
-        _datasets_from_provenance,
-        load_attention_export,
-    )
-    from copper_probe.diagnostics.focus import FocusConfig, focus_document
 
     sources = []
     for v in variants:

@@ -43,8 +43,14 @@ import torch
 from tqdm import tqdm
 
 from copper_probe import __version__
+from copper_probe.diagnostics import geometry as geometry_diag
+from copper_probe.diagnostics import paired as paired_diag
+from copper_probe.diagnostics import probes as probe_diag
+from copper_probe.diagnostics import temporal as temporal_diag
+from copper_probe.diagnostics.base import write_json
 from copper_probe.errors import UserInputError
 from copper_probe.formatting import signed_interval
+from copper_probe.io import load_representations
 from copper_probe.io.table import (
     PerturbedViews,
     RepresentationTable,
@@ -64,17 +70,23 @@ from copper_probe.metrics.temporal import (
     DEFAULT_HORIZONS,
     check_horizons,
 )
-from copper_probe.diagnostics import geometry as geometry_diag
-from copper_probe.diagnostics import paired as paired_diag
-from copper_probe.diagnostics import probes as probe_diag
-from copper_probe.diagnostics import temporal as temporal_diag
-from copper_probe.diagnostics.base import write_json
+from copper_probe.models.shipped import portable_path
+from copper_probe.reports.closed_loop import (
+    CAVEAT,
+    closed_loop_checks,
+    closed_loop_markdown,
+    closed_loop_plot,
+)
+from copper_probe.reports.findings import verdict
+from copper_probe.reports.html import markdown_to_html
+from copper_probe.reports.markdown import report_markdown
 from copper_probe.reports.measures import (
     FOCUS_JSON,
     MASKING_JSON,
     focus_section,
     similarity_section,
 )
+from copper_probe.reports.plots import write_plots
 
 logger = logging.getLogger(__name__)
 
@@ -220,7 +232,6 @@ def load_variants(paths: Sequence[str | os.PathLike[str]], allow_mixed: bool = F
     Raises:
         UserInputError: no inputs, an input that cannot be read, mixed datasets.
     """
-    from copper_probe.io import load_representations
 
     if not paths:
         raise UserInputError("report needs at least one input: pass EXPORT/ directories or feature files, e.g. "
@@ -770,19 +781,11 @@ def temporal_metrics_csv(documents: Mapping[str, Mapping[str, Any]], rep: str) -
 
 
 def _portable(path: str) -> str:
-    from copper_probe.models.shipped import portable_path
-
     return portable_path(path)
 
 
 def closed_loop_section(evaluation: str | os.PathLike[str], plots: Path) -> str:
     """The report's closed-loop section from an evaluate document: tables, checks and the plot."""
-    from copper_probe.reports.closed_loop import (
-        CAVEAT,
-        closed_loop_checks,
-        closed_loop_markdown,
-        closed_loop_plot,
-    )
 
     path = Path(evaluation)
     try:
@@ -795,8 +798,6 @@ def closed_loop_section(evaluation: str | os.PathLike[str], plots: Path) -> str:
              "![closed-loop success per condition](plots/closed_loop.png)", ""]  # fmt: skip
     checks = closed_loop_checks(doc)
     if checks:
-        from copper_probe.reports.findings import verdict
-
         lines += ["| claim | difference | mean [95% CI] | verdict |", "|---|---|---|---|"]
         for c in checks:
             lines.append(f"| {c['claim']} | {c['difference']} (paper: {c['expect']} 0) | {signed_interval(c['stats'])} "
@@ -830,9 +831,6 @@ def build_report(
     Raises:
         UserInputError: any bad input or option; nothing is written then.
     """
-    from copper_probe.reports.html import markdown_to_html
-    from copper_probe.reports.markdown import report_markdown
-    from copper_probe.reports.plots import write_plots
 
     if cfg.patch_masking and patch_masking is None:
         raise TypeError("cfg.patch_masking needs a patch_masking runner: call copper_probe.workflows.report.run_report")

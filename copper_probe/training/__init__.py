@@ -1,0 +1,1 @@
+"""Training small Copper-Policy variants (the paper's joint objective), ``init``, and their closed-loop evaluation."""

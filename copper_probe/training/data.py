@@ -26,6 +26,7 @@ import numpy as np
 import torch
 
 from copper_probe.errors import UserInputError
+from copper_probe.models.processor import preprocess_views
 
 logger = logging.getLogger(__name__)
 
@@ -109,7 +110,6 @@ def load_training_data(
     """
     from tqdm import tqdm
 
-    from copper_probe.models.processor import preprocess_views
 
     if not episodes:
         raise UserInputError("training data: expected at least one episode, got none")

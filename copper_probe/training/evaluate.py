@@ -26,9 +26,41 @@ from typing import Any
 import numpy as np
 import torch
 
-from copper_probe.data.perturbations import PERTURBATION_NAMES
+from copper_probe.data.cameras import map_cameras
+from copper_probe.data.lerobot import open_dataset
+from copper_probe.data.perturbations import PERTURBATION_NAMES, apply_to_views
+from copper_probe.data.sim.env import make_env
+from copper_probe.data.sim.generate import episode_seed, simulate_episode
+from copper_probe.data.sim.physical import render_moved_camera, render_relit
+from copper_probe.data.sim.recipe import dataset_fingerprint, regenerate
+from copper_probe.data.sim.scene import LAYOUT_CAMERAS, TASKS
 from copper_probe.errors import UserInputError
+from copper_probe.extractors.cache import cache_root
+from copper_probe.io.features import file_sha256
 from copper_probe.metrics.stats import mean_ci
+from copper_probe.metrics.surgery import apply_surgery, load_bases
+from copper_probe.models.checkpoint import load_policy
+from copper_probe.models.flow import (
+    ActionDecoderParts,
+    FlowActionDecoder,
+    FlowConfig,
+    NormalizationStats,
+)
+from copper_probe.models.policy import decoder_layout
+from copper_probe.models.pretrained import TEXT_EMBEDDINGS_FILE
+from copper_probe.models.processor import preprocess_views
+from copper_probe.models.shipped import shipped_name
+from copper_probe.models.text_encoder import (
+    PrecomputedTextEmbeddings,
+    TextEncoderConfig,
+)
+from copper_probe.training.data import apply_zscore, chunk_indices
+from copper_probe.training.trainer import (
+    BLIND_VARIANTS,
+    TRAINING_FILE,
+    content_sha256,
+    pixel_world_encoder,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -89,24 +121,6 @@ class PolicyRunner:
 
     def __init__(self, checkpoint: str | Path, surgery: str | Path | None = None, surgery_mode: str = "nuisance",
                  surgery_rank: int = 8) -> None:  # fmt: skip
-        from copper_probe.models.checkpoint import load_policy
-        from copper_probe.models.flow import (
-            ActionDecoderParts,
-            FlowActionDecoder,
-            FlowConfig,
-            NormalizationStats,
-        )
-        from copper_probe.models.policy import decoder_layout
-        from copper_probe.models.text_encoder import (
-            TEXT_EMBEDDINGS_FILE,
-            PrecomputedTextEmbeddings,
-            TextEncoderConfig,
-        )
-        from copper_probe.training.trainer import (
-            BLIND_VARIANTS,
-            TRAINING_FILE,
-            pixel_world_encoder,
-        )
 
         self.path = Path(checkpoint)
         record_file = self.path / TRAINING_FILE
@@ -132,7 +146,6 @@ class PolicyRunner:
         self.surgery_record: dict[str, Any] | None = None
         if surgery is not None:
             self.bases = load_surgery(self.path, self.cfg, surgery, surgery_mode, surgery_rank)
-            from copper_probe.io.features import file_sha256
 
             self.surgery_record = {"file": Path(surgery).name, "sha256": file_sha256(surgery), "mode": surgery_mode,
                                    "rank": surgery_rank, "applied_to": "z, channel axis, every decoded chunk"}  # fmt: skip
@@ -141,7 +154,6 @@ class PolicyRunner:
         """z_t as the decoder gets it: with the surgery's subspace projected out (rank 0: unchanged)."""
         if z is None or self.bases is None or self.surgery_rank == 0:
             return z
-        from copper_probe.metrics.surgery import apply_surgery
 
         return apply_surgery(z.double(), self.bases, self.surgery_mode, self.surgery_rank).to(z.dtype)
 
@@ -153,8 +165,6 @@ class PolicyRunner:
     def act(self, images: dict[str, np.ndarray], state: np.ndarray, instruction: str, seed: int,
             row_seeds: Sequence[int] | None = None) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
         """(physical actions [B, H, A], normalised chunk [B, H, A]) for frames {key: uint8 [B, h, w, 3]}, state [B, P]."""
-        from copper_probe.models.processor import preprocess_views
-        from copper_probe.training.data import apply_zscore
 
         cfg = self.cfg
         keys = [v.key for v in cfg.views]
@@ -181,7 +191,6 @@ def chunk_error(runner: PolicyRunner, dataset: str | Path | None, ecfg: EvalConf
     the recorded recipe (simulation is deterministic) and checked against the SHA-256 of
     their content recorded at training time.
     """
-    from copper_probe.training.data import apply_zscore, chunk_indices
 
     held = runner.record["heldout_episodes"]
     if not held:
@@ -205,8 +214,6 @@ def chunk_error(runner: PolicyRunner, dataset: str | Path | None, ecfg: EvalConf
 
 def remade_dataset(runner: PolicyRunner) -> Path:
     """The checkpoint's training dataset remade from its recipe in the cache (reused when its fingerprint holds)."""
-    from copper_probe.data.sim.recipe import dataset_fingerprint, regenerate
-    from copper_probe.extractors.cache import cache_root
 
     record = runner.record["dataset"]
     out = cache_root() / "datasets" / str(record["fingerprint"])[:16]
@@ -219,8 +226,6 @@ def remade_dataset(runner: PolicyRunner) -> Path:
 def heldout_episodes(runner: PolicyRunner, dataset: str | Path | None) -> Any:
     """Yield (instruction, length, {model camera key: uint8 [T, H, W, 3]}, state [T, P], action [T, A])
     for each held-out episode, from ``dataset`` or remade from the training record's recipe."""
-    from copper_probe.data.cameras import map_cameras
-    from copper_probe.data.lerobot import open_dataset
 
     held = runner.record["heldout_episodes"]
     record = runner.record.get("dataset") or {}
@@ -239,8 +244,6 @@ def heldout_episodes(runner: PolicyRunner, dataset: str | Path | None) -> Any:
             images = {k_model.key: frames[k] for k, k_model in zip(keys, runner.cfg.views, strict=True)}
             yield info.task, info.length, images, table[ds.state_key], table[ds.action_key]
         return
-    from copper_probe.data.sim.generate import episode_seed, simulate_episode
-    from copper_probe.training.trainer import content_sha256
 
     expected = record.get("heldout_sha256") or {}
     if not recipe or not expected:
@@ -276,7 +279,6 @@ def observe(env: Any, condition: str, *, seed: int = 0, episode: int = 0, frame:
     PROTOCOL.md section 3's default strengths; sensor noise keyed by (seed, episode,
     frame, view)); the physical conditions re-render the scene.
     """
-    from copper_probe.data.perturbations import apply_to_views
 
     if condition == "clean":
         return env.render()
@@ -285,7 +287,6 @@ def observe(env: Any, condition: str, *, seed: int = 0, episode: int = 0, frame:
         cams = list(clean)
         views = apply_to_views(condition, [clean[c] for c in cams], seed=seed, episode=episode, frame=frame)
         return dict(zip(cams, views, strict=True))
-    from copper_probe.data.sim.physical import render_moved_camera, render_relit
 
     if condition == "moved_camera":
         return render_moved_camera(env, (0.02, 0.0, 0.0))
@@ -363,9 +364,6 @@ def closed_loop(runner: PolicyRunner, ecfg: EvalConfig, show_progress: bool = Fa
     """Success of ``ecfg.rollouts`` rollouts per task from fixed scene seeds, in every condition."""
     from tqdm import tqdm
 
-    from copper_probe.data.sim.env import make_env
-    from copper_probe.data.sim.generate import episode_seed
-    from copper_probe.data.sim.scene import LAYOUT_CAMERAS, TASKS
 
     by_instruction = {v: k for k, v in TASKS.items()}
     tasks = [by_instruction[i] for i in runner.record["instructions"] if i in by_instruction]
@@ -422,7 +420,6 @@ def closed_loop(runner: PolicyRunner, ecfg: EvalConfig, show_progress: bool = Fa
 
 def load_surgery(path: Path, cfg: Any, surgery: str | Path, mode: str, rank: int) -> dict[str, torch.Tensor]:
     """The bases for surgery in the loop, checked against the policy (z present, width, rank)."""
-    from copper_probe.metrics.surgery import load_bases
 
     if not cfg.use_world:
         raise UserInputError(f"--surgery edits z, which variant {cfg.variant!r} ({path}) does not have")
@@ -467,7 +464,6 @@ def evaluate_many(checkpoints: Sequence[str | Path], ecfg: EvalConfig, dataset: 
 
 def _portable(path: str | Path) -> str:
     """A checkpoint as users name it: a shipped variant by its name, else the path as given."""
-    from copper_probe.models.shipped import shipped_name
 
     return shipped_name(path) or str(path)
 

@@ -14,10 +14,14 @@ from pathlib import Path
 
 import torch
 
+from copper_probe.data.lerobot import open_dataset
+from copper_probe.data.sim.scene import TASKS
 from copper_probe.errors import UserInputError
 from copper_probe.models.checkpoint import write_toolkit
-from copper_probe.models.config import get_preset
+from copper_probe.models.config import get_preset, tiny_preset
 from copper_probe.models.policy import CopperPolicy
+from copper_probe.models.pretrained import TEXT_EMBEDDINGS_FILE
+from copper_probe.training.text import write_word_table
 
 logger = logging.getLogger(__name__)
 
@@ -59,7 +63,6 @@ def init_checkpoint(preset: str, out: str | Path, seed: int = 0, dataset: str | 
     fits the data it is made for; the dataset's path is recorded in the config, so
     the diagnostics find it without ``--dataset``.
     """
-    from copper_probe.models.config import tiny_preset
 
     if dataset is not None:
         if not preset.startswith("tiny-"):
@@ -86,9 +89,6 @@ def init_checkpoint(preset: str, out: str | Path, seed: int = 0, dataset: str | 
     if preset.startswith("tiny-"):
         # A tiny model has no umT5 to run: write seeded word-table instruction embeddings beside it
         # (the dataset's instructions, else the simulated tasks'), so extraction works at once.
-        from copper_probe.models.text_encoder import TEXT_EMBEDDINGS_FILE
-        from copper_probe.training.text import write_word_table
-
         write_word_table(Path(out) / TEXT_EMBEDDINGS_FILE, _instructions(dataset), cfg.text_max_tokens, cfg.text_dim,
                          seed=int(seed))  # fmt: skip
     logger.info("wrote untrained %s checkpoint (seed %d) to %s", cfg.preset, seed, out)
@@ -98,11 +98,7 @@ def init_checkpoint(preset: str, out: str | Path, seed: int = 0, dataset: str | 
 def _instructions(dataset: str | Path | None) -> list[str]:
     """The distinct instructions of a dataset (sorted), or of the simulated tasks without one."""
     if dataset is None:
-        from copper_probe.data.sim.scene import TASKS
-
         return sorted(TASKS.values())
-    from copper_probe.data.lerobot import open_dataset
-    from copper_probe.data.sim.scene import TASKS
 
     try:
         tasks = sorted({e.task for e in open_dataset(dataset).episodes})

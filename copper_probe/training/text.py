@@ -20,8 +20,8 @@ import numpy as np
 import torch
 
 from copper_probe.errors import UserInputError
-
-from copper_probe.models.text_encoder import TEXT_EMBEDDINGS_FILE
+from copper_probe.models.pretrained import TEXT_EMBEDDINGS_FILE
+from copper_probe.models.text_encoder import save_text_embeddings
 
 __all__ = ["TEXT_EMBEDDINGS_FILE", "word_table_embeddings", "write_word_table"]
 ENCODER_NAME = "word-table"
@@ -61,7 +61,6 @@ def word_table_embeddings(
 
 def write_word_table(path: str | Path, instructions: Sequence[str], length: int, dim: int, seed: int = 0) -> Path:
     """Write the word-table embeddings of ``instructions`` as a precomputed-embeddings file."""
-    from copper_probe.models.text_encoder import save_text_embeddings
 
     emb, mask = word_table_embeddings(instructions, length, dim, seed)
     return save_text_embeddings(path, list(instructions), emb, mask, encoder=f"{ENCODER_NAME} (seed {seed})")

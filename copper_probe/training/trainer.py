@@ -43,8 +43,24 @@ from typing import Any
 import torch
 
 from copper_probe._atomic import atomic_path, atomic_write_text
+from copper_probe.data.cameras import map_cameras
+from copper_probe.data.lerobot import open_dataset
 from copper_probe.data.sim.recipe import dataset_record
 from copper_probe.errors import UserInputError
+from copper_probe.models.checkpoint import read_toolkit, write_toolkit
+from copper_probe.models.config import DinoConfig, tiny_preset
+from copper_probe.models.flow import (
+    ActionDecoderParts,
+    FlowActionDecoder,
+    FlowConfig,
+    noised,
+    velocity_target,
+)
+from copper_probe.models.policy import CopperPolicy, decoder_layout
+from copper_probe.models.pretrained import TEXT_EMBEDDINGS_FILE
+from copper_probe.models.world_encoder import WorldEncoderConfig, build_world_encoder
+from copper_probe.training.data import load_training_data
+from copper_probe.training.text import word_table_embeddings, write_word_table
 
 logger = logging.getLogger(__name__)
 
@@ -111,7 +127,6 @@ class TrainConfig:
 
 def model_config(ds: Any, cams: list[tuple[str, int, int]], tcfg: TrainConfig) -> Any:
     """The tiny Copper-Policy for this dataset: structure from its camera count, sizes from its data."""
-    from copper_probe.models.config import tiny_preset
 
     kind = "robotwin" if len(cams) >= 3 else "libero"
     action_dim = int(ds.action_shape[0]) if ds.action_shape else None
@@ -125,7 +140,6 @@ def model_config(ds: Any, cams: list[tuple[str, int, int]], tcfg: TrainConfig) -
 
 def model_widths(tcfg: TrainConfig) -> dict[str, Any]:
     """PolicyConfig fields set by the run's width settings (heads of 16 channels everywhere)."""
-    from copper_probe.models.config import DinoConfig
 
     d, h = tcfg.compact_dim, tcfg.hidden_dim
     return {
@@ -141,7 +155,6 @@ def model_widths(tcfg: TrainConfig) -> dict[str, Any]:
 
 def pixel_world_encoder(cfg: Any) -> Any:
     """The frozen pixel-patch source f, as extraction rebuilds it from the config."""
-    from copper_probe.models.world_encoder import WorldEncoderConfig, build_world_encoder
 
     return build_world_encoder(WorldEncoderConfig(kind="pixels", pixel_projection="orthogonal", out_dim=cfg.world_dim,
                                                   pixel_position_dims=cfg.world_position_dims,
@@ -205,7 +218,6 @@ def content_sha256(images: list[Any], state: Any, action: Any) -> str:
 
 def build_policy(cfg: Any, seed: int) -> Any:
     """A freshly initialised policy; the EMA compactor starts as a copy of the online one."""
-    from copper_probe.models.policy import CopperPolicy
 
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
@@ -226,7 +238,6 @@ def shifted(u: torch.Tensor, shift: float) -> torch.Tensor:
 def training_loss(policy: Any, decoder: Any, data: Any, rows: torch.Tensor, text: tuple[torch.Tensor, torch.Tensor],
                   tcfg: TrainConfig, gen: torch.Generator) -> tuple[torch.Tensor, dict[str, float]]:  # fmt: skip
     """The joint loss on the frames ``rows`` [B] of ``data``; returns (loss, {name: value})."""
-    from copper_probe.models.flow import noised, velocity_target
 
     cfg = policy.cfg
     b = rows.shape[0]
@@ -322,7 +333,6 @@ def _load_resume(out: Path, policy: Any, opt: torch.optim.Optimizer, gen: torch.
                  identity: dict[str, Any]) -> tuple[int, list[dict[str, Any]], dict[str, float]]:  # fmt: skip
     from safetensors.torch import load_file
 
-    from copper_probe.models.checkpoint import read_toolkit
 
     folder = out / RESUME_DIR
     meta = json.loads((folder / "state.json").read_text(encoding="utf-8"))
@@ -345,8 +355,6 @@ def _load_resume(out: Path, policy: Any, opt: torch.optim.Optimizer, gen: torch.
 
 
 def _write_checkpoint(out: Path, cfg: Any, policy: Any, normalization: dict[str, Any]) -> None:
-    from copper_probe.models.checkpoint import write_toolkit
-
     write_toolkit(out, cfg, _policy_tensors(policy), normalization)
 
 
@@ -369,12 +377,6 @@ def train(dataset: str | Path, out: str | Path, tcfg: TrainConfig, *, resume: bo
 
     from tqdm import tqdm
 
-    from copper_probe.data.cameras import map_cameras
-    from copper_probe.data.lerobot import open_dataset
-    from copper_probe.models.flow import ActionDecoderParts, FlowActionDecoder, FlowConfig
-    from copper_probe.models.policy import decoder_layout
-    from copper_probe.training.data import load_training_data
-    from copper_probe.training.text import TEXT_EMBEDDINGS_FILE, word_table_embeddings, write_word_table
 
     out = Path(out)
     ds = open_dataset(dataset)

@@ -26,12 +26,20 @@ from typing import Any
 import numpy as np
 import torch
 
+from copper_probe.data.lerobot import open_dataset
 from copper_probe.errors import UserInputError
-from copper_probe.io.episode_ids import split_episode_id
-from copper_probe.io.table import RepresentationTable
-from copper_probe.viz.attention import CMAP_V, CMAP_Z, compose_canvas, render_maps
-from copper_probe.viz.recording import check_port_free
 from copper_probe.extractors.attention import AttentionExport, load_attention_export
+from copper_probe.io.episode_ids import split_episode_id
+from copper_probe.io.export import load_export
+from copper_probe.io.table import RepresentationTable, flatten_rep
+from copper_probe.viz.attention import (
+    CMAP_V,
+    CMAP_Z,
+    colormap_table,
+    compose_canvas,
+    render_maps,
+)
+from copper_probe.viz.recording import check_port_free
 
 logger = logging.getLogger(__name__)
 
@@ -111,7 +119,6 @@ def project(p: Projection, x: torch.Tensor) -> np.ndarray:
 
 def time_colours(n: int) -> np.ndarray:
     """Viridis from the first to the last of ``n`` frames: uint8 [n, 3]."""
-    from copper_probe.viz.attention import colormap_table
 
     idx = np.round(np.linspace(0, 255, n)).astype(np.intp) if n > 1 else np.zeros(n, dtype=np.intp)
     return colormap_table("viridis")[idx]
@@ -120,7 +127,6 @@ def time_colours(n: int) -> np.ndarray:
 def load_variants(paths: Sequence[str | os.PathLike[str]],
                   datasets: Sequence[str | os.PathLike[str]] | None = None) -> list[Variant]:  # fmt: skip
     """Open each export directory as a variant; names are made unique in order."""
-    from copper_probe.io.export import load_export
 
     if not paths:
         raise UserInputError("the explorer needs at least one export directory")
@@ -250,7 +256,6 @@ class Explorer:
 
     def projection(self, variant: str, rep: str) -> Projection:
         """The PCA of ``rep`` fitted on variant ``variant``'s clean rows (cached)."""
-        from copper_probe.io.table import flatten_rep
 
         key = (variant, rep)
         if key not in self._projections:
@@ -261,7 +266,6 @@ class Explorer:
     # ------------------------------------------------------------------ drawing
     def redraw(self) -> None:
         """Draw the shown episodes' curves and perturbed states of the chosen variant and representation."""
-        from copper_probe.io.table import flatten_rep
 
         with self._lock:
             for node in self._nodes:
@@ -303,7 +307,6 @@ class Explorer:
 
     def show_frame(self) -> None:
         """Move the marker to the slider's frame and show that frame (with its attention when stored)."""
-        from copper_probe.io.table import flatten_rep
 
         v, e = self.current, int(self.focus.value)
         frames = self._focus_frames()
@@ -331,8 +334,6 @@ class Explorer:
         )
 
     def _dataset(self, v: Variant, d: int) -> Any:
-        from copper_probe.data.lerobot import open_dataset
-
         key = (v.name, d)
         if key not in self._datasets:
             if d >= len(v.datasets):

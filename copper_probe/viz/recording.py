@@ -70,10 +70,20 @@ import torch
 from tqdm import tqdm
 
 from copper_probe._atomic import atomic_path
+from copper_probe._atomic import check_writable as check_file
+from copper_probe.data.lerobot import open_dataset
+from copper_probe.diagnostics.focus import (
+    FocusConfig,
+    dataset_frames,
+    default_masks,
+    episode_masks,
+    frame_views_focus,
+)
 from copper_probe.errors import UserInputError
 from copper_probe.extractors.attention import MAP_KINDS, AttentionExport
 from copper_probe.io.episode_ids import split_episode_id
 from copper_probe.io.layout import ViewLayout
+from copper_probe.metrics.focus import mask_regions
 from copper_probe.viz.attention import (
     CMAP_V,
     CMAP_Z,
@@ -113,7 +123,6 @@ class AttentionRecordingConfig:
 
 def check_writable(out: Path) -> None:
     """A clear error now, before any work, when ``out`` cannot be written."""
-    from copper_probe._atomic import check_writable as check_file
 
     if out.is_dir():
         raise UserInputError(f"--out {out} is a directory; give a file path ending in .rrd")
@@ -234,7 +243,6 @@ def _log_focus(rec: Any, base: str, name: str, kind: str, layout: ViewLayout, pa
     """Mass and IoU of one map per view and region (present regions only); the baselines once per view."""
     import rerun as rr
 
-    from copper_probe.diagnostics.focus import frame_views_focus
 
     focus = frame_views_focus(patch_map, layout, [m[f] for m in masks.masks], masks.views, masks.regions, masks.focus)
     for view, ff in zip(layout.view_names, focus, strict=True):
@@ -344,7 +352,6 @@ def write_attention_recording(
     """
     import rerun as rr
 
-    from copper_probe.data.lerobot import open_dataset
 
     if not 1 <= len(sources) <= MAX_SOURCES:
         raise UserInputError(
@@ -410,13 +417,6 @@ def write_attention_recording(
 def _focus_setup(source: AttentionExport, roots: Sequence[Path], plan: Mapping[int, list[int]],
                  masks: Sequence[Any] | None, focus: Any) -> dict[str, Any]:  # fmt: skip
     """The mask folders, the recording-id key of the focus settings and a loader of each episode's masks."""
-    from copper_probe.metrics.focus import mask_regions
-    from copper_probe.diagnostics.focus import (
-        FocusConfig,
-        dataset_frames,
-        default_masks,
-        episode_masks,
-    )
 
     cfg = focus if focus is not None else FocusConfig()
     sets = list(masks) if masks is not None else default_masks(roots)

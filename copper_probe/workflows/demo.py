@@ -26,9 +26,24 @@ from pathlib import Path
 from typing import Any
 
 from copper_probe._atomic import atomic_write_text
+from copper_probe.data.masks import open_masks
+from copper_probe.data.sim.generate import SimulateConfig, write_simulated_dataset
+from copper_probe.data.sim.scene import LAYOUT_CAMERAS, TASKS
+from copper_probe.diagnostics.focus import FocusConfig
 from copper_probe.errors import UserInputError
+from copper_probe.extractors.attention import load_attention_export
+from copper_probe.extractors.copper import ExtractOptions, extract_checkpoint
+from copper_probe.extractors.sampling import SamplingConfig
+from copper_probe.models.checkpoint import read_toolkit
 from copper_probe.models.shipped import portable_path
+from copper_probe.reports.closed_loop import closed_loop_plot
 from copper_probe.reports.findings import findings_markdown, paper_orderings
+from copper_probe.reports.report import ReportConfig
+from copper_probe.viz.recording import (
+    AttentionRecordingConfig,
+    write_attention_recording,
+)
+from copper_probe.workflows.report import run_report
 
 logger = logging.getLogger(__name__)
 
@@ -98,13 +113,6 @@ def run_demo(out: str | os.PathLike[str], cfg: DemoConfig = DemoConfig(), *, var
     """Simulate, extract every shipped variant, report, record; returns the summary (also ``demo.json``)."""
     from tqdm import tqdm
 
-    from copper_probe.data.sim.generate import SimulateConfig, write_simulated_dataset
-    from copper_probe.data.sim.scene import LAYOUT_CAMERAS, TASKS
-    from copper_probe.extractors.copper import ExtractOptions, extract_checkpoint
-    from copper_probe.extractors.sampling import SamplingConfig
-    from copper_probe.models.checkpoint import read_toolkit
-    from copper_probe.reports.report import ReportConfig
-    from copper_probe.workflows.report import run_report
 
     root = Path(out)
     _check_out(root)
@@ -174,8 +182,6 @@ def run_demo(out: str | os.PathLike[str], cfg: DemoConfig = DemoConfig(), *, var
     }
     findings = root / "FINDINGS.md"
     if evaluation is not None and evaluation.get("conditions"):
-        from copper_probe.reports.closed_loop import closed_loop_plot
-
         closed_loop_plot(evaluation, root / "closed_loop.png")
     atomic_write_text(findings, findings_markdown(checks, evaluation, summary, training_seed=TRAINING_SCENE_SEED,
                                                   probe_grid=(len(DEMO_PROBE_ALPHAS), DEMO_PROBE_FOLDS)))
@@ -187,13 +193,6 @@ def run_demo(out: str | os.PathLike[str], cfg: DemoConfig = DemoConfig(), *, var
 def _record(exports: dict[str, Path], ds: Path, out: Path, per_task: int) -> str:
     """full beside no_future on the first episode of each task (the dataset is task-major), with the
     segmentation masks and the attention-focus series."""
-    from copper_probe.data.masks import open_masks
-    from copper_probe.diagnostics.focus import FocusConfig
-    from copper_probe.extractors.attention import load_attention_export
-    from copper_probe.viz.recording import (
-        AttentionRecordingConfig,
-        write_attention_recording,
-    )
 
     names = ["full", "no_future"] if "no_future" in exports else ["full"]
     sources = [load_attention_export(exports[n]) for n in names]

@@ -14,8 +14,13 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+from copper_probe.diagnostics.masking import mask_patches_document
 from copper_probe.errors import UserInputError
+from copper_probe.extractors.cache import cached_checkpoint_hash
+from copper_probe.extractors.masking import MaskingConfig
+from copper_probe.extractors.sampling import SamplingConfig
 from copper_probe.io.table import RepresentationTable
+from copper_probe.models.shipped import local_path
 from copper_probe.reports.measures import provenance_of
 from copper_probe.reports.report import ReportConfig, build_report
 
@@ -27,8 +32,6 @@ def masking_job(label: str, table: RepresentationTable, base: Any) -> tuple[Path
     Raises:
         UserInputError: the input records no checkpoint or datasets, or the checkpoint is gone or changed.
     """
-    from copper_probe.extractors.cache import cached_checkpoint_hash
-    from copper_probe.extractors.sampling import SamplingConfig
 
     prov = provenance_of(table)
     ck = prov.get("checkpoint") if isinstance(prov.get("checkpoint"), Mapping) else None
@@ -38,7 +41,6 @@ def masking_job(label: str, table: RepresentationTable, base: Any) -> tuple[Path
             f"--patch-masking runs each input's checkpoint, but {where} records none (a feature file or a foreign "
             "export); pass exports written by 'copper-probe extract' or drop --patch-masking"
         )
-    from copper_probe.models.shipped import local_path
 
     path = local_path(str(ck["path"]))
     if not path.exists():
@@ -81,8 +83,6 @@ def masking_section(variants: Sequence[Any], masks: Sequence[str] | None, device
     Raises:
         UserInputError: an input without a usable checkpoint, inputs of different datasets, bad masks.
     """
-    from copper_probe.diagnostics.masking import mask_patches_document
-    from copper_probe.extractors.masking import MaskingConfig
 
     base = MaskingConfig(device=device)
     jobs = [masking_job(v.label, v.table, base) for v in variants]

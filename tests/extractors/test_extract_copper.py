@@ -355,12 +355,14 @@ def test_full_disk_keeps_finished_shards_and_resumes(setup, tmp_path, monkeypatc
             raise OSError(28, "No space left on device")
         return real(arrays, path, metadata)
 
-    monkeypatch.setattr(sio, "save_safetensors", full_after_three)
+    from copper_probe.extractors import pipeline
+
+    monkeypatch.setattr(pipeline, "save_safetensors", full_after_three)  # the name the extraction loop writes with
     out = tmp_path / "e"
     with pytest.raises(UserInputError, match="No space left on device; free space .* rerun the same command"):
         extract_checkpoint(ckpt, [ds], out, _opts(text))
     assert len(list((out / "shards").glob("shard-*.safetensors"))) == 3
-    monkeypatch.setattr(sio, "save_safetensors", real)
+    monkeypatch.setattr(pipeline, "save_safetensors", real)
     assert extract_checkpoint(ckpt, [ds], out, _opts(text))["shards_written"] == 3
     assert load_export(out).num_rows == 240
     shutil.rmtree(out)

@@ -3,8 +3,8 @@
 Layers, highest first: cli → workflows | doctor → reports | viz → diagnostics | training →
 extractors → data | models | metrics → io; the shared helpers (errors, files, devices,
 formatting, parsing) import none of them; no two modules of a package import each other
-in a cycle. An import of the toolkit's own modules inside a function needs a comment that
-says why (an optional extra, start-up time).
+in a cycle. An import of the toolkit's own modules inside a function needs a comment on its
+line that says why (an optional extra, start-up time).
 """
 
 import ast
@@ -34,8 +34,7 @@ def _inner_imports_without_reason(path: Path) -> list[str]:
         for inner in ast.walk(node):
             if isinstance(inner, ast.ImportFrom) and (inner.module or "").startswith("copper_probe"):
                 here = lines[inner.lineno - 1]
-                above = lines[inner.lineno - 2].strip() if inner.lineno > 1 else ""
-                if "#" not in here and not above.startswith("#"):
+                if "#" not in here:  # the reason is a comment on the import's own line
                     found.append(f"{path.relative_to(ROOT)}:{inner.lineno}: {here.strip()}")
     return found
 

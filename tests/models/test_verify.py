@@ -160,8 +160,9 @@ def test_cli_errors_are_one_line(world, tmp_path, capsys):
 
 def test_encoder_errors(world, tmp_path):
     ref = write_reference(tmp_path / "ref")
-    with pytest.raises(UserInputError, match=r"world encoder vjepa2_1_vitl_dist_vitG_384\.pt not found"):
-        _library(world, ref, world_encoder=None)
+    # Without --world-encoder, verify plans the world source as extraction does: this 32-wide model reads
+    # the pixel patches (V-JEPA 2.1 ViT-L gives 1024-wide tokens).
+    assert _library(world, ref, world_encoder=None)["world_encoder"]["kind"] == "pixels"
     with pytest.raises(UserInputError, match=r"searched: .*absent\.pt.*pass --world-encoder PATH"):
         _library(world, ref, world_encoder=tmp_path / "absent.pt")
     with pytest.raises(UserInputError, match=r"reads 32-wide world tokens but V-JEPA 2\.1 ViT-L gives 1024"):
@@ -195,7 +196,7 @@ def test_views_the_dataset_lacks(world, tmp_path):
 def test_a_user_module_world_encoder_cannot_be_rebuilt(world, tmp_path):
     raw = read_checkpoint(world["ck"])
     write_toolkit(tmp_path / "mod", raw.config.replace(world_encoder="module"), raw.tensors)
-    with pytest.raises(UserInputError, match=r"world encoder is a user module, which verify cannot build"):
+    with pytest.raises(UserInputError, match=r"world encoder is 'module', which the toolkit cannot build; pass --world-encoder pixels"):
         verify_against_reference(tmp_path / "mod", write_reference(tmp_path / "ref"), dataset=world["ds"],
                                  text_embeddings=world["text"])  # fmt: skip
 
@@ -260,7 +261,10 @@ def test_libero_vjepa_reads_previous_and_current_frames(libero, tmp_path, monkey
 
     # The golden tiny V-JEPA 2.1 (width 32 = the tiny policy's world width) stands in for ViT-L.
     tiny = VJEPA21Architecture(embed_dim=32, depth=12, num_heads=2, mlp_ratio=1.0)
+    from copper_probe.extractors import verify as verify_module
+
     monkeypatch.setattr(world_encoder, "VIT_LARGE", tiny)
+    monkeypatch.setattr(verify_module, "VIT_LARGE", tiny)
     ref = write_reference(tmp_path / "ref")
     result = verify_against_reference(libero["ck"], ref, dataset=libero["ds"], world_encoder=GOLDEN_VJEPA,
                                       frames=3)  # fmt: skip

@@ -216,7 +216,7 @@ def test_bad_settings_are_user_errors():
 
 
 def test_a_failure_while_writing_leaves_nothing(tmp_path, monkeypatch):
-    import copper_probe.reports.plots as plots
+    import copper_probe.reports.report as report_module
 
     f = variant_file(tmp_path, "shaped")
     before = listing(tmp_path)
@@ -224,7 +224,7 @@ def test_a_failure_while_writing_leaves_nothing(tmp_path, monkeypatch):
     def broken(*args, **kwargs):
         raise OSError(28, "No space left on device")
 
-    monkeypatch.setattr(plots, "write_plots", broken)
+    monkeypatch.setattr(report_module, "write_plots", broken)  # the name build_report calls
     with pytest.raises(OSError, match="No space left"):
         build_report([f], tmp_path / "nested" / "r", ReportConfig(n_splits=2, random_draws=1, probes=False, reps=("v",)))
     assert listing(tmp_path) == before

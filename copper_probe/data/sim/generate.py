@@ -33,6 +33,9 @@ import numpy as np
 
 from copper_probe import __version__
 from copper_probe._atomic import atomic_path, atomic_write_text
+from copper_probe.data.lerobot_write import write_dataset
+from copper_probe.data.sim.env import MASK_CLASSES, make_env
+from copper_probe.data.sim.expert import expert
 from copper_probe.data.sim.scene import LAYOUT_CAMERAS, TASKS, check_task, make_layout
 from copper_probe.errors import UserInputError
 
@@ -130,8 +133,6 @@ def simulate_episode(
     The episode dict holds ``observation.images.<cam>`` uint8 [T, H, W, 3],
     ``observation.state`` float32 [T, 5], ``action`` float32 [T, 5] and ``task``.
     """
-    from copper_probe.data.sim.env import make_env
-    from copper_probe.data.sim.expert import expert
 
     with make_env(task, layout, seed, image_sizes=image_sizes, fps=fps) as env:
         policy = expert(env)
@@ -235,8 +236,6 @@ def _save_npz(path: Path, **arrays: np.ndarray) -> None:
 
 
 def _write_masks(root: Path, config: SimulateConfig, episodes: list[SimulatedEpisode]) -> None:
-    from copper_probe.data.sim.env import MASK_CLASSES
-
     info = {
         "classes": list(MASK_CLASSES),
         "cameras": list(LAYOUT_CAMERAS[config.layout]),
@@ -268,7 +267,6 @@ def write_simulated_dataset(
     at the end, so ``out`` never holds a half-written dataset. Returns the summary
     that is also written to ``out/simulation.json``.
     """
-    from copper_probe.data.lerobot_write import write_dataset
 
     out = Path(out)
     _check_output(out, overwrite)

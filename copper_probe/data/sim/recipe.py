@@ -18,7 +18,9 @@ import shlex
 from pathlib import Path
 from typing import Any
 
+from copper_probe.data.sim.generate import SimulateConfig, write_simulated_dataset
 from copper_probe.errors import UserInputError
+from copper_probe.io.features import file_sha256
 
 logger = logging.getLogger(__name__)
 
@@ -28,7 +30,6 @@ SIMULATION_FILE = "simulation.json"
 
 def dataset_fingerprint(root: str | Path) -> str:
     """Hex SHA-256 over (relative path, size, content SHA-256) of the dataset's files."""
-    from copper_probe.io.features import file_sha256
 
     root = Path(root)
     h = hashlib.sha256()
@@ -74,7 +75,6 @@ def dataset_record(root: str | Path) -> dict[str, Any]:
 
 def regenerate(record: dict[str, Any], out: str | Path, *, workers: int = 1, progress: bool = False) -> Path:
     """Remake a recorded simulated dataset in ``out`` and check its fingerprint."""
-    from copper_probe.data.sim.generate import SimulateConfig, write_simulated_dataset
 
     recipe = record.get("recipe")
     if not recipe:
