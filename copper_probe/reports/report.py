@@ -383,17 +383,27 @@ class _Analysis:
     def paired(self, rep: str) -> dict[int, dict[str, float]]:
         return self.get(("paired", rep), lambda: paired_diag.unit_values(self.v.table, rep))
 
-    def geometry(self, rep: str, episodes: Sequence[int]) -> dict[str, Any]:
-        return self.get(("geometry", rep, tuple(episodes)),
-                        lambda: geometry(self.table(episodes), rep, self.cfg.geometry_config()))
+    def fit(self, command: str, rep: str, episodes: Sequence[int]) -> dict[str, Any]:
+        """The split-based result of ``command`` (geometry or a probe) refitted on ``episodes``."""
+        return self.get((command, rep, tuple(episodes)), lambda: SPLIT_FITS[command](self.table(episodes), rep, self.cfg))
 
-    def action(self, rep: str, episodes: Sequence[int]) -> dict[str, Any]:
-        return self.get(("probe_action", rep, tuple(episodes)),
-                        lambda: action_probe(self.table(episodes), rep, self.cfg.probe_config()))
 
-    def nuisance(self, rep: str, episodes: Sequence[int]) -> dict[str, Any]:
-        return self.get(("probe_perturbation", rep, tuple(episodes)),
-                        lambda: nuisance_probe(self.table(episodes), rep, self.cfg.probe_config()))
+# The split-based diagnostics a comparison refits on a subset of episodes: command -> fit.
+SPLIT_FITS: dict[str, Callable[[RepresentationTable, str, ReportConfig], dict[str, Any]]] = {
+    "geometry": lambda t, rep, cfg: geometry(t, rep, cfg.geometry_config()),
+    "probe_action": lambda t, rep, cfg: action_probe(t, rep, cfg.probe_config()),
+    "probe_perturbation": lambda t, rep, cfg: nuisance_probe(t, rep, cfg.probe_config()),
+}
+
+# The paired differences against the baseline, per command: (command, statistics, unit). Episodes are
+# paired by id (temporal per horizon, paired distances); splits by index (the same deterministic splits).
+COMPARED: tuple[tuple[str, tuple[str, ...], str], ...] = (
+    ("temporal", ("cosine", "displacement"), "episodes"),
+    ("geometry", ("overlap", "energy"), "splits"),
+    ("paired", ("normalized_l2", "cosine"), "episodes"),
+    ("probe_action", ("r2", "r2_variance_weighted"), "splits"),
+    ("probe_perturbation", ("balanced_accuracy",), "splits"),
+)
 
 
 def _documents(v: Variant, cfg: ReportConfig, notes: list[str]) -> dict[str, dict[str, Any]]:
@@ -459,7 +469,7 @@ def _metric_values(a: _Analysis, metric: str, rep: str, episodes: Sequence[int],
         if not vals:
             raise UserInputError("no episode here has perturbed views")
         return mean_ci(list(vals.values()), unit="episodes"), vals
-    res = a.geometry(rep, episodes) if command == "geometry" else a.action(rep, episodes)
+    res = a.fit(command, rep, episodes)
     vals = {int(s["split"]): float(s[stat]) for s in res["splits"]}
     return mean_ci(list(vals.values()), unit="splits"), vals
 
@@ -505,6 +515,50 @@ def resolve_baseline(labels: Sequence[str], baseline: str | None) -> str:
     return baseline
 
 
+class _RepIndex:
+    """Which representations each variant's documents hold, per command."""
+
+    def __init__(self, documents: Mapping[str, Mapping[str, Any]], labels: Sequence[str], baseline: str) -> None:
+        self.documents, self.labels, self.baseline = documents, list(labels), baseline
+
+    def of(self, label: str, command: str) -> list[str]:
+        doc = self.documents[label].get(command)
+        return list(doc["settings"]["reps"]) if doc else []
+
+    def common(self, command: str, among: Sequence[str] | None = None) -> list[str]:
+        """Representations of the baseline that every label in ``among`` (default: all) also has."""
+        group = self.labels if among is None else among
+        return [r for r in self.of(self.baseline, command) if all(r in self.of(lb, command) for lb in group)]
+
+    def holders(self, command: str, rep: str) -> list[str]:
+        """The labels that have ``rep`` for ``command`` (a no_world variant has no z, a no_vision one no v)."""
+        return [lb for lb in self.labels if rep in self.of(lb, command)]
+
+
+def _difference(a: _Analysis, base: _Analysis, command: str, stats: Sequence[str], unit: str, rep: str,
+                shared: Sequence[int], cfg: ReportConfig) -> Any:  # fmt: skip
+    """``a − base`` for one command and representation, paired over ``unit`` (episodes or splits)."""
+    if command == "temporal":
+        rows = []
+        for h in cfg.horizons:
+            row: dict[str, Any] = {"horizon": h}
+            for stat in stats:
+                row[stat] = _paired_episode_diff(
+                    {e: x[stat][h] for e, x in a.temporal(rep).items() if h in x[stat]},
+                    {e: x[stat][h] for e, x in base.temporal(rep).items() if h in x[stat]}, shared)
+            rows.append(row)
+        return rows
+    if unit == "episodes":
+        pa, pb = a.paired(rep), base.paired(rep)
+        return {stat: _paired_episode_diff({e: x[stat] for e, x in pa.items()}, {e: x[stat] for e, x in pb.items()}, shared)
+                for stat in stats}  # fmt: skip
+    ra, rb = a.fit(command, rep, shared), base.fit(command, rep, shared)
+    _check_same_splits(ra, rb, f"{command} {rep}")
+    return {stat: mean_ci([x - y for x, y in zip(geometry_diag.split_values(ra, stat), geometry_diag.split_values(rb, stat),
+                                                  strict=True)], difference=True, unit="splits")
+            for stat in stats}  # fmt: skip
+
+
 def compare(variants: Sequence[Variant], cfg: ReportConfig) -> dict[str, Any]:
     """Documents, paired differences, per-task values and orderings of ``variants``.
 
@@ -534,57 +588,15 @@ def compare(variants: Sequence[Variant], cfg: ReportConfig) -> dict[str, Any]:
     base = analyses[baseline]
     others = [lb for lb in labels if lb != baseline]
 
-    def reps_of(label: str, command: str) -> list[str]:
-        doc = documents[label].get(command)
-        return list(doc["settings"]["reps"]) if doc else []
-
-    def common_reps(command: str, among: Sequence[str] | None = None) -> list[str]:
-        """Representations of the baseline that every label in ``among`` (default: all) also has."""
-        group = labels if among is None else among
-        return [r for r in reps_of(baseline, command) if all(r in reps_of(lb, command) for lb in group)]
-
-    def holders(command: str, rep: str) -> list[str]:
-        """The labels that have ``rep`` for ``command`` (a no_world variant has no z, a no_vision one no v)."""
-        return [lb for lb in labels if rep in reps_of(lb, command)]
-
+    reps = _RepIndex(documents, labels, baseline)
     differences: dict[str, dict[str, Any]] = {lb: {} for lb in others}
     for lb in others:
-        a = analyses[lb]
-        d = differences[lb]
-        for rep in common_reps("temporal", [baseline, lb]):
-            rows = []
-            for h in cfg.horizons:
-                row: dict[str, Any] = {"horizon": h}
-                for stat in ("cosine", "displacement"):
-                    row[stat] = _paired_episode_diff(
-                        {e: x[stat][h] for e, x in a.temporal(rep).items() if h in x[stat]},
-                        {e: x[stat][h] for e, x in base.temporal(rep).items() if h in x[stat]}, shared)
-                rows.append(row)
-            d.setdefault("temporal", {})[rep] = rows
-        for rep in common_reps("geometry", [baseline, lb]):
-            ga, gb = a.geometry(rep, shared), base.geometry(rep, shared)
-            _check_same_splits(ga, gb, f"geometry {rep}")
-            d.setdefault("geometry", {})[rep] = {
-                stat: mean_ci([x - y for x, y in zip(geometry_diag.split_values(ga, stat), geometry_diag.split_values(gb, stat), strict=True)], difference=True, unit="splits")
-                for stat in ("overlap", "energy")
-            }
-        for rep in common_reps("paired", [baseline, lb]):
-            pa, pb = a.paired(rep), base.paired(rep)
-            d.setdefault("paired", {})[rep] = {
-                stat: _paired_episode_diff({e: x[stat] for e, x in pa.items()}, {e: x[stat] for e, x in pb.items()}, shared)
-                for stat in ("normalized_l2", "cosine")
-            }
-        for command, stats, fn_name in (("probe_action", ("r2", "r2_variance_weighted"), "action"),
-                                        ("probe_perturbation", ("balanced_accuracy",), "nuisance")):
-            for rep in common_reps(command, [baseline, lb]):
-                ra = getattr(a, fn_name)(rep, shared)
-                rb = getattr(base, fn_name)(rep, shared)
-                d.setdefault(command, {})[rep] = {
-                    stat: mean_ci([x - y for x, y in zip(geometry_diag.split_values(ra, stat), geometry_diag.split_values(rb, stat), strict=True)], difference=True, unit="splits")
-                    for stat in stats
-                }
+        for command, stats, unit in COMPARED:
+            for rep in reps.common(command, [baseline, lb]):
+                differences[lb].setdefault(command, {})[rep] = _difference(
+                    analyses[lb], base, command, stats, unit, rep, shared, cfg)
     per_task = _per_task(analyses, labels, baseline, shared, by_task, tasks is not None, cfg,
-                         lambda command: common_reps(command, [baseline]), holders, notes)
+                         lambda command: reps.common(command, [baseline]), reps.holders, notes)
     similarity = similarity_section(variants, baseline, notes) if cfg.similarity else None
     comparison = {
         "command": "report",
