@@ -42,9 +42,12 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from safetensors import SafetensorError, safe_open
+
 from copper_probe import __version__
 from copper_probe.data.lerobot import open_dataset
 from copper_probe.data.sim._gl import _probe
+from copper_probe.diagnostics import DIAGNOSTICS, unmet_needs
 from copper_probe.errors import UserInputError
 from copper_probe.extractors.cache import cache_root, cached_checkpoint_hash
 from copper_probe.extractors.copper import check_sizes, map_views
@@ -256,6 +259,38 @@ def check_export(export: str | os.PathLike[str], checkpoint: str | os.PathLike[s
     return Check("export", "ok", f"{root} was extracted from this checkpoint ({content}; {rows})")
 
 
+def check_diagnostics(export: str | os.PathLike[str]) -> Check:
+    """Which diagnostics of the registry the export can feed, and what the others lack.
+
+    Reads only the manifest and the shards' headers (key names), not the tensors.
+    """
+    root = Path(export)
+    try:
+        manifest = read_manifest(root)
+        keys: set[str] = set()
+        for entry in manifest.get("shards", []):
+            with safe_open(str(root / entry["file"]), framework="pt") as fh:
+                keys.update(fh.keys())
+    except _CAUGHT as exc:
+        return Check("diagnostics", "error", _first_line(exc))
+    except SafetensorError as exc:
+        return Check("diagnostics", "error", f"{root}: a shard is not a readable safetensors file ({exc}); "
+                                             "rerun the extraction")  # fmt: skip
+    if ((manifest.get("provenance") or {}).get("checkpoint") or {}).get("path"):
+        keys.add("checkpoint")
+    ready, lacking = [], []
+    for name, diag in DIAGNOSTICS.items():
+        unmet = unmet_needs(diag, keys)
+        if unmet:
+            lacking.append(f"{name} (needs {'; '.join(unmet)})")
+        else:
+            ready.append(name)
+    text = f"the export feeds {', '.join(ready) or 'no diagnostic'}"
+    if lacking:
+        text += f"; not {', '.join(lacking)}"
+    return Check("diagnostics", "ok" if ready else "warning", text)
+
+
 def estimate_export_bytes(cfg: Any, datasets: Sequence[Any], opts: DoctorOptions) -> int:
     """Bytes an extraction of every episode of ``datasets`` writes (z and v float32, actions, extras).
 
@@ -392,6 +427,7 @@ def run_doctor(checkpoint: str | os.PathLike[str] | None = None, datasets: Seque
         checks.extend(check_cameras(cfg, ds, opts) for ds in opened)
     if export is not None:
         checks.append(check_export(export, checkpoint, opts.preset, cfg is not None))
+        checks.append(check_diagnostics(export))
     checks.append(check_disk(cfg, opened, opts))
     checks.append(check_mujoco(opts.simulate))
     if opts.device is not None:

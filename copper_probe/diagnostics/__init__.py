@@ -40,23 +40,37 @@ class Diagnostic:
     text: Callable[[Mapping[str, Any]], str]  # the terminal table
     markdown: Callable[[Mapping[str, Any]], list[str]] | None = None  # the report's section
     inputs: str = "table"  # "table" (one input), "pair", "attention" or "checkpoints"
+    # What the diagnostic needs from an export, as (what, keys of a shard or manifest facts any of which suffices).
+    needs: tuple[tuple[str, tuple[str, ...]], ...] = ()
 
 
+def unmet_needs(diag: Diagnostic, available: set[str]) -> list[str]:
+    """What ``diag`` needs that an export offering ``available`` (shard keys and manifest facts) lacks."""
+    return [what for what, any_of in diag.needs if not any(k in available for k in any_of)]
+
+
+_REPS = ("representations z or v", ("z", "v"))
+_PERTURBED = ("perturbed views (extract samples frames with the five perturbations)", ("perturbed.z", "perturbed.v"))
 TABLE_DIAGNOSTICS: tuple[Diagnostic, ...] = (
-    Diagnostic(temporal.NAME, temporal.HELP, temporal.TemporalOptions, temporal.run, temporal.text),
-    Diagnostic(geometry.NAME, geometry.HELP, geometry.GeometryOptions, geometry.run, geometry.text),
-    Diagnostic(paired.NAME, paired.HELP, paired.PairedOptions, paired.run, paired.text),
-    Diagnostic(probes.NAME, probes.HELP, probes.ProbeOptions, probes.run, probes.text),
+    Diagnostic(temporal.NAME, temporal.HELP, temporal.TemporalOptions, temporal.run, temporal.text, needs=(_REPS,)),
+    Diagnostic(geometry.NAME, geometry.HELP, geometry.GeometryOptions, geometry.run, geometry.text,
+               needs=(("z", ("z",)), _PERTURBED)),  # fmt: skip
+    Diagnostic(paired.NAME, paired.HELP, paired.PairedOptions, paired.run, paired.text, needs=(_PERTURBED,)),
+    Diagnostic(probes.NAME, probes.HELP, probes.ProbeOptions, probes.run, probes.text,
+               needs=(_REPS, ("action chunks (the action probe) or perturbed views (the nuisance probe)",
+                              ("action", "perturbed.z", "perturbed.v")))),  # fmt: skip
 )
 DIAGNOSTICS: dict[str, Diagnostic] = {
     **{d.name: d for d in TABLE_DIAGNOSTICS},
     similarity.NAME: Diagnostic(similarity.NAME, similarity.HELP, similarity.SimilarityOptions, similarity.run,
-                                similarity.text, inputs="pair"),  # fmt: skip
+                                similarity.text, inputs="pair", needs=(_REPS,)),  # fmt: skip
     focus.NAME: Diagnostic(focus.NAME, focus.HELP, focus.FocusConfig, focus.focus_document, focus.text,
-                           focus.markdown, inputs="attention"),  # fmt: skip
+                           focus.markdown, inputs="attention",
+                           needs=(("attention frames (extract --attention-frames)", ("extra.attn_rows",)),)),  # fmt: skip
     masking.NAME: Diagnostic(masking.NAME, masking.HELP, masking.MaskingOptions, masking.mask_patches_document,
-                             masking.text, masking.markdown, inputs="checkpoints"),  # fmt: skip
+                             masking.text, masking.markdown, inputs="checkpoints",
+                             needs=(("the checkpoint it was extracted from, in its provenance", ("checkpoint",)),)),  # fmt: skip
 }
 
-__all__ = ["DIAGNOSTICS", "TABLE_DIAGNOSTICS", "Diagnostic", "focus", "geometry", "masking", "paired", "probes",
+__all__ = ["DIAGNOSTICS", "TABLE_DIAGNOSTICS", "Diagnostic", "unmet_needs", "focus", "geometry", "masking", "paired", "probes",
            "similarity", "temporal"]  # fmt: skip

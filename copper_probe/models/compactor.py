@@ -17,40 +17,12 @@ import torch.nn.functional as F
 from torch import nn
 
 from copper_probe.errors import UserInputError
+from copper_probe.models.blocks import FeedForward, RMSNorm
 from copper_probe.models.config import PolicyConfig
 
 QUERY_TYPE_H = 0  # query_type_embed row of a horizontal-band query
 QUERY_TYPE_V = 1  # ... of a vertical-band query
 QUERY_TYPE_G = 2  # ... of a global query (the released layout has none)
-
-
-class RMSNorm(nn.Module):
-    """RMS normalisation over the last axis, computed in fp32, then a learned gain."""
-
-    def __init__(self, dim: int, eps: float) -> None:
-        super().__init__()
-        self.eps = eps
-        self.weight = nn.Parameter(torch.ones(dim))
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """x [..., dim] -> [..., dim], same dtype."""
-        # fp32 statistics: bf16 sums of 384 squares lose the low bits the release keeps.
-        xf = x.float()
-        normed = (xf * torch.rsqrt(xf.pow(2).mean(dim=-1, keepdim=True) + self.eps)).to(x.dtype)
-        return normed * self.weight
-
-
-class FeedForward(nn.Module):
-    """Linear -> exact GELU -> (dropout slot, identity at inference) -> Linear."""
-
-    def __init__(self, dim: int, hidden: int) -> None:
-        super().__init__()
-        # The identity keeps the released key indices (net.0, net.3).
-        self.net = nn.Sequential(nn.Linear(dim, hidden), nn.GELU(), nn.Identity(), nn.Linear(hidden, dim))
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """x [..., dim] -> [..., dim]."""
-        return self.net(x)
 
 
 def _attend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, num_heads: int,
@@ -89,8 +61,8 @@ class CrossAttention(nn.Module):
         self.k = nn.Linear(context_dim, inner)
         self.v = nn.Linear(context_dim, inner)
         self.o = nn.Linear(inner, dim)
-        self.norm_q = RMSNorm(inner, eps)
-        self.norm_k = RMSNorm(inner, eps)
+        self.norm_q = RMSNorm(inner, eps, gain_in_input_dtype=False)
+        self.norm_k = RMSNorm(inner, eps, gain_in_input_dtype=False)
 
     def forward(self, x: torch.Tensor, keys: torch.Tensor, values: torch.Tensor,
                 bias: torch.Tensor | None = None, return_attn: bool = False,

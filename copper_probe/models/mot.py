@@ -30,6 +30,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from copper_probe.errors import UserInputError
+from copper_probe.models.blocks import FeedForward, RMSNorm
 
 logger = logging.getLogger(__name__)
 
@@ -209,22 +210,6 @@ def build_joint_mask(
 # ---------------------------------------------------------------------------------------
 
 
-class RMSNorm(nn.Module):
-    """Root-mean-square norm over the last axis, statistic in at least float32, learned gain."""
-
-    def __init__(self, dim: int, eps: float = 1e-6) -> None:
-        super().__init__()
-        self.eps = float(eps)
-        self.weight = nn.Parameter(torch.ones(dim))
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """``x [..., dim]`` -> ``[..., dim]`` in ``x.dtype``."""
-        # bf16 inputs get a float32 statistic; float64 inputs keep float64 (parity checks).
-        xw = x.to(torch.promote_types(x.dtype, torch.float32))
-        normed = xw * torch.rsqrt(xw.pow(2).mean(dim=-1, keepdim=True) + self.eps)
-        return normed.to(x.dtype) * self.weight.to(x.dtype)
-
-
 class Attention(nn.Module):
     """q/k/v/o projections with RMSNorm on q and k over the full inner width.
 
@@ -288,19 +273,6 @@ def multi_head_attention(
     vh = v.reshape(b, sk, num_heads, hd).transpose(1, 2)  # (B, nh, Sk, hd)
     out = F.scaled_dot_product_attention(qh, kh, vh, attn_mask=mask)  # (B, nh, Sq, hd)
     return out.transpose(1, 2).reshape(b, sq, inner)  # (B, Sq, inner)
-
-
-class FeedForward(nn.Module):
-    """Linear -> exact GELU -> Linear."""
-
-    def __init__(self, dim: int, hidden: int) -> None:
-        super().__init__()
-        # Slot 2 held a dropout in training; an Identity keeps the released key names net.0 / net.3.
-        self.net = nn.Sequential(nn.Linear(dim, hidden), nn.GELU(), nn.Identity(), nn.Linear(hidden, dim))
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """``[B, S, dim]`` -> ``[B, S, dim]``."""
-        return self.net(x)
 
 
 @dataclass(frozen=True)

@@ -56,9 +56,9 @@ def test_a_healthy_tiny_setup_passes_every_check(setup, capsys):
     assert rc == 0, lines
     checks = [line.split(": ", 2) for line in lines[:-1]]
     assert [c[1] for c in checks] == ["checkpoint", "keys", "dataset", "world encoder", "text encoder", "cameras",
-                                      "export", "disk", "mujoco"]  # fmt: skip
+                                      "export", "diagnostics", "disk", "mujoco"]  # fmt: skip
     assert all(c[0] == "ok" for c in checks), lines
-    assert lines[-1] == "0 error(s), 0 warning(s), 9 ok"
+    assert lines[-1] == "0 error(s), 0 warning(s), 10 ok"
     assert lines[0] == f"ok: checkpoint: {s['ckpt']} opens (toolkit format, preset tiny-robotwin, variant full, untrained)"
     assert lines[3] == "ok: world encoder: pixel patches projected to width 32 (no file needed)"
     assert lines[4] == f"ok: text encoder: precomputed embeddings {s['text']} holds all 2 instructions of the dataset"
@@ -66,7 +66,9 @@ def test_a_healthy_tiny_setup_passes_every_check(setup, capsys):
                         "(32x32 -> 32x32); cam_right_wrist <- cam_right_wrist (32x32 -> 32x32); frame 0 of episode 0 "
                         "decodes")  # fmt: skip
     assert lines[6] == f"ok: export: {s['export']} was extracted from this checkpoint ({s['hash']}; 20 rows, variant full)"
-    assert lines[7].startswith("ok: disk: ") and f"free at {s['tmp']}, the export needs about " in lines[7]
+    assert lines[7] == ("ok: diagnostics: the export feeds temporal, geometry, paired, probe, similarity, focus, "
+                        "mask-patches")  # fmt: skip
+    assert lines[8].startswith("ok: disk: ") and f"free at {s['tmp']}, the export needs about " in lines[8]
 
 
 def test_the_size_estimate_is_close_to_what_extraction_wrote(setup):
@@ -219,3 +221,17 @@ def test_a_device_torch_cannot_see_is_an_error_line(capsys):
     assert rc == 2 and "error: device: 'tpu-ish' is not a torch device; pass cpu, cuda or cuda:N" in lines
     rc, _, err = _run(capsys, "--stride", "0")
     assert rc == 2 and err == "copper-probe: error: --stride must be >= 1, got 0\n"
+
+
+def test_the_diagnostics_check_says_what_an_export_lacks(setup, capsys):
+    from copper_probe.io import write_export
+    from copper_probe.io.synthetic import SyntheticSpec, synthetic_table
+
+    table = synthetic_table(SyntheticSpec())
+    bare = write_export(setup["tmp"] / "bare_export", [table.__class__(**{**table.__dict__, "perturbed": None})])
+    rc, lines, _ = _run(capsys, "--export", bare)
+    line = next(x for x in lines if x.startswith("ok: diagnostics: "))
+    assert line.startswith("ok: diagnostics: the export feeds temporal, probe, similarity; not ")
+    assert "geometry (needs perturbed views (extract samples frames with the five perturbations))" in line
+    assert "focus (needs attention frames (extract --attention-frames))" in line
+    assert "mask-patches (needs the checkpoint it was extracted from, in its provenance)" in line
