@@ -120,12 +120,9 @@ def run_attention(args: argparse.Namespace) -> int:
             raise UserInputError(
                 f"{args.source} holds no attention (no extra.attn_rows in any shard); extract with --attention-frames"
             )
-    try:
-        cfg = AttentionRecordingConfig(
-            episodes=tuple(episodes), steps=None if args.all_steps else args.steps, smooth=not args.no_smooth
-        )
-    except ValueError as exc:
-        raise UserInputError(f"{exc}; pass each episode once") from None
+    cfg = AttentionRecordingConfig(
+        episodes=tuple(episodes), steps=None if args.all_steps else args.steps, smooth=not args.no_smooth
+    )
     masks = focus = None
     if args.masks:
         masks, focus = [open_masks(m) for m in args.masks], FocusConfig(q=args.focus_q)

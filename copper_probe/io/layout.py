@@ -10,6 +10,8 @@ from __future__ import annotations
 import dataclasses
 from typing import TYPE_CHECKING
 
+from copper_probe.errors import UserInputError
+
 if TYPE_CHECKING:
     from copper_probe.models.config import PolicyConfig
 
@@ -28,20 +30,20 @@ class ViewLayout:
     def __post_init__(self) -> None:
         n = len(self.camera_keys)
         if n == 0:
-            raise ValueError("ViewLayout.camera_keys: expected at least one camera, got none")
+            raise UserInputError("ViewLayout.camera_keys: expected at least one camera, got none")
         for name in ("grids", "view_origins"):
             value = getattr(self, name)
             if len(value) != n:
-                raise ValueError(f"ViewLayout.{name}: expected {n} entries (one per camera), got {len(value)}")
+                raise UserInputError(f"ViewLayout.{name}: expected {n} entries (one per camera), got {len(value)}")
         for h, w in self.grids:
             if h < 1 or w < 1:
-                raise ValueError(f"ViewLayout.grids: expected positive patch grids, got {h}x{w}")
+                raise UserInputError(f"ViewLayout.grids: expected positive patch grids, got {h}x{w}")
         if self.view_layout not in ("horizontal", "tshape"):
-            raise ValueError(f"ViewLayout.view_layout: expected 'horizontal' or 'tshape', got {self.view_layout!r}")
+            raise UserInputError(f"ViewLayout.view_layout: expected 'horizontal' or 'tshape', got {self.view_layout!r}")
         rows, cols = self.canvas
         for (h, w), (r0, c0) in zip(self.grids, self.view_origins, strict=True):
             if r0 < 0 or c0 < 0 or r0 + h > rows or c0 + w > cols:
-                raise ValueError(
+                raise UserInputError(
                     f"ViewLayout: a {h}x{w} view at {(r0, c0)} does not fit the {rows}x{cols} canvas; fix view_origins"
                 )
 

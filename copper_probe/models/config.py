@@ -50,9 +50,9 @@ class ViewSpec:
 
     def __post_init__(self) -> None:
         if not self.key:
-            raise ValueError("ViewSpec.key is empty; give the dataset's camera key")
+            raise UserInputError("ViewSpec.key is empty; give the dataset's camera key")
         if self.height <= 0 or self.width <= 0:
-            raise ValueError(f"ViewSpec {self.key!r}: size {self.height}x{self.width} must be positive")
+            raise UserInputError(f"ViewSpec {self.key!r}: size {self.height}x{self.width} must be positive")
 
 
 @dataclass(frozen=True)
@@ -74,15 +74,15 @@ class DinoConfig:
         for name, limit in limits.items():
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or not 0 < value <= limit:
-                raise ValueError(f"DinoConfig.{name}={value!r} must be an integer from 1 to {limit}")
+                raise UserInputError(f"DinoConfig.{name}={value!r} must be an integer from 1 to {limit}")
         if not isinstance(self.num_registers, int) or not 0 <= self.num_registers <= 1024:
-            raise ValueError(f"DinoConfig.num_registers={self.num_registers!r} must be an integer from 0 to 1024")
+            raise UserInputError(f"DinoConfig.num_registers={self.num_registers!r} must be an integer from 0 to 1024")
         if self.hidden_size % self.num_heads:
-            raise ValueError(
+            raise UserInputError(
                 f"DinoConfig.hidden_size={self.hidden_size} is not divisible by num_heads={self.num_heads}"
             )
         if self.num_registers < 0:
-            raise ValueError(f"DinoConfig.num_registers={self.num_registers} must be >= 0")
+            raise UserInputError(f"DinoConfig.num_registers={self.num_registers} must be >= 0")
 
 
 @dataclass(frozen=True)
@@ -138,27 +138,27 @@ class PolicyConfig:
 
     def __post_init__(self) -> None:
         if not self.views:
-            raise ValueError("PolicyConfig.views is empty; a policy needs at least one camera")
+            raise UserInputError("PolicyConfig.views is empty; a policy needs at least one camera")
         if len({v.key for v in self.views}) != len(self.views):
-            raise ValueError(f"PolicyConfig.views has duplicate camera keys: {[v.key for v in self.views]}")
+            raise UserInputError(f"PolicyConfig.views has duplicate camera keys: {[v.key for v in self.views]}")
         if self.view_layout not in VIEW_LAYOUTS:
-            raise ValueError(f"PolicyConfig.view_layout={self.view_layout!r}; expected one of {VIEW_LAYOUTS}")
+            raise UserInputError(f"PolicyConfig.view_layout={self.view_layout!r}; expected one of {VIEW_LAYOUTS}")
         if self.world_encoder not in WORLD_ENCODERS:
-            raise ValueError(f"PolicyConfig.world_encoder={self.world_encoder!r}; expected one of {WORLD_ENCODERS}")
+            raise UserInputError(f"PolicyConfig.world_encoder={self.world_encoder!r}; expected one of {WORLD_ENCODERS}")
         if self.variant in VARIANT_FLAGS and VARIANT_FLAGS[self.variant] != (
             self.use_world,
             self.use_future,
             self.use_vision,
         ):
-            raise ValueError(
+            raise UserInputError(
                 f"PolicyConfig.variant={self.variant!r} needs (use_world, use_future, use_vision)="
                 f"{VARIANT_FLAGS[self.variant]}, got {(self.use_world, self.use_future, self.use_vision)}; "
                 "build it with with_variant()"
             )
         if self.use_future and not self.use_world:
-            raise ValueError("PolicyConfig.use_future=True needs use_world=True: future z comes from the compactor")
+            raise UserInputError("PolicyConfig.use_future=True needs use_world=True: future z comes from the compactor")
         if not (self.use_world or self.use_vision):
-            raise ValueError("PolicyConfig: use_world and use_vision are both False; the policy would see nothing")
+            raise UserInputError("PolicyConfig: use_world and use_vision are both False; the policy would see nothing")
         positive = (
             "action_dim", "proprio_dim", "action_per_frame", "future_blocks", "future_pool_size",
             "text_max_tokens", "sampler_tokens", "world_frames", "world_dim", "image_patch_size", "text_dim",
@@ -169,28 +169,28 @@ class PolicyConfig:
         for name in positive:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
-                raise ValueError(f"PolicyConfig.{name}={value!r} must be a positive integer")
+                raise UserInputError(f"PolicyConfig.{name}={value!r} must be a positive integer")
             # An untrusted config must not make the toolkit build something absurd: sizes are
             # bounded far above the released models (widths 4096, 30 layers, 256 x 320 views).
             if value > SIZE_LIMITS.get(name, DEFAULT_SIZE_LIMIT):
-                raise ValueError(
+                raise UserInputError(
                     f"PolicyConfig.{name}={value} exceeds the limit {SIZE_LIMITS.get(name, DEFAULT_SIZE_LIMIT)}; "
                     "this is not a model the toolkit can build (check the config)"
                 )
         for v in self.views:
             if not all(isinstance(x, int) and not isinstance(x, bool) and 0 < x <= MAX_VIEW_SIDE for x in (v.height, v.width)):
-                raise ValueError(
+                raise UserInputError(
                     f"PolicyConfig: view {v.key!r} is {v.height!r}x{v.width!r}; sides must be integers from 1 to "
                     f"{MAX_VIEW_SIDE} pixels"
                 )
         patches = sum((v.height // self.image_patch_size) * (v.width // self.image_patch_size) for v in self.views)
         if patches > MAX_PATCHES or len(self.views) > MAX_VIEWS:
-            raise ValueError(
+            raise UserInputError(
                 f"PolicyConfig: {len(self.views)} views with {patches} patches in all exceed the limits "
                 f"({MAX_VIEWS} views, {MAX_PATCHES} patches); check the config's image sizes"
             )
         if self.compact_heads * self.compact_head_dim != self.compact_dim:
-            raise ValueError(
+            raise UserInputError(
                 f"PolicyConfig: compact_heads*compact_head_dim={self.compact_heads * self.compact_head_dim} "
                 f"must equal compact_dim={self.compact_dim}"
             )
@@ -198,28 +198,28 @@ class PolicyConfig:
             isinstance(self.compact_comparator_dim, bool) or not isinstance(self.compact_comparator_dim, int)
             or self.compact_comparator_dim <= 0
         ):
-            raise ValueError(f"PolicyConfig.compact_comparator_dim={self.compact_comparator_dim!r} must be a positive int")
+            raise UserInputError(f"PolicyConfig.compact_comparator_dim={self.compact_comparator_dim!r} must be a positive int")
         for v in self.views:
             if v.height % self.image_patch_size or v.width % self.image_patch_size:
-                raise ValueError(
+                raise UserInputError(
                     f"PolicyConfig: view {v.key!r} is {v.height}x{v.width}, not a multiple of "
                     f"image_patch_size={self.image_patch_size}; resize the view to a multiple"
                 )
         if self.future_blocks % self.future_pool_size and self.future_semantic_steps is None:
-            raise ValueError(
+            raise UserInputError(
                 f"PolicyConfig: future_blocks={self.future_blocks} is not divisible by "
                 f"future_pool_size={self.future_pool_size}; set future_semantic_steps"
             )
         if self.future_semantic_steps is not None and self.future_semantic_steps <= 0:
-            raise ValueError(f"PolicyConfig.future_semantic_steps={self.future_semantic_steps} must be positive")
+            raise UserInputError(f"PolicyConfig.future_semantic_steps={self.future_semantic_steps} must be positive")
         if self.view_layout == "tshape" and len(self.views) < 2:
-            raise ValueError("PolicyConfig: the tshape layout needs at least two views")
+            raise UserInputError("PolicyConfig: the tshape layout needs at least two views")
         if self.dino_batched_views and len({self.grids[i] for i in range(len(self.views))}) != 1:
-            raise ValueError("PolicyConfig.dino_batched_views=True needs every view to have the same grid")
+            raise UserInputError("PolicyConfig.dino_batched_views=True needs every view to have the same grid")
         if self.init_seed is not None and not self.untrained:
-            raise ValueError("PolicyConfig.init_seed is set on a checkpoint not marked untrained; drop one of them")
+            raise UserInputError("PolicyConfig.init_seed is set on a checkpoint not marked untrained; drop one of them")
         if self.dino_spatial_mean_dim not in (0, self.world_dim):
-            raise ValueError(
+            raise UserInputError(
                 f"PolicyConfig.dino_spatial_mean_dim={self.dino_spatial_mean_dim} must be 0 or "
                 f"world_dim={self.world_dim}"
             )

@@ -114,11 +114,11 @@ class AttentionRecordingConfig:
 
     def __post_init__(self) -> None:
         if not self.episodes:
-            raise ValueError("AttentionRecordingConfig.episodes: expected at least one episode, got none")
+            raise UserInputError("AttentionRecordingConfig.episodes: expected at least one episode, got none")
         if len(set(self.episodes)) != len(self.episodes):
-            raise ValueError(f"AttentionRecordingConfig.episodes: {list(self.episodes)} names an episode twice")
+            raise UserInputError(f"AttentionRecordingConfig.episodes: {list(self.episodes)} names an episode twice; pass each episode once")
         if self.steps is not None and self.steps < 1:
-            raise ValueError(f"AttentionRecordingConfig.steps: expected >= 1 or None, got {self.steps}")
+            raise UserInputError(f"AttentionRecordingConfig.steps: expected >= 1 or None, got {self.steps}")
 
 
 def check_writable(out: Path) -> None:
