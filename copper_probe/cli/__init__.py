@@ -134,7 +134,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         if verbose:
             traceback.print_exc()
         where = f" in '{args.command}'" if args is not None and getattr(args, "command", None) else ""
-        print(f"copper-probe: internal error{where}: {type(exc).__name__}: {exc} — this is a bug in copper-probe, "
+        first = next((line.strip() for line in str(exc).splitlines() if line.strip()), "")
+        print(f"copper-probe: internal error{where}: {type(exc).__name__}: {first} — this is a bug in copper-probe, "
               f"not in your input; {'the traceback is above' if verbose else 'rerun with -v for the traceback'} "
               "and report it", file=sys.stderr)  # fmt: skip
         return 1

@@ -25,6 +25,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import string
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
@@ -89,16 +90,66 @@ class _EpisodeFiles:
     videos: dict[str, _VideoSpan]  # camera key -> span; video-mode cameras only
 
 
-def _read_json(path: Path) -> Any:
+def _read_json(path: Path, expect: type | None = None) -> Any:
+    """A metadata JSON file; with ``expect``, its top level must be of that type."""
     try:
-        return json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
+        value = json.loads(path.read_text(encoding="utf-8"))
+    except OSError as exc:
+        if isinstance(exc, FileNotFoundError) and not path.is_symlink():
+            raise UserInputError(
+                f"expected the LeRobot metadata file {path}, found nothing; "
+                "point at the dataset's root folder (the one holding meta/)"
+            ) from None
         raise UserInputError(
-            f"expected the LeRobot metadata file {path}, found nothing; "
-            "point at the dataset's root folder (the one holding meta/)"
+            f"cannot read the LeRobot metadata file {path} ({exc.strerror or type(exc).__name__}"
+            f"{'; it is a symlink that resolves to nothing' if path.is_symlink() else ''}); restore the file from "
+            "the original dataset"
         ) from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+    except (json.JSONDecodeError, UnicodeDecodeError, RecursionError) as exc:
         raise UserInputError(f"{path} is not valid JSON ({exc}); restore the file from the original dataset") from None
+    if expect is not None and not isinstance(value, expect):
+        raise UserInputError(
+            f"{path}: expected a JSON {'object' if expect is dict else expect.__name__}, found a "
+            f"{type(value).__name__}; restore the file from the original dataset"
+        )
+    return value
+
+
+# The fields a LeRobot path template may use, and the widest zero-padding a sane one asks for.
+_PATH_FIELDS = {"episode_chunk", "episode_index", "video_key", "chunk_index", "file_index"}
+_MAX_PATH_WIDTH = 32
+
+
+def path_template(info: dict[str, Any], key: str, default: str, where: Path) -> str:
+    """``info[key]`` (or ``default``) checked as a LeRobot path template: known fields, small widths, relative.
+
+    Raises:
+        UserInputError: not a string, an unknown field, an absurd format spec, or a path leaving the dataset.
+    """
+    template = info.get(key) or default
+    if not isinstance(template, str):
+        raise UserInputError(f"{where}: {key} must be a path template string, found {type(template).__name__}")
+    try:
+        parts = list(string.Formatter().parse(template))
+    except ValueError as exc:
+        raise UserInputError(f"{where}: {key} {template!r} is not a format template ({exc}); fix the metadata") from None
+    for _, field, spec, conversion in parts:
+        if field is None:
+            continue
+        if field not in _PATH_FIELDS:
+            raise UserInputError(
+                f"{where}: {key} {template!r} uses the field {{{field}}}; expected only "
+                f"{', '.join(sorted(_PATH_FIELDS))}; fix the metadata"
+            )
+        width = "".join(ch for ch in (spec or "") if ch.isdigit())
+        if conversion or (spec and not (spec.endswith("d") or spec == "")) or (width and int(width) > _MAX_PATH_WIDTH):
+            raise UserInputError(
+                f"{where}: {key} {template!r} has the format spec {spec!r} for {{{field}}}; expected an integer "
+                f"padding such as 03d (at most {_MAX_PATH_WIDTH} wide); fix the metadata"
+            )
+    if template.startswith("/") or ".." in Path(template).parts:
+        raise UserInputError(f"{where}: {key} {template!r} leaves the dataset folder; expected a relative path inside it")
+    return template
 
 
 def _read_jsonl(path: Path) -> list[dict[str, Any]]:
@@ -174,7 +225,7 @@ class LeRobotDataset:
 
     def __init__(self, root: Path) -> None:
         self.root = root
-        self.info: dict[str, Any] = _read_json(root / "meta" / "info.json")
+        self.info: dict[str, Any] = _read_json(root / "meta" / "info.json", expect=dict)
         version = self.info.get("codebase_version")
         if version not in SUPPORTED_VERSIONS:
             raise UserInputError(
@@ -283,11 +334,11 @@ class LeRobotDataset:
         tasks = {int(row["task_index"]): str(row["task"]) for row in _read_jsonl(meta / "tasks.jsonl")}
         by_text = {text: index for index, text in tasks.items()}
         chunks_size = int(self.info.get("chunks_size", 1000))
-        data_path = self.info.get("data_path", "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet")
-        video_path = (
-            self.info.get("video_path")
-            or "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4"
-        )
+        where = meta / "info.json"
+        data_path = path_template(self.info, "data_path",
+                                  "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet", where)  # fmt: skip
+        video_path = path_template(self.info, "video_path",
+                                   "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4", where)  # fmt: skip
         episodes, files = [], {}
         for row in _read_jsonl(meta / "episodes.jsonl"):
             index = int(row["episode_index"])
@@ -345,10 +396,11 @@ class LeRobotDataset:
             tables.append(table.select(wanted))
         table = pa.concat_tables(tables, promote_options="default")
         columns = table.to_pydict()
-        data_path = self.info.get("data_path", "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet")
-        video_path = (
-            self.info.get("video_path") or "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
-        )
+        where = meta / "info.json"
+        data_path = path_template(self.info, "data_path", "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
+                                  where)  # fmt: skip
+        video_path = path_template(self.info, "video_path",
+                                   "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4", where)  # fmt: skip
         episodes, files = [], {}
         for row in range(table.num_rows):
             index = int(columns["episode_index"][row])

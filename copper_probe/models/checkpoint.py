@@ -308,11 +308,26 @@ def tensor_shapes(tensors: Mapping[str, torch.Tensor]) -> dict[str, tuple[int, .
 def check_keys(raw: RawCheckpoint, cfg: PolicyConfig) -> None:
     """Strict check of every key and shape against the model of ``cfg``; a difference is an error."""
     meta_model = build_on_meta(cfg)
-    diff = key_diff(tensor_shapes(meta_model.state_dict()), tensor_shapes(raw.tensors))
+    expected = meta_model.state_dict()
+    diff = key_diff(tensor_shapes(expected), tensor_shapes(raw.tensors))
     if not diff.ok:
         raise UserInputError(
             f"{raw.path} does not match a {cfg.preset!r} model (variant {cfg.variant!r}): {diff.summary()}; "
             "pick the preset/variant it was trained with (--preset, --variant) or fix the file"
+        )
+    # A weight must stay a floating tensor: an integer or boolean one cannot be a parameter (and would not mean
+    # the same numbers); integer buffers (counters, indices) must stay integers.
+    wrong = [
+        (k, str(raw.tensors[k].dtype).replace("torch.", ""), str(v.dtype).replace("torch.", ""))
+        for k, v in expected.items()
+        if v.is_floating_point() != raw.tensors[k].is_floating_point()
+    ]
+    if wrong:
+        key, got, want = wrong[0]
+        raise UserInputError(
+            f"{raw.path}: tensor {key!r} is {got} where the model holds {want}"
+            f"{f' (and {len(wrong) - 1} more tensors)' if len(wrong) > 1 else ''}; weights must be floating point "
+            "(float32, bfloat16 or float16): re-save the checkpoint with its original dtypes"
         )
 
 

@@ -53,8 +53,10 @@ def _external_encoders(cfg: PolicyConfig, path: str | Path | None, world: str | 
     takes them) win over the search; an explicit path that does not exist is an error.
     """
 
-    if world is None and cfg.world_encoder == "pixels":
-        world = pretrained.WORLD_PIXELS
+    if world is None and cfg.use_world and cfg.world_encoder != "module":
+        # The world encoder extraction would use (pretrained.plan_world_encoder): pixels for a model of another width.
+        if pretrained.plan_world_encoder(cfg.world_encoder, cfg.world_dim).kind == "pixels":
+            world = pretrained.WORLD_PIXELS
     need_world = cfg.use_world and (cfg.world_encoder != "module" or world is not None)
     found = pretrained.resolve_encoders(path, world, text, tokenizer, embeddings=embeddings,
                                         need_world=need_world, need_text=cfg.use_world, strict=False)  # fmt: skip
@@ -105,6 +107,8 @@ def inspect_checkpoint(path: str | Path | None = None, preset: str | None = None
         dtypes[str(t.dtype).replace("torch.", "")] = dtypes.get(str(t.dtype).replace("torch.", ""), 0) + 1
     extract_parts = [p for p in TASK_PARTS["extract"] if p in variant_parts(cfg)]
     missing_parts = sorted({part_of(k) for k in diff.missing} & set(extract_parts))
+    if path is not None and text_embeddings is None:  # a trained folder's own embeddings, as extraction uses them
+        text_embeddings = pretrained.beside_text_embeddings(path, None, None if text_encoder is None else str(text_encoder))
     external = _external_encoders(cfg, path, world_encoder, text_encoder, text_tokenizer, text_embeddings)
     return {
         "source": source,

@@ -409,3 +409,38 @@ def test_repeated_frame_index(copy_of):
     ds = open_dataset(root)
     with pytest.raises(UserInputError, match=r"episode 1 has frame_index values other than 0..7 \(repeated or missing"):
         ds.frames(1, [0], ["wrist_image"])
+
+
+def test_info_json_of_the_wrong_type(copy_of):
+    root = copy_of("v30_av1")
+    (root / "meta" / "info.json").write_text("[]")
+    with pytest.raises(UserInputError, match=r"info\.json: expected a JSON object, found a list"):
+        open_dataset(root)
+
+
+def test_info_json_symlink_loop(copy_of):
+    root = copy_of("v30_av1")
+    info = root / "meta" / "info.json"
+    info.unlink()
+    (root / "meta" / "loop.json").symlink_to(info)
+    info.symlink_to(root / "meta" / "loop.json")
+    with pytest.raises(UserInputError, match=r"cannot read the LeRobot metadata file .*info\.json \(Too many levels"):
+        open_dataset(root)
+
+
+@pytest.mark.parametrize(("template", "message"), [
+    ("data/chunk-{chunk_index:0300000000d}/file-{file_index:03d}.parquet",
+     r"has the format spec '0300000000d' for \{chunk_index\}; expected an integer padding"),
+    ("data/{secret}/file.parquet", r"uses the field \{secret\}; expected only"),
+    ("../../outside/{chunk_index}.parquet", r"leaves the dataset folder"),
+    ("/etc/{chunk_index}.parquet", r"leaves the dataset folder"),
+    ("data/{chunk_index!r}.parquet", r"has the format spec"),
+    (7, r"data_path must be a path template string, found int"),
+])
+def test_absurd_path_templates_are_refused(copy_of, template, message):
+    root = copy_of("v30_av1")
+    info = json.loads((root / "meta" / "info.json").read_text())
+    info["data_path"] = template
+    (root / "meta" / "info.json").write_text(json.dumps(info))
+    with pytest.raises(UserInputError, match=message):
+        open_dataset(root)

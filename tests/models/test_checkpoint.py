@@ -224,3 +224,18 @@ def test_full_size_presets_resolve_from_released_config():
                         dit_aliases=True)  # fmt: skip
     cfg = resolve_config(raw)
     assert cfg == get_preset("robotwin").replace(dino_spatial_mean_dim=1024)
+
+
+def test_integer_weights_are_refused_by_name(tmp_path):
+    from safetensors.torch import load_file, save_file
+
+    from copper_probe.models.checkpoint import load_policy
+    from copper_probe.training.init import init_checkpoint
+
+    ck = init_checkpoint("tiny-robotwin", tmp_path / "ck", seed=0)
+    weights = load_file(str(ck / "model.safetensors"))
+    save_file({k: (v.to(torch.int32) if v.is_floating_point() else v) for k, v in weights.items()},
+              str(ck / "model.safetensors"))  # fmt: skip
+    with pytest.raises(UserInputError, match=r"tensor '[\w.]+' is int32 where the model holds float32 \(and \d+ "
+                                             r"more tensors\); weights must be floating point"):  # fmt: skip
+        load_policy(ck)

@@ -85,7 +85,12 @@ def test_errors_are_one_line_exit_2(tmp_path, capsys):
     assert "is not the released Copper-Policy code" in err and err.count("\n") == 1
 
 
-def test_inspect_reports_the_separately_shipped_encoders(tmp_path, capsys):
+def test_inspect_reports_the_separately_shipped_encoders(tmp_path, capsys, monkeypatch):
+    from copper_probe.models import pretrained
+    from copper_probe.models.world_encoder import VJEPA21Architecture
+
+    # The tiny stand-in's world width (32) plays ViT-L's, so the plan looks for the release's V-JEPA file.
+    monkeypatch.setattr(pretrained, "VIT_LARGE", VJEPA21Architecture(embed_dim=32, depth=12, num_heads=2, mlp_ratio=1.0))
     root = tmp_path / "pretrained_weights"
     (root / "copper_policy" / "robotwin").mkdir(parents=True)
     (root / "world_encoder").mkdir()

@@ -116,7 +116,8 @@ def test_inspect_honours_the_flags(tmp_path, capsys):
     emb = _embeddings(tmp_path / "emb.safetensors")
     assert main(["inspect", str(path), "--preset", "tiny-robotwin", "--json"]) == 0
     before = json.loads(capsys.readouterr().out)["extraction"]["external"]
-    assert [e["found"] for e in before] == [None, None]
+    # Without a flag the 32-wide model reads pixel patches, as extraction plans it; the text encoder is not found.
+    assert [e["found"] for e in before] == ["pixels", None]
     assert main(["inspect", str(path), "--preset", "tiny-robotwin", "--world-encoder", str(world),
                  "--text-embeddings", str(emb), "--json"]) == 0  # fmt: skip
     after = json.loads(capsys.readouterr().out)["extraction"]["external"]
