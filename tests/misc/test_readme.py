@@ -113,8 +113,16 @@ def _run(command: str, work: Path, env: dict[str, str], number: int) -> None:
     args = shlex.split(command)
     serving = "--serve" in args or (len(args) > 1 and args[1] == "explore")
     if not serving:
-        done = subprocess.run(command, shell=True, cwd=work, env=env, capture_output=True, text=True, timeout=900)
-        assert done.returncode == 0, f"README line {number}: {command}\n{done.stdout[-3000:]}\n{done.stderr[-3000:]}"
+        # Its own session, so a command that runs past the limit is stopped with everything it started.
+        proc = subprocess.Popen(command, shell=True, cwd=work, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                text=True, start_new_session=True)  # fmt: skip
+        try:
+            out, err = proc.communicate(timeout=900)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            out, err = proc.communicate()
+            raise AssertionError(f"README line {number}: {command} ran past 900 s\n{out[-3000:]}\n{err[-3000:]}") from None
+        assert proc.returncode == 0, f"README line {number}: {command}\n{out[-3000:]}\n{err[-3000:]}"
         return
     proc = subprocess.Popen(args, cwd=work, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                             start_new_session=True)  # fmt: skip
