@@ -3,6 +3,11 @@
 from __future__ import annotations
 
 import argparse
+import logging
+import os
+import sys
+import threading
+import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -26,6 +31,8 @@ from copper_probe.viz.recording import (
 
 if TYPE_CHECKING:
     from copper_probe.extractors.attention import AttentionExport
+
+logger = logging.getLogger(__name__)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -153,4 +160,24 @@ def run_explore(args: argparse.Namespace) -> int:
         pass
     finally:
         explorer.stop()
+        _exit_if_threads_linger()
     return 0
+
+
+def _exit_if_threads_linger(grace_s: float = 10.0) -> None:
+    """After a server stopped, leave even if one of its threads does not: Ctrl-C must end the process.
+
+    viser joins its event-loop thread for a bounded time only; on a loaded machine that thread can
+    outlive ``stop()``, and the interpreter would then wait for it at exit, for ever.
+    """
+    deadline = time.monotonic() + grace_s
+    for thread in threading.enumerate():
+        if thread is threading.main_thread() or thread.daemon:
+            continue
+        thread.join(max(0.0, deadline - time.monotonic()))
+    lingering = [t.name for t in threading.enumerate() if t is not threading.main_thread() and not t.daemon and t.is_alive()]
+    if lingering:
+        logger.warning("the server's threads %s did not stop within %.0f s; exiting anyway", lingering, grace_s)
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(0)

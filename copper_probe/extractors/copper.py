@@ -462,6 +462,22 @@ def _layout(cfg: Any, cameras: list[list[str]], opts: ExtractOptions) -> dict[st
     }
 
 
+def check_output_outside(out: Path, inputs: Sequence[Path]) -> None:
+    """Refuse an output folder that is, or lies inside, one of the inputs (a dataset, a checkpoint folder).
+
+    Raises:
+        UserInputError: naming the input and how to fix it.
+    """
+    target = out.resolve()
+    for given in inputs:
+        root = given.resolve()
+        if root.is_dir() and (target == root or root in target.parents):
+            raise UserInputError(
+                f"--out {out} lies inside the input {given}; an export written there would change the input it "
+                "reads: choose a folder outside it"
+            )
+
+
 def extract_checkpoint(checkpoint: str | os.PathLike[str], datasets: Sequence[str | os.PathLike[str]],
                        out: str | os.PathLike[str] | None, opts: ExtractOptions = ExtractOptions(), *,
                        overwrite: bool = False, ranks: Ranks | None = None, on_shard: Any = None,
@@ -482,6 +498,8 @@ def extract_checkpoint(checkpoint: str | os.PathLike[str], datasets: Sequence[st
     if not datasets:
         raise UserInputError("extraction needs at least one --dataset DS (a LeRobot dataset root)")
     ckpt = Path(checkpoint)
+    if out is not None:
+        check_output_outside(Path(out), [Path(d) for d in datasets] + [ckpt])
     loaded = load_policy(ckpt, task="extract" if opts.mot_layer is None else "act", preset=opts.preset,
                          dtype=opts.torch_dtype)  # fmt: skip
     loaded.policy.to(opts.device)

@@ -30,6 +30,7 @@ from typing import Any, Protocol
 
 import numpy as np
 import torch
+from safetensors import SafetensorError, safe_open
 
 from copper_probe import __version__
 from copper_probe._atomic import atomic_write_text
@@ -370,6 +371,19 @@ def _barrier(ranks: Ranks) -> None:
 
 
 # ---- the export ------------------------------------------------------------------------
+def _check_finished_shard(path: Path) -> None:
+    """A shard found on resume must be a readable safetensors file (shards are written whole, then renamed)."""
+    try:
+        with safe_open(str(path), framework="np") as fh:
+            fh.keys()
+    except (SafetensorError, OSError) as exc:
+        size = path.stat().st_size if path.exists() else 0
+        raise UserInputError(
+            f"{path} is {'empty' if size == 0 else 'not a readable safetensors file'} ({exc}), so the export cannot "
+            "resume from it; delete that shard and rerun the same command to recompute it, or pass --overwrite"
+        ) from None
+
+
 def _check_plan_file(root: Path, job: ExtractionJob, overwrite: bool) -> None:
     """Refuse to resume into an export started with other settings (or another checkpoint)."""
     path = root / PLAN_FILE
@@ -431,6 +445,8 @@ def run_extraction(out: str | os.PathLike[str], job: ExtractionJob, encoder: Bat
     except OSError as exc:
         raise UserInputError(f"cannot write the export to {root}: {exc.strerror}; choose a writable --out") from exc
     if ranks.rank == 0:
+        for path in sorted((root / "shards").glob("shard-*.safetensors")):
+            _check_finished_shard(path)
         # Only rank 0 cleans up temporaries: another rank's cleanup could remove a file being written.
         for i, entry in writer.completed_shards().items():
             planned = sorted(p.episode_id for p in job.groups[i]) if i < len(job.groups) else None

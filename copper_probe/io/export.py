@@ -175,6 +175,9 @@ def read_manifest(root: str | os.PathLike[str]) -> dict[str, Any]:
         is_file = path.is_file()
     except OSError as exc:  # e.g. a symlink loop
         raise UserInputError(f"{path} cannot be read ({exc.strerror or exc}); rerun the extraction") from None
+    if not exists and path.is_symlink():
+        raise UserInputError(f"{path} is a symlink that resolves to nothing (a loop or a missing target); replace it "
+                             f"with the export's own {MANIFEST} or rerun the extraction")  # fmt: skip
     if not exists:
         raise UserInputError(
             f"{root} is not a complete export (no {MANIFEST}): the extraction that writes it did not "

@@ -365,6 +365,13 @@ def test_full_disk_keeps_finished_shards_and_resumes(setup, tmp_path, monkeypatc
     monkeypatch.setattr(pipeline, "save_safetensors", real)
     assert extract_checkpoint(ckpt, [ds], out, _opts(text))["shards_written"] == 3
     assert load_export(out).num_rows == 240
+    # A shard damaged after it was written (here: emptied) is named on resume with the two ways out.
+    (out / "manifest.json").unlink()
+    shard = sorted((out / "shards").glob("shard-*.safetensors"))[0]
+    shard.write_bytes(b"")
+    with pytest.raises(UserInputError, match=r"shard-00000\.safetensors is empty .* delete that shard and rerun the "
+                                             r"same command to recompute it, or pass --overwrite"):  # fmt: skip
+        extract_checkpoint(ckpt, [ds], out, _opts(text))
     shutil.rmtree(out)
 
 
@@ -438,3 +445,21 @@ def test_libero_layout_two_frame_clips(tmp_path):
     assert table.perturbed.count == 2 * 2 * 5
     manifest = json.loads((tmp_path / "e" / "manifest.json").read_text())
     assert manifest["provenance"]["layout"]["view_layout"] == "horizontal"
+
+
+def test_an_output_inside_an_input_is_refused_before_anything_is_written(tmp_path):
+    from copper_probe.extractors.copper import check_output_outside
+
+    ds = tmp_path / "ds"
+    (ds / "meta").mkdir(parents=True)
+    ckpt = tmp_path / "ckpt"
+    ckpt.mkdir()
+    for out in (ds, ds / "exports" / "e", ckpt / "e"):
+        with pytest.raises(UserInputError, match=r"--out .* lies inside the input .*; an export written there would "
+                                                 r"change the input it reads"):  # fmt: skip
+            check_output_outside(out, [ds, ckpt])
+        assert not (out / "shards").exists()
+    check_output_outside(tmp_path / "elsewhere", [ds, ckpt])  # beside them is fine
+    with pytest.raises(UserInputError, match="lies inside the input"):
+        extract_checkpoint(ckpt, [ds], ds / "out", ExtractOptions())
+    assert not (ds / "out").exists()

@@ -89,7 +89,7 @@ def test_odd_manifest_files(export, tmp_path, capsys):
     shutil.copytree(export, loop)
     (loop / "manifest.json").unlink()
     os.symlink(loop / "manifest.json", loop / "manifest.json")
-    with pytest.raises(UserInputError, match="cannot be read|not a complete export"):
+    with pytest.raises(UserInputError, match="is a symlink that resolves to nothing"):
         read_manifest(loop)
     for bad in (nested, folder, loop):
         assert main(["temporal", str(bad)]) == 2
@@ -98,3 +98,13 @@ def test_odd_manifest_files(export, tmp_path, capsys):
 
 def test_the_good_export_still_loads(export):
     assert load_export(export).num_rows > 0
+
+
+def test_a_manifest_symlink_loop_is_named_as_such(export, tmp_path):
+    dst = Path(shutil.copytree(export, tmp_path / "looped"))
+    (dst / "manifest.json").unlink()
+    (dst / "other.json").symlink_to(dst / "manifest.json")
+    (dst / "manifest.json").symlink_to(dst / "other.json")
+    with pytest.raises(UserInputError, match=r"manifest\.json is a symlink that resolves to nothing \(a loop or a "
+                                             r"missing target\)"):  # fmt: skip
+        read_manifest(dst)
