@@ -120,6 +120,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         # SIGTERM stops a command as Ctrl-C does, so every command's cleanup (servers it started,
         # temporary files) runs on either signal.
         signal.signal(signal.SIGTERM, _terminate)
+        if args.command == "explore" or getattr(args, "serve", False):
+            # A server stops on Ctrl-C, even when started from a context that ignores SIGINT (a script's
+            # background job inherits SIG_IGN for it).
+            signal.signal(signal.SIGINT, signal.default_int_handler)
         level = logging.WARNING - 10 * min(args.verbose, 2)
         logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
         return int(args.func(args) or 0)
