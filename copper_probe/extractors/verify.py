@@ -15,9 +15,9 @@ from typing import Any
 
 import torch
 
-from copper_probe.data.cameras import map_cameras
 from copper_probe.data.lerobot import open_dataset
 from copper_probe.errors import UserInputError
+from copper_probe.extractors.copper import map_views
 from copper_probe.models import pretrained
 from copper_probe.models.checkpoint import LoadedPolicy, load_policy
 from copper_probe.models.config import PolicyConfig
@@ -97,26 +97,6 @@ def _random_inputs(cfg: PolicyConfig, seed: int, batch: int) -> VerifyInputs:
     return VerifyInputs(world, text, mask, patches, {"inputs": "seeded-random", "seed": seed, "batch": batch})
 
 
-def _dataset_cameras(cfg: PolicyConfig, ds: Any, cameras: Sequence[str] | None) -> list[str]:
-    """The dataset camera key of each checkpoint view, in view order."""
-
-    views = [v.key for v in cfg.views]
-    available = list(ds.cameras)
-    if cameras is not None:
-        if len(cameras) != len(views):
-            raise UserInputError(
-                f"--cameras names {len(cameras)} cameras; the checkpoint has {len(views)} views ({', '.join(views)})"
-            )
-        return map_cameras(available, list(cameras))
-    try:
-        return map_cameras(available, [v.split("observation.images.", 1)[-1] for v in views])
-    except UserInputError:
-        raise UserInputError(
-            f"{ds.root} has cameras {', '.join(available) or 'none'}; the checkpoint's views are "
-            f"{', '.join(views)}; pass --cameras with one dataset camera per view, in that order"
-        ) from None
-
-
 def _frame_ids(length: int, frames: int, episode: int) -> list[int]:
     """``frames`` frame ids spread evenly over an episode of ``length``, first and last included."""
     if isinstance(frames, bool) or not isinstance(frames, int) or frames < 1:
@@ -187,7 +167,7 @@ def _dataset_inputs(loaded: LoadedPolicy, dataset: str | Path, frames: int, epis
         episode = ds.episodes[0].episode_index if ds.episodes else 0
     info = ds.episode(episode)
     ids = _frame_ids(info.length, frames, info.episode_index)
-    keys = _dataset_cameras(cfg, ds, cameras)
+    keys = map_views(cfg, ds, cameras)
     sizes = [(v.height, v.width) for v in cfg.views]
     views = preprocess_views(ds.frames(info.episode_index, ids, keys), keys, sizes, resize)  # [n, 3, h, w] each
     source = {"root": str(ds.root), "episode": info.episode_index, "frames": ids, "cameras": keys,
