@@ -59,6 +59,7 @@ from copper_probe.metrics.geometry import GeometryConfig, change_vectors, geomet
 from copper_probe.metrics.splits import episode_splits, episode_tasks
 from copper_probe.metrics.subspace import (
     energy_sweep,
+    fast_singular_subspace,
     overlap_sweep,
     top_singular_subspace,
 )
@@ -145,15 +146,47 @@ def compare_space(table: Any, space: str, seed: int) -> dict[str, Any]:
     return out
 
 
-def e2e_step(features: str, space: str, seed: int) -> dict[str, Any]:
-    """(child) geometry() end to end on a feature file."""
+def _deltas(a: Any, b: Any, key: str = "") -> dict[str, float]:
+    """Largest |Δ| per statistic family (overlap*, energy*) between two geometry results."""
+    out: dict[str, float] = {}
+    if isinstance(a, dict):
+        for k in a:
+            if k in ("certificate", "n", "sd"):
+                continue
+            for fam, v in _deltas(a[k], b[k], k if k in STAT_FAMILIES else key).items():
+                out[fam] = max(out.get(fam, 0.0), v)
+    elif isinstance(a, list):
+        for x, y in zip(a, b):
+            for fam, v in _deltas(x, y, key).items():
+                out[fam] = max(out.get(fam, 0.0), v)
+    elif isinstance(a, float) and isinstance(b, float) and key:
+        out[key] = abs(a - b)
+    return out
+
+
+STAT_FAMILIES = ("overlap", "energy", "overlap_heldout", "energy_pooled", "random_overlap", "random_energy")
+
+
+def e2e_step(features: str, space: str, seed: int, solvers: str, yardstick: bool) -> dict[str, Any]:
+    """(child) geometry() end to end on a feature file, per solver, beside the yardstick: one thin SVD."""
     table, t_load = timed(lambda: load_feature_file(features))
     rss_before = rss_mb("VmRSS")
-    res, t = timed(lambda: geometry(table, "z", GeometryConfig(space=space, seed=seed)))
-    return {"space": space, "geometry_s": t, "load_s": t_load, "rss_before_mb": rss_before, "peak_rss_mb": rss_mb(),
-            "overlap_r8": res["overlap"]["mean"], "energy_r8": res["energy"]["mean"],
-            "random_overlap_r8": res["random_overlap"]["mean"], "ranks": [b["rank"] for b in res["sweep"]],
-            "vectors": res["vectors"], "dim": res["dim"]}  # fmt: skip
+    out: dict[str, Any] = {"space": space, "load_s": t_load, "rss_before_mb": rss_before, "solvers": {}}
+    results = {}
+    for solver in solvers.split(","):  # fast first: the peak RSS after it is its own
+        res, t = timed(lambda: geometry(table, "z", GeometryConfig(space=space, seed=seed, solver=solver)))
+        results[solver] = res
+        out["solvers"][solver] = {"geometry_s": t, "peak_rss_mb": rss_mb(), "overlap_r8": res["overlap"]["mean"],
+                                  "energy_r8": res["energy"]["mean"], "random_overlap_r8": res["random_overlap"]["mean"],
+                                  "certificate": res["certificate"]}  # fmt: skip
+        out.update({"ranks": [b["rank"] for b in res["sweep"]], "vectors": res["vectors"], "dim": res["dim"]})
+    if "fast" in results and "exact" in results:
+        out["max_abs_delta_fast_vs_exact"] = _deltas(results["exact"], results["fast"])
+    if yardstick:
+        x = split_sets(table, space, seed)["n_train"].numpy().astype(np.float64)
+        _, t_svd = timed(functools.partial(np.linalg.svd, x, full_matrices=False))
+        out["yardstick"] = {"what": f"numpy thin SVD of split 0's training δ_N {list(x.shape)} float64", "seconds": t_svd}
+    return out
 
 
 def wide_data(n: int, d: int, seed: int) -> torch.Tensor:
@@ -181,7 +214,13 @@ def wide_step(n: int, d: int, seed: int, method: str, out_path: str) -> dict[str
 
     x, t_gen = timed(lambda: wide_data(n, d, seed))
     rss_before = rss_mb("VmRSS")
-    if method == "ours":
+    extra: dict[str, Any] = {}
+    if method == "fast":
+        (u, s, fit), t = timed(lambda: fast_singular_subspace(x, RANK, seed=seed))
+        u, s = u.numpy(), s.numpy()
+        extra = {"route": fit.route, "products": fit.products, "relative_residual": fit.relative_residual(),
+                 "gap_at_rank": fit.gap(RANK), "angle_bound": fit.angle_bound(RANK)}  # fmt: skip
+    elif method == "ours":
         (u, s), t = timed(lambda: top_singular_subspace(x, RANK))
         u, s = u.numpy(), s.numpy()
     else:
@@ -190,15 +229,22 @@ def wide_step(n: int, d: int, seed: int, method: str, out_path: str) -> dict[str
     with atomic_path(out_path) as tmp, open(tmp, "wb") as f:
         np.save(f, np.ascontiguousarray(u, dtype=np.float64))
     return {"method": method, "n": n, "D": d, "fit_s": t, "generate_s": t_gen, "data_mb": x.numel() * 4 / 2**20,
-            "rss_before_fit_mb": rss_before, "peak_rss_mb": peak, "singular_values": [float(v) for v in s]}  # fmt: skip
+            "rss_before_fit_mb": rss_before, "peak_rss_mb": peak, "singular_values": [float(v) for v in s], **extra}  # fmt: skip
 
 
-def run_wide(n: int, d: int, seed: int, flat_np32_s: float, flat_shape: tuple[int, int], tmp: Path) -> dict[str, Any]:
+def run_wide(n: int, d: int, seed: int, flat_np32_s: float, flat_shape: tuple[int, int], tmp: Path,
+             exact: bool = False) -> dict[str, Any]:
     script = str(Path(__file__).resolve())
     common = ["--n", str(n), "--d", str(d), "--seed", str(seed)]
-    ours = run_child(script, ["--step", "wide", "--method", "ours", "--out", str(tmp / "ours.npy"), *common])
+    ours = run_child(script, ["--step", "wide", "--method", "fast", "--out", str(tmp / "ours.npy"), *common])
     assert ours is not None
     out: dict[str, Any] = {"ours": ours}
+    if exact:
+        ex = run_child(script, ["--step", "wide", "--method", "ours", "--out", str(tmp / "exact.npy"), *common])
+        assert ex is not None
+        m = np.load(tmp / "ours.npy").T @ np.load(tmp / "exact.npy")
+        out["exact"] = ex
+        out["max_abs_delta_fast_vs_exact"] = float(max(abs(1 - (m[:k, :k] ** 2).sum() / k) for k in range(1, RANK + 1)))
     need = 4 * n * d * 4 + 2**30  # data, numpy's Fortran copy, Vt and LAPACK workspace, float32
     # gesdd on a wide matrix costs ~ n² D: scale the measured flat-space float32 fit.
     expect_s = flat_np32_s * (n**2 * d) / (flat_shape[0] ** 2 * flat_shape[1])
@@ -246,23 +292,45 @@ def run_compare(table: Any, seed: int, results: dict[str, Any], failures: list[s
                  "max|Δ overlap|", "max|Δ energy|", "max|Δ pooled|"], rows)  # fmt: skip
 
 
-def run_e2e(features: Path, seed: int, results: dict[str, Any]) -> None:
-    """geometry() in both spaces, each in a child process reading ``features``; prints the table."""
+def run_e2e(features: Path, seed: int, results: dict[str, Any], failures: list[str], solvers: str = "fast,exact",
+            label: str = "paper scale", yardstick: bool = True) -> None:  # fmt: skip
+    """geometry() in both spaces, each in a child process reading ``features``, per solver, with the yardstick."""
     script = str(Path(__file__).resolve())
     e2e = {}
     for space in ("channel", "flat"):
-        e2e[space] = run_child(script, ["--step", "e2e", "--features", str(features), "--space", space, "--seed", str(seed)])
-    results["end_to_end"] = e2e
-    print_table("geometry() end to end (5 splits, per perturbation, 16 random draws, ranks "
-                f"{e2e['channel']['ranks']}), child process",
-                ["space", "D", "temporal vecs", "perturbation vecs", "geometry s", "peak RSS MiB", "RSS before MiB",
-                 "overlap@8", "energy@8", "random overlap@8"],
-                [[s, e["dim"], e["vectors"]["temporal"], e["vectors"]["perturbation"], e["geometry_s"], e["peak_rss_mb"],
-                  e["rss_before_mb"], e["overlap_r8"], e["energy_r8"], e["random_overlap_r8"]] for s, e in e2e.items()])  # fmt: skip
-    print(f"ratio flat / channel geometry() time: {e2e['flat']['geometry_s'] / e2e['channel']['geometry_s']:.2f}")
+        e2e[space] = run_child(script, ["--step", "e2e", "--features", str(features), "--space", space, "--seed", str(seed),
+                                        "--solvers", solvers, *([] if yardstick else ["--no-yardstick"])])  # fmt: skip
+    results.setdefault("end_to_end", {})[label] = e2e
+    rows = []
+    base = results["end_to_end"].get("paper scale", {})
+    for space, e in e2e.items():
+        y = e["yardstick"]["seconds"] if "yardstick" in e else None
+        for solver, r in e["solvers"].items():
+            c = r["certificate"]
+            if y is None:  # growth: against the same space's fast run at the paper scale
+                ref = base.get(space, {}).get("solvers", {}).get("fast", {}).get("geometry_s")
+                y_cell, ratio = "-", (f"x{r['geometry_s'] / ref:.2f} of paper" if ref else "-")
+            else:
+                y_cell, ratio = y, r["geometry_s"] / y
+            rows.append([space, e["dim"], f"{e['vectors']['temporal']}/{e['vectors']['perturbation']}", solver,
+                         c["statistics"], r["geometry_s"], y_cell, ratio, r["peak_rss_mb"],
+                         c.get("max_relative_residual"), ",".join(map(str, c["ill_determined_ranks"])) or "-"])  # fmt: skip
+    print_table(f"geometry() end to end, {label} (5 splits, per perturbation, 16 random draws, ranks "
+                f"{e2e['channel']['ranks']}); ratio = geometry s / yardstick s (one numpy thin SVD of split 0's training "
+                "δ_N, same process)",
+                ["space", "D", "δ_T/δ_N", "solver", "statistics", "geometry s", "yardstick s", "ratio", "peak RSS MiB",
+                 "max rel. residual", "ill-determined"], rows)  # fmt: skip
+    for space, e in e2e.items():
+        d = e.get("max_abs_delta_fast_vs_exact")
+        if d is None:
+            continue
+        print(f"{space}: max |fast − exact| " + ", ".join(f"{k} {v:.1e}" for k, v in sorted(d.items())))
+        if max(d.values()) > 1e-6:
+            failures.append(f"{space} {label}: fast and exact differ by {max(d.values()):.2e} (> 1e-6)")
 
 
-def run_wide_part(shape: tuple[int, int], seed: int, results: dict[str, Any], failures: list[str], tmp: Path) -> None:
+def run_wide_part(shape: tuple[int, int], seed: int, results: dict[str, Any], failures: list[str], tmp: Path,
+                  exact: bool = False) -> None:
     """The rank-64 fit at large D (ours, and numpy where it fits); prints the table."""
     n, d = shape
     if "spaces" in results:
@@ -274,19 +342,30 @@ def run_wide_part(shape: tuple[int, int], seed: int, results: dict[str, Any], fa
         calib = torch.randn(*ref_shape, generator=torch.Generator().manual_seed(seed)).numpy()
         _, ref_s = timed(functools.partial(numpy_basis, calib, RANK))
         del calib
-    wide = run_wide(n, d, seed, ref_s, ref_shape, tmp)
+    wide = run_wide(n, d, seed, ref_s, ref_shape, tmp, exact)
     wide["numpy_extrapolated_from"] = {"shape": list(ref_shape), "seconds": ref_s}
     results["wide"] = wide
     o = wide["ours"]
-    wrows = [["ours (Gram eigh)", n, d, o["data_mb"], o["fit_s"], o["peak_rss_mb"], o["rss_before_fit_mb"],
-              o["peak_rss_mb"] - o["rss_before_fit_mb"]]]  # fmt: skip
+    wrows = [[f"ours fast ({o['route']}, {o['products']} products)", n, d, o["data_mb"], o["fit_s"], o["peak_rss_mb"],
+              o["rss_before_fit_mb"], o["peak_rss_mb"] - o["rss_before_fit_mb"]]]  # fmt: skip
+    if "exact" in wide:
+        p = wide["exact"]
+        wrows.append(["ours exact (Gram eigh)", n, d, p["data_mb"], p["fit_s"], p["peak_rss_mb"], p["rss_before_fit_mb"],
+                      p["peak_rss_mb"] - p["rss_before_fit_mb"]])  # fmt: skip
     if "numpy" in wide:
         p = wide["numpy"]
         wrows.append(["numpy svd float32", n, d, p["data_mb"], p["fit_s"], p["peak_rss_mb"], p["rss_before_fit_mb"],
                       p["peak_rss_mb"] - p["rss_before_fit_mb"]])  # fmt: skip
     print_table(f"rank-{RANK} fit at D = {d}, child process per method",
                 ["method", "n", "D", "data MiB", "fit s", "peak RSS MiB", "RSS before fit MiB", "fit overhead MiB"], wrows)
-    print(f"fits in 24 GiB: {o['peak_rss_mb'] < 24 * 1024} (peak {o['peak_rss_mb'] / 1024:.2f} GiB)")
+    print(f"fits in 24 GiB: {o['peak_rss_mb'] < 24 * 1024} (peak {o['peak_rss_mb'] / 1024:.2f} GiB; "
+          f"fit overhead / data = {(o['peak_rss_mb'] - o['rss_before_fit_mb']) / o['data_mb']:.2f}); certificate: relative "
+          f"residual {o['relative_residual']:.1e}, gap σ_64/σ_65 {o['gap_at_rank']:.3g}, angle bound {o['angle_bound']:.1e}")
+    if "exact" in wide:
+        print(f"fast vs exact: max |1 − overlap| over ranks 1..{RANK} = {wide['max_abs_delta_fast_vs_exact']:.1e}; "
+              f"time exact / fast = {wide['exact']['fit_s'] / o['fit_s']:.1f}")
+        if not wide["max_abs_delta_fast_vs_exact"] < 1e-6:
+            failures.append(f"D = {d}: fast and exact subspaces differ by {wide['max_abs_delta_fast_vs_exact']:.2e}")
     if "numpy" in wide:
         print(f"speed ratio numpy / ours: {wide['speed_ratio']:.2f}; max |1 - overlap(ours, numpy)| over ranks 1..{RANK}: "
               f"{wide['max_abs_delta_subspace']:.2e}; max relative |Δσ|: {wide['max_rel_delta_singular_values']:.2e}")
@@ -307,7 +386,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--threads", type=int, default=1, help="BLAS/torch threads of every step (children too)")
     parser.add_argument("--only", action="append", choices=PARTS,
                         help="run only this part (repeatable): the split-0 comparison, geometry() end to end, the wide fit")
+    parser.add_argument("--wide-exact", action="store_true", help="also run the exact wide fit (about 10 minutes at D = 10^5)")
+    parser.add_argument("--growth", action="store_true",
+                        help="also time the fast route at 4x the episodes and at 4x the token width (no exact route)")
     parser.add_argument("--step", choices=("e2e", "wide"), help=argparse.SUPPRESS)
+    parser.add_argument("--solvers", default="fast,exact", help=argparse.SUPPRESS)
+    parser.add_argument("--no-yardstick", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--features", help=argparse.SUPPRESS)
     parser.add_argument("--space", help=argparse.SUPPRESS)
     parser.add_argument("--method", help=argparse.SUPPRESS)
@@ -316,7 +400,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--d", type=int, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.step == "e2e":
-        print(json.dumps(e2e_step(args.features, args.space, args.seed)))
+        print(json.dumps(e2e_step(args.features, args.space, args.seed, args.solvers, not args.no_yardstick)))
         return 0
     if args.step == "wide":
         print(json.dumps(wide_step(args.n, args.d, args.seed, args.method, args.out)))
@@ -344,9 +428,16 @@ def main(argv: list[str] | None = None) -> int:
             features = tmp / "table.safetensors"
             save_feature_file(table, features)
             del table
-            run_e2e(features, args.seed, results)
+            run_e2e(features, args.seed, results, failures)
+            if args.growth:
+                for label, change in (("4x episodes", {"episodes_per_task": spec.episodes_per_task * 4}),
+                                      ("4x token width", {"dim": spec.dim * 4})):  # fmt: skip
+                    big = tmp / "big.safetensors"
+                    save_feature_file(synthetic_table(dataclasses.replace(spec, **change)), big)
+                    run_e2e(big, args.seed, results, failures, solvers="fast", label=label, yardstick=False)
+                    big.unlink()
         if "wide" in parts:
-            run_wide_part(WIDE_QUICK if args.quick else WIDE_PAPER, args.seed, results, failures, tmp)
+            run_wide_part(WIDE_QUICK if args.quick else WIDE_PAPER, args.seed, results, failures, tmp, args.wide_exact)
 
     return finish(results, failures, args.json)
 

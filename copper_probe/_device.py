@@ -27,3 +27,27 @@ def check_device(text: str, flag: str = "--device") -> str:
     elif dev.type == "mps" and not torch.backends.mps.is_available():
         raise UserInputError(f"{flag} {text}: torch sees no MPS device here; pass {flag} cpu")
     return text
+
+
+def busy_note(threads: int | None = None) -> str:
+    """A progress-line suffix when other work already fills the CPU cores torch's threads would use ("" otherwise).
+
+    Torch's default threads on a busy machine oversubscribe the cores (extraction ran
+    30× slower at load 4–5 on 2 cores). The thread count is not changed here: the
+    numbers of some reductions depend on it, so a run stays reproducible at the
+    threads it was given (``--threads``).
+    """
+    import os
+
+    import torch
+
+    try:
+        load = os.getloadavg()[0]
+        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    except OSError:
+        return ""
+    t = torch.get_num_threads() if threads is None else threads
+    if load < cores:
+        return ""
+    hint = "; --threads 1 may be faster" if t > 1 else ""
+    return f" [busy: load {load:.1f} on {cores} cores, {t} torch thread{'s' if t != 1 else ''}{hint}]"

@@ -24,7 +24,7 @@ _VERIFY_DTYPES = ("float32", "bfloat16")
 def _encoder_flags(p: argparse.ArgumentParser) -> None:
     """The flags that name the separately shipped encoders (else found in pretrained_weights/)."""
     p.add_argument("--world-encoder", metavar="PATH",
-                   help="V-JEPA 2.1 vjepa2_1_vitl_dist_vitG_384.pt (or its folder), or 'pixels' for pixel patches")
+                   help="auto, pixels, or the V-JEPA 2.1 .pt file (or its folder), as extract (default: auto)")
     p.add_argument("--text-encoder", metavar="PATH", help="umT5 folder (config.json + model*.safetensors)")
     p.add_argument("--text-tokenizer", metavar="PATH", help="umT5 tokenizer folder (default: tokenizer/ beside it)")
     p.add_argument("--text-embeddings", metavar="FILE",

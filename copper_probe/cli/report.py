@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
+from copper_probe.metrics.temporal import DEFAULT_HORIZONS
 from copper_probe.parsing import int_list, str_list
 from copper_probe.reports.report import ReportConfig
 from copper_probe.workflows.report import run_report
@@ -19,7 +20,7 @@ def register(sub: Any) -> None:
     )
     p.add_argument("inputs", nargs="*", metavar="EXPORT", help="export directories or feature files, one per variant")
     p.add_argument("--out", required=True, metavar="DIR", help="report folder (written atomically)")
-    p.add_argument("--horizons", type=int_list, default=[1, 2, 4, 8, 16], help="temporal Δ values (default 1,2,4,8,16)")
+    p.add_argument("--horizons", type=int_list, default=DEFAULT_HORIZONS, help="temporal Δ values (default 1,2,4,8,16)")
     p.add_argument("--stride", type=int, default=1, help="temporal: keep every N-th recorded frame first (default 1)")
     p.add_argument("--rank", type=int, default=8, help="geometry's main rank (default 8)")
     p.add_argument("--splits", type=int, default=5, help="episode-level splits of geometry and probes (default 5)")

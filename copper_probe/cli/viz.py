@@ -61,7 +61,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="another export or checkpoint drawn beside the first (repeatable: every variant of a study)")
     steps = p.add_mutually_exclusive_group()
     steps.add_argument("--all-steps", action="store_true", help="draw every frame with attention (default: six)")
-    steps.add_argument("--steps", type=int, default=6, help="evenly spaced steps per episode (default: 6)")
+    steps.add_argument("--frames-shown", dest="steps", type=int, default=6, metavar="N",
+                       help="evenly spaced frames with attention drawn per episode (default: 6)")
+    # The former name, kept for scripts; hidden because --steps elsewhere means optimizer steps (train).
+    steps.add_argument("--steps", dest="steps_legacy", type=int, default=None, help=argparse.SUPPRESS)
     p.add_argument("--no-smooth", action="store_true", help="no Gaussian smoothing (sigma = 6 px) of the maps")
     p.add_argument("--masks", type=Path, action="append", default=None, metavar="DIR",
                    help="segmentation mask folder of each dataset (repeat, in the extraction's order; see "
@@ -110,8 +113,11 @@ def _attention_source(path: Path, args: argparse.Namespace) -> AttentionExport:
 
 
 def run_attention(args: argparse.Namespace) -> int:
+    if args.steps_legacy is not None:
+        logger.warning("attention --steps is now --frames-shown (--steps is train's optimizer steps)")
+        args.steps = args.steps_legacy
     if args.steps < 1:
-        raise UserInputError(f"--steps must be >= 1, got {args.steps}; or pass --all-steps")
+        raise UserInputError(f"--frames-shown must be >= 1, got {args.steps}; or pass --all-steps")
     check_writable(args.out)
     json_file(args)
     if args.serve:

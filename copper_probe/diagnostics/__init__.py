@@ -17,6 +17,10 @@ focus         ``focus``                                   exports with attention
 masking       ``mask-patches``                            checkpoints + a dataset + masks
 ============  ==========================================  ===============================
 
+The four table diagnostics also say what a comparison of variants (``copper-probe
+report``) builds and pairs against the baseline (:class:`~copper_probe.diagnostics.base.Compared`)
+and render the report's section; :data:`COMPARED` lists those documents in the report's order.
+
 The pure tensor functions they compute with are in :mod:`copper_probe.metrics`.
 """
 
@@ -26,7 +30,16 @@ import dataclasses
 from collections.abc import Callable, Mapping
 from typing import Any
 
-from copper_probe.diagnostics import focus, geometry, masking, paired, probes, similarity, temporal
+from copper_probe.diagnostics import (
+    focus,
+    geometry,
+    masking,
+    paired,
+    probes,
+    similarity,
+    temporal,
+)
+from copper_probe.diagnostics.base import Compared
 
 
 @dataclasses.dataclass(frozen=True)
@@ -42,6 +55,11 @@ class Diagnostic:
     inputs: str = "table"  # "table" (one input), "pair", "attention" or "checkpoints"
     # What the diagnostic needs from an export, as (what, keys of a shard or manifest facts any of which suffices).
     needs: tuple[tuple[str, tuple[str, ...]], ...] = ()
+    # A comparison of variants (``copper-probe report``): the documents it builds and pairs per variant,
+    # its section of the report (documents by label, the comparison) and the plot shown under it.
+    compared: tuple[Compared, ...] = ()
+    report_markdown: Callable[[Mapping[str, Mapping[str, Any]], Mapping[str, Any]], list[str]] | None = None
+    report_plot: tuple[str, str] | None = None  # (plot name, its alt text)
 
 
 def unmet_needs(diag: Diagnostic, available: set[str]) -> list[str]:
@@ -52,14 +70,22 @@ def unmet_needs(diag: Diagnostic, available: set[str]) -> list[str]:
 _REPS = ("representations z or v", ("z", "v"))
 _PERTURBED = ("perturbed views (extract samples frames with the five perturbations)", ("perturbed.z", "perturbed.v"))
 TABLE_DIAGNOSTICS: tuple[Diagnostic, ...] = (
-    Diagnostic(temporal.NAME, temporal.HELP, temporal.TemporalOptions, temporal.run, temporal.text, needs=(_REPS,)),
+    Diagnostic(temporal.NAME, temporal.HELP, temporal.TemporalOptions, temporal.run, temporal.text, needs=(_REPS,),
+               compared=temporal.COMPARED, report_markdown=temporal.report_markdown,
+               report_plot=("temporal_cosine", "temporal cosine against horizon")),
     Diagnostic(geometry.NAME, geometry.HELP, geometry.GeometryOptions, geometry.run, geometry.text,
-               needs=(("z", ("z",)), _PERTURBED)),  # fmt: skip
-    Diagnostic(paired.NAME, paired.HELP, paired.PairedOptions, paired.run, paired.text, needs=(_PERTURBED,)),
+               needs=(("z", ("z",)), _PERTURBED), compared=geometry.COMPARED, report_markdown=geometry.report_markdown,
+               report_plot=("geometry_rank", "overlap and energy against rank")),
+    Diagnostic(paired.NAME, paired.HELP, paired.PairedOptions, paired.run, paired.text, needs=(_PERTURBED,),
+               compared=paired.COMPARED, report_markdown=paired.report_markdown),
     Diagnostic(probes.NAME, probes.HELP, probes.ProbeOptions, probes.run, probes.text,
                needs=(_REPS, ("action chunks (the action probe) or perturbed views (the nuisance probe)",
-                              ("action", "perturbed.z", "perturbed.v")))),  # fmt: skip
-)
+                              ("action", "perturbed.z", "perturbed.v"))),
+               compared=probes.COMPARED, report_markdown=probes.report_markdown,
+               report_plot=("probe_r2", "action-probe R² per representation")),
+)  # fmt: skip
+# Every document a comparison of variants builds, in the report's order.
+COMPARED: tuple[Compared, ...] = tuple(c for d in TABLE_DIAGNOSTICS for c in d.compared)
 DIAGNOSTICS: dict[str, Diagnostic] = {
     **{d.name: d for d in TABLE_DIAGNOSTICS},
     similarity.NAME: Diagnostic(similarity.NAME, similarity.HELP, similarity.SimilarityOptions, similarity.run,
@@ -72,5 +98,5 @@ DIAGNOSTICS: dict[str, Diagnostic] = {
                              needs=(("the checkpoint it was extracted from, in its provenance", ("checkpoint",)),)),  # fmt: skip
 }
 
-__all__ = ["DIAGNOSTICS", "TABLE_DIAGNOSTICS", "Diagnostic", "unmet_needs", "focus", "geometry", "masking", "paired", "probes",
+__all__ = ["COMPARED", "DIAGNOSTICS", "TABLE_DIAGNOSTICS", "Compared", "Diagnostic", "unmet_needs", "focus", "geometry", "masking", "paired", "probes",
            "similarity", "temporal"]  # fmt: skip

@@ -22,11 +22,12 @@ import json
 import os
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 from copper_probe import __version__
 from copper_probe._atomic import atomic_write_text
 from copper_probe.errors import UserInputError
+from copper_probe.formatting import small
 from copper_probe.io.table import POOLED_REPS, RepresentationTable
 from copper_probe.metrics.probes import parse_rep
 
@@ -190,3 +191,84 @@ def write_json(doc: Any, dest: str | os.PathLike[str], sort_keys: bool = False) 
         except OSError as exc:
             raise UserInputError(f"cannot write {dest}: {exc.strerror}; choose a writable --json path") from exc
     return text
+
+
+def provenance_of(table: RepresentationTable) -> Mapping[str, Any]:
+    """The provenance an input records (an export's manifest), or an empty mapping."""
+    prov = table.source.get("provenance") or {}
+    return prov if isinstance(prov, Mapping) else {}
+
+
+# ---------------------------------------------------------------------- comparisons of variants
+class ComparisonSettings(Protocol):
+    """What a comparison of variants fixes for every diagnostic (``reports.report.ReportConfig`` is one)."""
+
+    horizons: tuple[int, ...]
+    stride: int
+
+    def geometry_config(self) -> Any: ...
+
+    def probe_config(self) -> Any: ...
+
+
+@dataclasses.dataclass(frozen=True)
+class Compared:
+    """One document that a comparison of variants builds per variant and pairs against the baseline.
+
+    ``unit`` says what is paired: ``"episodes"`` (by episode id: ``unit_values`` gives
+    episode -> statistic -> value, or -> horizon -> value when ``per_horizon``) or
+    ``"splits"`` (by split index: ``refit`` recomputes the result on a subset of
+    episodes, whose splits are deterministic, so two variants on the same episodes
+    share them).
+    """
+
+    key: str  # the document's name in the report (``temporal``, ``probe_action``, ...)
+    stats: tuple[str, ...]  # the statistics paired against the baseline
+    unit: str  # "episodes" or "splits"
+    default_reps: tuple[str, ...]  # the representations compared, each where the input has it
+    document: Callable[[RepresentationTable, Any, Sequence[str], str], dict[str, Any]]  # (table, settings, reps, label)
+    needs: str | None = None  # what else the input must hold: None, "action" or "perturbed" (views)
+    joint: bool = False  # whether a '+' joint of representations (z+v) is accepted
+    unit_values: Callable[[RepresentationTable, str, Any], dict[int, Any]] | None = None  # episodes
+    refit: Callable[[RepresentationTable, str, Any], dict[str, Any]] | None = None  # splits
+    per_horizon: bool = False
+
+    def applies(self, table: RepresentationTable, rep: str) -> bool:
+        """Whether ``table`` holds what this document needs for ``rep``."""
+        parts = parse_rep(rep)
+        if any(p not in table.reps for p in parts) or ("+" in rep and not self.joint):
+            return False
+        if self.needs == "action":
+            return table.action is not None
+        if self.needs == "perturbed":
+            p_reps = table.perturbed.reps if table.perturbed is not None and table.perturbed.count else {}
+            return all(p in p_reps for p in parts)
+        return True
+
+    def lacking(self) -> str:
+        """What an input without any of the representations lacks, after "none of <reps>"."""
+        return {None: "", "action": " and actions", "perturbed": " with perturbed views"}[self.needs]
+
+
+def split_values(result: Mapping[str, Any], key: str) -> list[float]:
+    """One value per split of a split-based result: the units a comparison pairs (splits match across
+    variants on the same episodes)."""
+    return [float(s[key]) for s in result["splits"]]
+
+
+# The four columns that state one paired difference in a report table.
+DIFFERENCE_HEAD = ("n", "mean difference", "95% CI", "excludes 0")
+
+
+def difference_cells(d: Mapping[str, Any] | None) -> list[str]:
+    """n, mean, 95% interval, whether it excludes 0 (dashes when there is no difference)."""
+    if not d:
+        return ["—", "—", "—", "—"]
+    interval = "—" if d["low"] is None else f"[{small(d['low'])}, {small(d['high'])}]"
+    excl = "—" if d["excludes_zero"] is None else ("yes" if d["excludes_zero"] else "no")
+    return [f"{d['n']} {d.get('unit', '')}".strip(), small(d["mean"]), interval, excl]
+
+
+def differences_of(comparison: Mapping[str, Any], key: str) -> list[tuple[str, str, Any]]:
+    """(label, rep, value) of every difference from the baseline that ``comparison`` holds for document ``key``."""
+    return [(lb, rep, res) for lb, d in comparison["differences"].items() for rep, res in d.get(key, {}).items()]

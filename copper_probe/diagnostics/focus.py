@@ -34,13 +34,19 @@ from tqdm import tqdm
 from copper_probe import __version__
 from copper_probe.data.lerobot import open_dataset
 from copper_probe.data.masks import MaskSet, open_masks
-from copper_probe.diagnostics.base import option
+from copper_probe.diagnostics.base import option, provenance_of
 from copper_probe.errors import UserInputError
-from copper_probe.extractors.attention import MAP_KINDS, AttentionExport
+from copper_probe.extractors.attention import (
+    MAP_KINDS,
+    AttentionExport,
+    _datasets_from_provenance,
+    load_attention_export,
+)
 from copper_probe.formatting import pm, text_table
 from copper_probe.io.episode_ids import split_episode_id
 from copper_probe.io.export import read_manifest
 from copper_probe.io.layout import ViewLayout
+from copper_probe.io.table import RepresentationTable
 from copper_probe.metrics.focus import (
     DEFAULT_Q,
     RELEVANT_CLASSES,
@@ -465,3 +471,41 @@ def markdown(doc: Mapping[str, Any]) -> list[str]:
     out += [line(FOCUS_HEADERS), "|" + "|".join("---" for _ in FOCUS_HEADERS) + "|", *(line(r) for r in _rows(doc))]
     return [*out, ""]
 
+
+# ---------------------------------------------------------------------- the report's inputs
+def _export_path(table: RepresentationTable) -> Path | None:
+    path = table.source.get("path")
+    if not path or not Path(path).is_dir() or not (Path(path) / "manifest.json").is_file():
+        return None
+    return Path(path)
+
+
+
+def focus_of_inputs(variants: Sequence[Any], masks: Sequence[str] | None, notes: list[str]) -> dict[str, Any] | None:
+    """The focus document of every input that is an export with attention (None when none is).
+
+    Raises:
+        UserInputError: ``masks`` given but unreadable, or masks that do not fit the frames.
+    """
+
+    sources = []
+    for v in variants:
+        path = _export_path(v.table)
+        if path is None:
+            continue
+        if not masks:  # look for the masks before reading any attention map
+            roots = _datasets_from_provenance(provenance_of(v.table))
+            missing = [str(Path(d) / "masks") for d in roots if not (Path(d) / "masks" / "info.json").is_file()]
+            if not roots or missing:
+                where = missing[0] if missing else "(the provenance names no dataset)"
+                notes.append(f"{v.label}: no mask folder at {where}: no attention focus (pass --masks DIR)")
+                continue
+        src = load_attention_export(path)
+        if src.layout is None or not any(src.attention_frames(e) for e in src.episodes):
+            notes.append(f"{v.label}: the export holds no attention maps: no attention focus")
+            continue
+        sources.append(dataclasses.replace(src, name=v.label))
+    if not sources:
+        return None
+    mask_sets = [open_masks(m) for m in masks] if masks else None
+    return focus_document(sources, FocusConfig(), masks=mask_sets)

@@ -11,15 +11,26 @@ import dataclasses
 from collections.abc import Mapping
 from typing import Any
 
-from copper_probe.diagnostics.base import option, provenance, resolve_reps, title
-from copper_probe.formatting import pm, text_table
+from copper_probe.diagnostics.base import (
+    DIFFERENCE_HEAD,
+    Compared,
+    difference_cells,
+    differences_of,
+    option,
+    provenance,
+    resolve_reps,
+    title,
+)
+from copper_probe.formatting import markdown_table, num, pm, text_table
 from copper_probe.io.table import RepresentationTable
 from copper_probe.metrics.geometry import (
+    SOLVERS,
     SPACES,
     TEMPORAL_PAIRS,
     GeometryConfig,
     geometry,
 )
+from copper_probe.metrics.subspace import KRYLOV_TOLERANCE
 from copper_probe.parsing import int_list, str_list
 
 NAME = "geometry"
@@ -47,6 +58,9 @@ class GeometryOptions:
                                  help="δ_T at the sampled frames (default) or at every adjacent recorded pair")
     random_draws: int = option(_D.random_draws, "--random-draws",
                                help="Haar-random baseline subspaces (default {default})")
+    solver: str = option(_D.solver, "--solver", choices=SOLVERS,
+                         help="fast: sums shared by every fit, block Krylov in the flat space (default); "
+                              "exact: every fit's full eigendecomposition from scratch")
     rep: tuple[str, ...] | None = option(None, "--rep", parse=str_list, help="representations (default z)")
 
     def __post_init__(self) -> None:
@@ -56,7 +70,8 @@ class GeometryOptions:
         """The metrics' settings."""
         return GeometryConfig(rank=self.rank, ranks=self.ranks, space=self.space, unit=self.unit,
                               n_splits=self.n_splits, test_fraction=self.test_fraction, seed=self.seed,
-                              random_draws=self.random_draws, temporal_pairs=self.temporal_pairs)  # fmt: skip
+                              random_draws=self.random_draws, temporal_pairs=self.temporal_pairs,
+                              solver=self.solver)  # fmt: skip
 
 
 def run(table: RepresentationTable, options: GeometryOptions = GeometryOptions(), variant: str | None = None) -> dict[str, Any]:
@@ -77,14 +92,30 @@ def document(table: RepresentationTable, cfg: GeometryConfig, reps: Any = None, 
         "overlap": "both bases from training episodes; overlap_heldout fits U_N on held-out episodes",
         "temporal_pairs": cfg.temporal_pairs,
         "random_baseline": f"{cfg.random_draws} Haar-random subspaces seeded with {cfg.seed}, shared by all splits",
+        "solver": ("fast: second moments (or inner products) summed once over the episodes and shared by every fit; "
+                   f"block Krylov fits seeded with {cfg.seed} + the fit's index, iterated until max ||A y − θ y|| "
+                   f"<= {KRYLOV_TOLERANCE:g} θ_1" if cfg.solver == "fast" else
+                   "exact: every fit's second-moment or Gram matrix formed anew and fully eigendecomposed"),
     }
     doc["results"] = {rep: geometry(table, rep, cfg) for rep in names}
+    doc["readings"]["certificate"] = {rep: certificate_reading(res["certificate"]) for rep, res in doc["results"].items()}
     return doc
 
 
-def split_values(result: Mapping[str, Any], key: str) -> list[float]:
-    """One value per split: the units a comparison pairs (splits match across variants on shared episodes)."""
-    return [float(s[key]) for s in result["splits"]]
+def certificate_reading(cert: Mapping[str, Any]) -> str:
+    """One line saying how well the fits determine the subspaces (``results.<rep>.certificate``)."""
+    gaps = [(r["rank"], r["gap"]) for r in cert["ranks"] if r["gap"] is not None]
+    line = f"{cert['fits']} fits ({cert['solver']}, {cert['statistics']})"
+    if cert.get("max_relative_residual") is not None:
+        line += f"; max relative residual ||M v − σ u|| / σ_1 = {cert['max_relative_residual']:.1e}"
+    if gaps:
+        k, g = min(gaps, key=lambda kg: kg[1])
+        line += f"; smallest gap σ_k/σ_(k+1) = {g:.6g} (k = {k})"
+    bad = cert.get("ill_determined_ranks") or []
+    if bad:
+        line += (f"; ill-determined at ranks {', '.join(map(str, bad))} (Davis–Kahan angle bound above "
+                 f"{cert['angle_tolerance']:g}: the spectrum has too small a gap there, exact or not)")
+    return line
 
 
 def text(doc: Mapping[str, Any]) -> str:
@@ -102,5 +133,70 @@ def text(doc: Mapping[str, Any]) -> str:
             out.append(f"dropped ranks (above the feasible {res['feasible_rank']}): {res['dropped_ranks']}")
         if res["energy_skipped"]:
             out.append(f"zero-norm held-out perturbation changes left out of energy: {res['energy_skipped']}")
+        if "certificate" in res:
+            out.append("fits: " + certificate_reading(res["certificate"]))
         out.append("")
     return "\n".join(out).rstrip()
+
+
+COMPARED = (
+    Compared("geometry", ("overlap", "energy"), "splits", DEFAULT_REPS,
+             document=lambda t, s, reps, label: document(t, s.geometry_config(), reps, label), needs="perturbed",
+             refit=lambda t, rep, s: geometry(t, rep, s.geometry_config())),
+)  # fmt: skip
+
+
+def overview_markdown(docs: Mapping[str, Mapping[str, Any]]) -> list[str]:
+    """The demo's short section: z at the main rank and its overlap across the sweep."""
+    first = next(iter(docs.values()))["results"]["z"]
+    out = [f"## Perturbation–temporal geometry of z at rank {first['rank']} "
+           f"({first['space']} space, D = {first['dim']}; mean ± sd over splits)", ""]
+    rows = [[v, *(pm(d["results"]["z"][k]) for k in COLUMNS)] for v, d in docs.items()]
+    out += markdown_table(["variant", *COLUMNS], rows) + [""]
+    out += ["Overlap across the rank sweep:", ""]
+    ranks = [s["rank"] for s in first["sweep"]]
+    rows = [[v, *(num(s["overlap"]["mean"]) for s in d["results"]["z"]["sweep"])] for v, d in docs.items()]
+    rows.append(["random (k/D)", *(num(s["random_expectation"]) for s in first["sweep"])])
+    return out + markdown_table(["variant", *(f"k={k}" for k in ranks)], rows) + [""]
+
+
+def report_markdown(documents: Mapping[str, Mapping[str, Any]], comparison: Mapping[str, Any]) -> list[str]:
+    """The report's section: the main rank, per perturbation, the sweep and the differences from the baseline."""
+    geom = {lb: d["geometry"] for lb, d in documents.items() if "geometry" in d}
+    if not geom:
+        return []
+    rank = comparison["settings"]["rank"]
+    out = ["## Perturbation–temporal geometry", "",
+           f"### At rank {rank} (mean ± sd over splits, n = splits; random: n = draws × splits)", ""]
+    rows = []
+    for lb, doc in geom.items():
+        for rep, res in doc["results"].items():
+            rows.append([lb, rep, res["space"], str(res["dim"]), *(pm(res[k], 4, n=True) for k in COLUMNS),
+                         num(res["random_expectation"], 4)])
+    out += markdown_table(["variant", "rep", "space", "D", *COLUMNS, "k/D"], rows) + [""]
+    out += [f"### Per perturbation at rank {rank} (mean ± sd over splits)", ""]
+    rows = [[lb, rep, kind, pm(p["overlap"], 4, n=True), pm(p["energy"], 4, n=True), pm(p["energy_pooled"], 4, n=True)]
+            for lb, doc in geom.items() for rep, res in doc["results"].items() for kind, p in res["per_perturbation"].items()]
+    out += markdown_table(["variant", "rep", "perturbation", "overlap", "energy", "energy_pooled"], rows) + [""]
+    for stat in ("overlap", "energy"):
+        out += [f"### {stat.capitalize()} across the rank sweep (mean ± sd over splits)", ""]
+        ranks = sorted({s["rank"] for d in geom.values() for res in d["results"].values() for s in res["sweep"]})
+        rows = []
+        dims: dict[int, None] = {}
+        for lb, doc in geom.items():
+            for rep, res in doc["results"].items():
+                by_k = {s["rank"]: s for s in res["sweep"]}
+                rows.append([lb, rep, *(pm(by_k[k][stat], 4, n=True) if k in by_k else "—" for k in ranks)])
+                dims[res["dim"]] = None
+        rows += [[f"random k/D (D = {dim})", "", *(num(k / dim, 4) for k in ranks)] for dim in dims]
+        out += markdown_table(["variant", "rep", *(f"k={k}" for k in ranks)], rows) + [""]
+        dropped = {lb: res["dropped_ranks"] for lb, d in geom.items() for res in d["results"].values() if res["dropped_ranks"]}
+        if dropped and stat == "energy":
+            out += ["Ranks dropped as infeasible: " + "; ".join(f"{lb}: {v}" for lb, v in dropped.items()), ""]
+    diffs = [(lb, rep, stat, dd) for lb, rep, res in differences_of(comparison, "geometry") for stat, dd in res.items()]
+    if diffs:
+        out += [f"### Differences from {comparison['baseline']} at rank {rank} (per-split differences over the same "
+                "splits of the shared episodes, Student-t 95% CI over splits)", ""]
+        rows = [[f"{lb} − {comparison['baseline']}", rep, stat, *difference_cells(dd)] for lb, rep, stat, dd in diffs]
+        out += markdown_table(["difference", "rep", "statistic", *DIFFERENCE_HEAD], rows) + [""]
+    return out

@@ -13,6 +13,9 @@ from collections.abc import Mapping
 from typing import Any
 
 from copper_probe.diagnostics.base import (
+    DIFFERENCE_HEAD,
+    Compared,
+    difference_cells,
     option,
     pooling,
     provenance,
@@ -20,9 +23,10 @@ from copper_probe.diagnostics.base import (
     title,
 )
 from copper_probe.errors import UserInputError
-from copper_probe.formatting import num, pm, text_table
+from copper_probe.formatting import markdown_table, num, pm, text_table
 from copper_probe.io.table import RepresentationTable
 from copper_probe.metrics.probes import (
+    DEFAULT_ALPHAS,
     ProbeConfig,
     action_probe,
     nuisance_probe,
@@ -82,11 +86,6 @@ def document(table: RepresentationTable, target: str, cfg: ProbeConfig, reps: An
     return doc
 
 
-def split_values(result: Mapping[str, Any], key: str) -> list[float]:
-    """One value per split: the units a comparison pairs."""
-    return [float(s[key]) for s in result["splits"]]
-
-
 def text(doc: Mapping[str, Any]) -> str:
     """The terminal table."""
     target = doc["settings"]["target"]
@@ -101,3 +100,66 @@ def text(doc: Mapping[str, Any]) -> str:
         out.append(text_table(["representation", "balanced accuracy", "chance", "features", "splits"], rows))
     out.append("mean ± sd over episode-level splits")
     return "\n".join(out)
+
+
+COMPARED = (
+    Compared("probe_action", ("r2", "r2_variance_weighted"), "splits", DEFAULT_REPS,
+             document=lambda t, s, reps, label: document(t, "action", s.probe_config(), reps, label),
+             needs="action", joint=True, refit=lambda t, rep, s: action_probe(t, rep, s.probe_config())),
+    Compared("probe_perturbation", ("balanced_accuracy",), "splits", ("z", "v"),
+             document=lambda t, s, reps, label: document(t, "perturbation", s.probe_config(), reps, label),
+             needs="perturbed", joint=True, refit=lambda t, rep, s: nuisance_probe(t, rep, s.probe_config())),
+)  # fmt: skip
+
+
+def overview_markdown(docs: Mapping[str, Mapping[str, Any]], target: str) -> list[str]:
+    """The demo's short section of one probe (``action`` or ``perturbation``)."""
+    if target == "action":
+        out = ["## Linear action probe (R² on held-out episodes, mean ± sd over splits)", ""]
+        rows = [[v, rep, pm(r["r2"]), pm(r["r2_variance_weighted"])] for v, d in docs.items() for rep, r in d["results"].items()]
+        return out + markdown_table(["variant", "rep", "R² (uniform)", "R² (variance-weighted)"], rows) + [""]
+    out = ["## Nuisance probe (balanced accuracy of perturbation identity)", ""]
+    rows = [[v, rep, pm(r["balanced_accuracy"]), num(r["chance"])] for v, d in docs.items() for rep, r in d["results"].items()]
+    return out + markdown_table(["variant", "rep", "balanced accuracy", "chance"], rows) + [""]
+
+
+def settings_markdown(doc: Mapping[str, Any]) -> list[str]:
+    """One line stating the probe's strength grid and folds, and whether they are PROTOCOL.md's."""
+    st = doc.get("settings") or {}
+    alphas = list(st.get("alphas") or [])
+    protocol = len(alphas) == len(DEFAULT_ALPHAS) and st.get("cv_folds") == 5
+    grid = f"{len(alphas)} strengths ({alphas[0]:g} … {alphas[-1]:g})" if alphas else "default strengths"
+    line = f"Settings: {grid}, {st.get('cv_folds')} grouped folds"
+    if st.get("target") == "perturbation" and st.get("max_iter") is not None:
+        line += f", at most {st['max_iter']} L-BFGS iterations per fit"
+    line += ": PROTOCOL.md's grid." if protocol else ": **reduced** from PROTOCOL.md's 19 strengths and 5 folds."
+    return [line, ""]
+
+
+def report_markdown(documents: Mapping[str, Mapping[str, Any]], comparison: Mapping[str, Any]) -> list[str]:
+    """The report's section: both probes, their settings and the differences from the baseline."""
+    out: list[str] = []
+    act = {lb: d["probe_action"] for lb, d in documents.items() if "probe_action" in d}
+    if act:
+        out += ["## Action probes (R² on held-out episodes, mean ± sd over splits, n = splits)", ""]
+        out += settings_markdown(next(iter(act.values())))
+        rows = [[lb, rep, str(r["features"]), pm(r["r2"], 4, n=True), pm(r["r2_variance_weighted"], 4, n=True)]
+                for lb, d in act.items() for rep, r in d["results"].items()]
+        out += markdown_table(["variant", "rep", "features", "R² (uniform)", "R² (variance-weighted)"], rows) + [""]
+    nui = {lb: d["probe_perturbation"] for lb, d in documents.items() if "probe_perturbation" in d}
+    if nui:
+        out += ["## Nuisance probe (balanced accuracy of the perturbation identity, mean ± sd over splits)", ""]
+        out += settings_markdown(next(iter(nui.values())))
+        rows = [[lb, rep, str(len(r["classes"])), pm(r["balanced_accuracy"], 4, n=True), num(r["chance"], 4)]
+                for lb, d in nui.items() for rep, r in d["results"].items()]
+        out += markdown_table(["variant", "rep", "classes", "balanced accuracy", "chance"], rows) + [""]
+    diffs = [(lb, cmd, rep, stat, dd) for lb, d in comparison["differences"].items()
+             for cmd in ("probe_action", "probe_perturbation") for rep, res in d.get(cmd, {}).items()
+             for stat, dd in res.items()]
+    if diffs:
+        out += [f"### Probe differences from {comparison['baseline']} (per-split differences over the same splits of "
+                "the shared episodes, Student-t 95% CI over splits)", ""]
+        rows = [[f"{lb} − {comparison['baseline']}", cmd.replace("probe_", ""), rep, stat, *difference_cells(dd)]
+                for lb, cmd, rep, stat, dd in diffs]
+        out += markdown_table(["difference", "probe", "rep", "statistic", *DIFFERENCE_HEAD], rows) + [""]
+    return out

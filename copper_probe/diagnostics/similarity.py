@@ -17,12 +17,22 @@ import dataclasses
 from collections.abc import Mapping, Sequence
 from typing import Any
 
+import torch
+
 from copper_probe import __version__
 from copper_probe.diagnostics.base import option
 from copper_probe.errors import UserInputError
-from copper_probe.formatting import num, pm, text_table
+from copper_probe.formatting import markdown_table, num, pm, text_table
 from copper_probe.io.table import POOLED_REPS, RepresentationTable
-from copper_probe.metrics.similarity import METRICS, ROUTES, SPACES, SimilarityConfig, table_similarity
+from copper_probe.metrics.similarity import (
+    METRICS,
+    ROUTES,
+    SPACES,
+    SimilarityConfig,
+    _dataset_names,
+    frame_keys,
+    table_similarity,
+)
 from copper_probe.parsing import str_list
 
 NAME = "similarity"
@@ -140,3 +150,88 @@ def text(doc: Mapping[str, Any]) -> str:
     out.append("CKA 1 and Procrustes 0: the same representation up to rotation and scale; "
                "debiased CKA near 0: unrelated.")  # fmt: skip
     return "\n".join(out)
+
+
+# ---------------------------------------------------------------------- against a report's baseline
+def shared_frame_tables(a: RepresentationTable, b: RepresentationTable
+                        ) -> tuple[RepresentationTable, RepresentationTable]:  # fmt: skip
+    """a and b cut to the clean frames both hold (matched as the similarity command matches them), in a's order."""
+
+    by_name = _dataset_names(a) is not None and _dataset_names(b) is not None
+    ka, kb = frame_keys(a, by_name), frame_keys(b, by_name)
+    where_b = {k: i for i, k in enumerate(kb)}
+    pairs = [(i, where_b[k]) for i, k in enumerate(ka) if k in where_b]
+    rows_a = torch.tensor([p[0] for p in pairs], dtype=torch.int64)
+    rows_b = torch.tensor([p[1] for p in pairs], dtype=torch.int64)
+    return _rows(a, rows_a), _rows(b, rows_b)
+
+
+
+def _rows(t: RepresentationTable, rows: torch.Tensor) -> RepresentationTable:
+    if rows.numel() == t.num_rows and bool((rows == torch.arange(t.num_rows)).all()):
+        return t
+    return dataclasses.replace(
+        t, reps={k: x[rows] for k, x in t.reps.items()}, episode=t.episode[rows], frame=t.frame[rows],
+        task=None if t.task is None else t.task[rows], action=None if t.action is None else t.action[rows],
+        perturbed=None,
+    )  # fmt: skip
+
+
+
+def against_baseline(variants: Sequence[Any], baseline: str, notes: list[str]) -> dict[str, Any] | None:
+    """``comparison["similarity"]``: each variant's z and v against the baseline's on their shared frames.
+
+    A representation one side lacks is skipped; one that cannot be compared (too few
+    shared frames, a constant representation) is named in ``not_computed`` and the notes.
+    """
+
+    by_label = {v.label: v for v in variants}
+    others = [v for v in variants if v.label != baseline]
+    if not others:
+        return None
+    cfg = SimilarityConfig()
+    base = by_label[baseline].table
+    results: dict[str, dict[str, Any]] = {}
+    failed: dict[str, dict[str, str]] = {}
+    for v in others:
+        reps = [r for r in DEFAULT_REPS if r in v.table.reps and r in base.reps]
+        if not reps:
+            continue
+        a, b = shared_frame_tables(v.table, base)
+        for rep in reps:
+            try:
+                results.setdefault(v.label, {})[rep] = table_similarity(a, b, rep, cfg)
+            except UserInputError as exc:
+                failed.setdefault(v.label, {})[rep] = str(exc)
+                notes.append(f"{v.label}: no similarity of {rep} to {baseline} ({exc})")
+    return {
+        "baseline": baseline,
+        "settings": dataclasses.asdict(cfg),
+        "readings": {
+            "frames": "clean rows both inputs hold, matched by (dataset, episode, frame); perturbed views are not "
+            "compared",
+            "pooling": "z flattened token-major, v mean-pooled over its tokens (flat space)",
+            "cka": "linear kernel, centred; cka_debiased: the unbiased HSIC estimator",
+            "procrustes": "2 - 2 ||X^T Y||_* for centred X, Y scaled to unit Frobenius norm (0: a rotated copy)",
+        },
+        "results": results,
+        "not_computed": failed,
+    }
+
+
+
+def comparison_markdown(section: Mapping[str, Any] | None) -> list[str]:
+    """Markdown lines of the similarity section (nothing when there is none)."""
+    if not section or not section["results"]:
+        return []
+
+    base = section["baseline"]
+    out = [f"## Representation similarity to {base} (on the shared frames)", "",
+           "Linear CKA and debiased CKA (1: the same representation up to rotation and scale; debiased near 0: "
+           "unrelated) and the orthogonal Procrustes distance (0: a rotated copy, at most 2); z flattened, v "
+           "mean-pooled.", ""]  # fmt: skip
+    rows = [[f"{label} vs {base}", rep, str(res["frames"]), f"{res['dims'][0]} / {res['dims'][1]}", num(res["cka"], 4),
+             num(res["cka_debiased"], 4), num(res["procrustes"], 4)]
+            for label, reps in section["results"].items() for rep, res in reps.items()]  # fmt: skip
+    return out + markdown_table(["comparison", "rep", "frames", "D (variant / baseline)", "CKA", "debiased CKA",
+                         "Procrustes"], rows) + [""]  # fmt: skip

@@ -12,6 +12,9 @@ from collections.abc import Mapping
 from typing import Any
 
 from copper_probe.diagnostics.base import (
+    DIFFERENCE_HEAD,
+    Compared,
+    difference_cells,
     option,
     pooling,
     provenance,
@@ -19,7 +22,7 @@ from copper_probe.diagnostics.base import (
     title,
 )
 from copper_probe.errors import UserInputError
-from copper_probe.formatting import num, text_table
+from copper_probe.formatting import markdown_table, mean_pm, num, text_table
 from copper_probe.io.table import RepresentationTable, flatten_rep
 from copper_probe.metrics.temporal import (
     DEFAULT_HORIZONS,
@@ -96,3 +99,58 @@ def csv(doc: Mapping[str, Any], rep: str, variant: str) -> str:
         ci = "" if row["cosine_ci95"] is None else repr(row["cosine_ci95"])
         lines.append(f"{variant},{row['horizon']},{row['episodes']},{mean},{ci}")
     return "\n".join(lines) + "\n"
+
+
+COMPARED = (
+    Compared("temporal", ("cosine", "displacement"), "episodes", DEFAULT_REPS,
+             document=lambda t, s, reps, label: run(t, TemporalOptions(s.horizons, s.stride, reps), label),
+             unit_values=lambda t, rep, s: unit_values(t, rep, s.horizons, s.stride), per_horizon=True),
+)  # fmt: skip
+
+
+def overview_markdown(docs: Mapping[str, Mapping[str, Any]]) -> list[str]:
+    """The demo's short section: one row per variant and representation, every horizon."""
+    out = ["## Temporal stability of z (cosine / displacement, 95% CI over episodes)", ""]
+    horizons = [r["horizon"] for r in next(iter(docs.values()))["results"]["z"]]
+    rows = []
+    for v, d in docs.items():
+        for rep, rws in d["results"].items():
+            rows.append([v, rep, str(rws[0]["episodes"]),
+                         *(f"{num(r['cosine_mean'])} ± {num(r['cosine_ci95'])} / {num(r['displacement_mean'])}" for r in rws)])
+    return out + markdown_table(["variant", "rep", "episodes", *(f"Δ={h}" for h in horizons)], rows) + [""]
+
+
+def report_markdown(documents: Mapping[str, Mapping[str, Any]], comparison: Mapping[str, Any]) -> list[str]:
+    """The report's section: the main horizon, every horizon, and the differences from the baseline."""
+    temporal = {lb: d["temporal"] for lb, d in documents.items() if "temporal" in d}
+    if not temporal:
+        return []
+    h_main = comparison["settings"]["main_horizon"]
+    out = ["## Temporal stability", "",
+           f"### At Δ = {h_main} (mean ± 95% CI half-width over episodes, Student t)", ""]
+    rows = []
+    for lb, doc in temporal.items():
+        for rep, rws in doc["results"].items():
+            r = next(x for x in rws if x["horizon"] == h_main)
+            rows.append([lb, rep, str(r["episodes"]), mean_pm(r["cosine_mean"], r["cosine_ci95"]),
+                         mean_pm(r["displacement_mean"], r["displacement_ci95"])])
+    out += markdown_table(["variant", "rep", "episodes", "cosine", "displacement"], rows) + [""]
+    horizons = comparison["settings"]["horizons"]
+    for stat in ("cosine", "displacement"):
+        out += [f"### {stat.capitalize()} at every horizon (mean ± 95% CI over episodes; n episodes in brackets)", ""]
+        rows = []
+        for lb, doc in temporal.items():
+            for rep, rws in doc["results"].items():
+                by_h = {x["horizon"]: x for x in rws}
+                rows.append([lb, rep, *(f"{mean_pm(by_h[h][f'{stat}_mean'], by_h[h][f'{stat}_ci95'])} [{by_h[h]['episodes']}]"
+                                         for h in horizons)])
+        out += markdown_table(["variant", "rep", *(f"Δ={h}" for h in horizons)], rows) + [""]
+    diffs = [(lb, rep, row) for lb, d in comparison["differences"].items() for rep, rws in d.get("temporal", {}).items()
+             for row in rws]
+    if diffs:
+        out += [f"### Differences from {comparison['baseline']} (per-episode differences over shared episodes, "
+                "Student-t 95% CI)", ""]
+        rows = [[f"{lb} − {comparison['baseline']}", rep, str(row["horizon"]), stat, *difference_cells(row[stat])]
+                for lb, rep, row in diffs for stat in ("cosine", "displacement")]
+        out += markdown_table(["difference", "rep", "Δ", "statistic", *DIFFERENCE_HEAD], rows) + [""]
+    return out

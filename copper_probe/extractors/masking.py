@@ -71,9 +71,9 @@ from copper_probe.models.flow import (
     ActionDecoderParts,
     FlowActionDecoder,
     FlowConfig,
-    NormalizationStats,
 )
 from copper_probe.models.policy import decoder_layout
+from copper_probe.models.processor import NormalizationStats
 
 logger = logging.getLogger(__name__)
 

@@ -34,6 +34,7 @@ from safetensors import SafetensorError, safe_open
 
 from copper_probe import __version__
 from copper_probe._atomic import atomic_write_text
+from copper_probe._device import busy_note
 from copper_probe.data.perturbations import apply_to_views
 from copper_probe.errors import UserInputError
 from copper_probe.extractors.sampling import EpisodePlan
@@ -464,7 +465,7 @@ def run_extraction(out: str | os.PathLike[str], job: ExtractionJob, encoder: Bat
     total = sum(len(p.frames) + len(p.sampled) * n_items for i in todo for p in job.groups[i])
     times = ShardTimes()
     start = time.perf_counter()
-    bar = tqdm(total=total, unit="frame", desc=f"extract (rank {ranks.rank})" if ranks.world > 1 else "extract",
+    bar = tqdm(total=total, unit="frame", desc=(f"extract (rank {ranks.rank})" if ranks.world > 1 else "extract") + busy_note(),
                disable=None, file=sys.stderr, smoothing=0.1)  # fmt: skip
     def write(i: int, arrays: dict[str, np.ndarray], meta: dict[str, str]) -> None:
         t0 = time.perf_counter()

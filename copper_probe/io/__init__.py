@@ -6,9 +6,20 @@ import os
 from pathlib import Path
 
 from copper_probe.errors import UserInputError
-from copper_probe.io.export import ExportWriter, is_export_dir, load_export, write_export
+from copper_probe.io.export import (
+    ExportWriter,
+    is_export_dir,
+    load_export,
+    write_export,
+)
 from copper_probe.io.features import load_feature_file, save_feature_file
-from copper_probe.io.table import PerturbedViews, RepresentationTable, flatten_rep, rep_tokens, validate_table
+from copper_probe.io.table import (
+    PerturbedViews,
+    RepresentationTable,
+    flatten_rep,
+    rep_tokens,
+    validate_table,
+)
 
 
 def load_representations(path: str | os.PathLike[str]) -> RepresentationTable:

@@ -35,7 +35,12 @@ import numpy as np
 
 from copper_probe._atomic import atomic_write_text
 from copper_probe.errors import UserInputError
-from copper_probe.io.features import _read_safetensors, file_sha256, table_from_arrays, table_to_arrays
+from copper_probe.io.features import (
+    _read_safetensors,
+    file_sha256,
+    table_from_arrays,
+    table_to_arrays,
+)
 from copper_probe.io.safetensors_io import save_safetensors
 from copper_probe.io.table import RepresentationTable
 

@@ -40,7 +40,12 @@ import torch
 from copper_probe._atomic import atomic_path
 from copper_probe.errors import UserInputError
 from copper_probe.io.safetensors_io import save_safetensors
-from copper_probe.io.table import REP_NAMES, PerturbedViews, RepresentationTable, validate_table
+from copper_probe.io.table import (
+    REP_NAMES,
+    PerturbedViews,
+    RepresentationTable,
+    validate_table,
+)
 
 FEATURE_SUFFIXES: tuple[str, ...] = (".npz", ".safetensors")
 _ROW_KEYS = ("episode", "frame", "task", "action")

@@ -18,10 +18,23 @@ CI, sd, Student t             :func:`stats.summarize`, :func:`stats.ci95_halfwid
 
 from copper_probe.metrics.geometry import GeometryConfig, geometry, surgery_bases
 from copper_probe.metrics.paired import pair_distances, paired
-from copper_probe.metrics.probes import ProbeConfig, action_probe, balanced_accuracy, nuisance_probe, r2_scores, ridge_path
+from copper_probe.metrics.probes import (
+    ProbeConfig,
+    action_probe,
+    balanced_accuracy,
+    nuisance_probe,
+    r2_scores,
+    ridge_path,
+)
 from copper_probe.metrics.splits import Split, episode_splits, grouped_folds
 from copper_probe.metrics.stats import ci95_halfwidth, student_t_ppf, summarize
-from copper_probe.metrics.subspace import energy_sweep, haar_subspaces, overlap_sweep, project_out, top_singular_subspace
+from copper_probe.metrics.subspace import (
+    energy_sweep,
+    haar_subspaces,
+    overlap_sweep,
+    project_out,
+    top_singular_subspace,
+)
 from copper_probe.metrics.surgery import apply_surgery, load_bases, save_bases
 from copper_probe.metrics.temporal import episode_temporal, temporal_rows
 

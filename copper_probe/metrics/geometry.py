@@ -24,17 +24,32 @@ from typing import Any
 import torch
 from tqdm import tqdm
 
+from copper_probe._device import busy_note
 from copper_probe.errors import UserInputError
 from copper_probe.io.table import RepresentationTable, flatten_rep, rep_tokens
+from copper_probe.metrics.shared_fits import (
+    Fit,
+    Group,
+    SharedStatistics,
+    certificate_of,
+    route_for,
+)
 from copper_probe.metrics.splits import Split, episode_splits, episode_tasks
 from copper_probe.metrics.stats import summarize
-from copper_probe.metrics.subspace import energy_sweep, haar_subspaces, overlap_sweep, top_singular_subspace
+from copper_probe.metrics.subspace import (
+    energy_sweep,
+    fast_singular_subspace,
+    haar_subspaces,
+    overlap_sweep,
+    top_singular_subspace,
+)
 
 logger = logging.getLogger(__name__)
 
 DEFAULT_RANKS: tuple[int, ...] = (1, 2, 4, 8, 16, 32, 64)
 SPACES = ("channel", "flat")
 TEMPORAL_PAIRS = ("sampled", "all")
+SOLVERS = ("fast", "exact")
 STAT_KEYS = ("overlap", "energy", "overlap_heldout", "energy_pooled", "random_overlap", "random_energy")
 
 
@@ -51,6 +66,7 @@ class GeometryConfig:
     seed: int = 0  # split j uses seed + j; the random baseline uses seed too
     random_draws: int = 16  # Haar-random subspaces, shared by all splits
     temporal_pairs: str = "sampled"  # "sampled": δ_T at the sampled frames; "all": every adjacent pair
+    solver: str = "fast"  # "fast": shared statistics and block Krylov fits; "exact": every fit from scratch
 
     def __post_init__(self) -> None:
         if self.rank < 1:
@@ -61,6 +77,8 @@ class GeometryConfig:
             raise UserInputError.setting("GeometryConfig", "space", self.space, f"one of {', '.join(SPACES)}")
         if self.temporal_pairs not in TEMPORAL_PAIRS:
             raise UserInputError.setting("GeometryConfig", "temporal_pairs", self.temporal_pairs, f"one of {', '.join(TEMPORAL_PAIRS)}")
+        if self.solver not in SOLVERS:
+            raise UserInputError.setting("GeometryConfig", "solver", self.solver, f"one of {', '.join(SOLVERS)}")
         if self.random_draws < 1:
             raise UserInputError.setting("GeometryConfig", "random_draws", self.random_draws, "an integer >= 1")
 
@@ -184,8 +202,27 @@ def _stats(values: dict[str, list[float]]) -> dict[str, dict]:
     return {k: summarize(v) if v else {"mean": None, "sd": None, "n": 0} for k, v in values.items()}
 
 
-def _fit(x: torch.Tensor, k: int) -> torch.Tensor:
-    return top_singular_subspace(x, k)[0]
+def _fit(x: torch.Tensor, k: int, seen: list[Any] | None = None, fast: bool = False) -> torch.Tensor:
+    """U of the rank-k fit of ``x``; ``seen`` collects its singular values (exact) or its certificate (fast)."""
+    if fast:
+        u, _, eig = fast_singular_subspace(x, k, seed=len(seen) if seen is not None else 0)
+        if seen is not None:
+            seen.append(eig)
+        return u
+    u, sv = top_singular_subspace(x, k)
+    if seen is not None:
+        seen.append(sv)
+    return u
+
+
+def _exact_certificate(values: Sequence[torch.Tensor], ranks: Sequence[int]) -> dict[str, Any]:
+    """The exact route's certificate: the gaps σ_k / σ_{k+1} its fits show (k below the fitted rank)."""
+    rows = []
+    for k in ranks:
+        gaps = [float(v[k - 1] / v[k]) for v in values if k < v.numel() and float(v[k]) > 0]
+        rows.append({"rank": k, "gap": min(gaps) if gaps else None, "angle_bound": None})
+    return {"solver": "exact", "statistics": "per fit", "fits": len(values), "ranks": rows,
+            "ill_determined_ranks": []}  # fmt: skip
 
 
 def _evaluate(
@@ -194,18 +231,20 @@ def _evaluate(
     d_n_test: torch.Tensor,
     randoms: torch.Tensor,
     ranks: list[int],
+    seen: list[Any] | None = None,
+    fast: bool = False,
 ) -> tuple[dict[str, dict[int, list[float]]], int]:
-    """All statistics of one split (or one kind within it), per rank, given U_T."""
+    """All statistics of one split (or one kind within it), per rank, given U_T (the exact route)."""
     r_max = max(ranks)
     energy, pooled, skipped = energy_sweep(d_n_test, u_t, ranks)
     out: dict[str, dict[int, list[float]]] = {key: {k: [] for k in ranks} for key in STAT_KEYS}
     # All-zero changes have no leading directions: the overlaps they would define are left out.
-    u_n = _fit(d_n_train, r_max) if bool(d_n_train.any()) else None
+    u_n = _fit(d_n_train, r_max, seen, fast) if bool(d_n_train.any()) else None
     if u_n is not None:
         for k, v in overlap_sweep(u_n, u_t, ranks).items():
             out["overlap"][k].append(v)
     if bool(d_n_test.any()):
-        for k, v in overlap_sweep(_fit(d_n_test, r_max), u_t, ranks).items():
+        for k, v in overlap_sweep(_fit(d_n_test, r_max, seen, fast), u_t, ranks).items():
             out["overlap_heldout"][k].append(v)
     for k in ranks:
         out["energy"][k].append(energy[k])
@@ -215,6 +254,53 @@ def _evaluate(
             for k, v in overlap_sweep(u_n, u_r, ranks).items():
                 out["random_overlap"][k].append(v)
         e_r, _, _ = energy_sweep(d_n_test, u_r, ranks)
+        for k in ranks:
+            out["random_energy"][k].append(e_r[k])
+    return out, skipped
+
+
+def _sweep_of(m: torch.Tensor, ranks: Sequence[int]) -> dict[int, float]:
+    """||U_aᵀ U_b||_F² / k per rank from the full overlap matrix U_aᵀ U_b (as :func:`overlap_sweep`)."""
+    return {k: float((m[:k, :k] ** 2).sum() / k) for k in ranks}
+
+
+def _energies(cum: torch.Tensor, norms: torch.Tensor, ranks: Sequence[int]) -> tuple[dict[int, float], dict[int, float], int]:
+    """Energy fractions (as :func:`energy_sweep`) from the squared projections ``cum`` [m, len(ranks)] and norms [m]."""
+    keep = norms > 0
+    skipped = int((~keep).sum())
+    if not bool(keep.any()):
+        zero = {k: 0.0 for k in ranks}
+        return zero, dict(zero), skipped
+    nk = norms[keep]
+    c = cum[keep]
+    mean = {k: float((c[:, i] / nk).mean()) for i, k in enumerate(ranks)}
+    pooled = {k: float(c[:, i].sum() / nk.sum()) for i, k in enumerate(ranks)}
+    return mean, pooled, skipped
+
+
+def _evaluate_fast(stats: SharedStatistics, u_t: Fit, train: Group, test: Group, rows: torch.Tensor,
+                   cum: torch.Tensor, ranks: list[int]) -> tuple[dict[str, dict[int, list[float]]], int]:  # fmt: skip
+    """:func:`_evaluate` from the shared statistics: ``rows`` are the held-out δ_N, ``cum`` their energy in U_T."""
+    norms = stats.norms[rows]
+    energy, pooled, skipped = _energies(cum, norms, ranks)
+    out: dict[str, dict[int, list[float]]] = {key: {k: [] for k in ranks} for key in STAT_KEYS}
+    u_n = stats.fit(train)
+    if u_n is not None:
+        for k, v in _sweep_of(stats.overlap_matrix(u_n, u_t), ranks).items():
+            out["overlap"][k].append(v)
+    u_h = stats.fit(test)
+    if u_h is not None:
+        for k, v in _sweep_of(stats.overlap_matrix(u_h, u_t), ranks).items():
+            out["overlap_heldout"][k].append(v)
+    for k in ranks:
+        out["energy"][k].append(energy[k])
+        out["energy_pooled"][k].append(pooled[k])
+    random_m = stats.random_overlap_matrices(u_n) if u_n is not None else None
+    for d in range(stats.randoms.shape[0]):
+        if random_m is not None:
+            for k, v in _sweep_of(random_m[d], ranks).items():
+                out["random_overlap"][k].append(v)
+        e_r, _, _ = _energies(stats.random_cum[rows, d], norms, ranks)
         for k in ranks:
             out["random_energy"][k].append(e_r[k])
     return out, skipped
@@ -256,22 +342,44 @@ def geometry(table: RepresentationTable, rep: str = "z", cfg: GeometryConfig = G
     per_kind: dict[int, dict[str, dict[int, list[float]]]] = {}
     skipped_total = 0
     per_split = []
-    for s in tqdm(splits, desc=f"geometry {rep}", unit="split", disable=None, leave=False):
-        tr_t = torch.isin(cv.temporal_episode, torch.tensor(s.train))
-        tr_n = torch.isin(cv.nuisance_episode, torch.tensor(s.train))
-        te_n = torch.isin(cv.nuisance_episode, torch.tensor(s.test))
-        u_t = _fit(cv.temporal[tr_t], r_max)
-        res, skipped = _evaluate(u_t, cv.nuisance[tr_n], cv.nuisance[te_n], randoms, ranks)
+    kinds = [k for k in range(len(pert.names)) if bool((cv.nuisance_kind == k).any())]
+    route = "per fit"
+    if cfg.solver == "fast":
+        route = route_for(cv.dim, cv.nuisance.shape[0], cv.temporal.shape[0], len(splits), len(kinds), r_max,
+                          cfg.test_fraction)  # fmt: skip
+        if route == "per fit":
+            logger.info("geometry of %s: the shared sums would not fit in memory; each subset is fitted by block Krylov", rep)
+    stats = SharedStatistics(cv, splits, len(pert.names), randoms, ranks, cfg.seed, route) if route != "per fit" else None
+    per_fit_krylov = cfg.solver == "fast" and stats is None
+    seen: list[Any] = []
+    idx = torch.tensor([k - 1 for k in ranks])
+    for s in tqdm(splits, desc=f"geometry {rep}{busy_note()}", unit="split", disable=None, leave=False):
+        if stats is not None:
+            u_t = stats.fit(Group("T", s.index, "train"), required=True)
+            rows = stats.rows(Group("N", s.index, "test"))
+            cum = (stats.project("N", rows, u_t) ** 2).cumsum(dim=1)[:, idx]
+            res, skipped = _evaluate_fast(stats, u_t, Group("N", s.index, "train"), Group("N", s.index, "test"),
+                                          rows, cum, ranks)  # fmt: skip
+        else:
+            tr_t = torch.isin(cv.temporal_episode, torch.tensor(s.train))
+            tr_n = torch.isin(cv.nuisance_episode, torch.tensor(s.train))
+            te_n = torch.isin(cv.nuisance_episode, torch.tensor(s.test))
+            u_t = _fit(cv.temporal[tr_t], r_max, seen, per_fit_krylov)
+            res, skipped = _evaluate(u_t, cv.nuisance[tr_n], cv.nuisance[te_n], randoms, ranks, seen, per_fit_krylov)
         skipped_total += skipped
         _merge(overall, res)
         main_overlap = res["overlap"][cfg.rank]
         per_split.append({"split": s.index, "seed": s.seed, "test_episodes": list(s.test),
                           "overlap": main_overlap[0] if main_overlap else None, "energy": res["energy"][cfg.rank][0]})
-        for k in range(len(pert.names)):
-            kind = cv.nuisance_kind == k
-            if not bool(kind.any()):
-                continue
-            kres, _ = _evaluate(u_t, cv.nuisance[tr_n & kind], cv.nuisance[te_n & kind], randoms, ranks)
+        for k in kinds:
+            if stats is not None:
+                of_kind = cv.nuisance_kind[rows] == k
+                kres, _ = _evaluate_fast(stats, u_t, Group("N", s.index, "train", k), Group("N", s.index, "test", k),
+                                         rows[of_kind], cum[of_kind], ranks)  # fmt: skip
+            else:
+                kind = cv.nuisance_kind == k
+                kres, _ = _evaluate(u_t, cv.nuisance[tr_n & kind], cv.nuisance[te_n & kind], randoms, ranks, seen,
+                                    per_fit_krylov)  # fmt: skip
             _merge(per_kind.setdefault(k, {}), kres)
     result = _block(overall, cfg.rank, cv.dim)
     result.update(
@@ -287,6 +395,8 @@ def geometry(table: RepresentationTable, rep: str = "z", cfg: GeometryConfig = G
             "dropped_ranks": dropped,
             "feasible_rank": feasible,
             "splits": per_split,
+            "certificate": (stats.certificate() if stats is not None else
+                            certificate_of(seen, ranks) if per_fit_krylov else _exact_certificate(seen, ranks)),
         }
     )
     return result

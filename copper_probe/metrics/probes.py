@@ -28,6 +28,7 @@ from typing import Any
 import torch
 from tqdm import tqdm
 
+from copper_probe._device import busy_note
 from copper_probe.errors import UserInputError
 from copper_probe.io.table import RepresentationTable, flatten_rep
 from copper_probe.metrics.splits import episode_splits, episode_tasks, grouped_folds
@@ -180,7 +181,7 @@ def action_probe(table: RepresentationTable, rep: str = "z", cfg: ProbeConfig = 
     tasks = episode_tasks(episode, None if table.task is None else table.task[rows])
     splits = episode_splits(tasks, cfg.n_splits, cfg.test_fraction, cfg.seed)
     r2u, r2w, detail = [], [], []
-    for s in tqdm(splits, desc=f"action probe {rep}", unit="split", disable=None, leave=False):
+    for s in tqdm(splits, desc=f"action probe {rep}{busy_note()}", unit="split", disable=None, leave=False):
         tr = _rows_of(episode, s.train)
         te = _rows_of(episode, s.test)
         sse = torch.zeros(len(cfg.alphas), dtype=torch.float64)
@@ -273,7 +274,7 @@ def nuisance_probe(table: RepresentationTable, rep: str = "z", cfg: ProbeConfig 
     task = None if table.task is None else torch.cat([table.task[clean_rows], table.task[pert.row]])
     splits = episode_splits(episode_tasks(episode, task), cfg.n_splits, cfg.test_fraction, cfg.seed)
     accs, detail = [], []
-    for s in tqdm(splits, desc=f"nuisance probe {rep}", unit="split", disable=None, leave=False):
+    for s in tqdm(splits, desc=f"nuisance probe {rep}{busy_note()}", unit="split", disable=None, leave=False):
         tr = _rows_of(episode, s.train)
         te = _rows_of(episode, s.test)
         loss = torch.zeros(len(cfg.alphas), dtype=torch.float64)

@@ -72,8 +72,8 @@ import torch
 from tqdm import tqdm
 
 from copper_probe.errors import UserInputError
-from copper_probe.io.table import RepresentationTable, flatten_rep, rep_tokens
 from copper_probe.io.episode_ids import split_episode_id
+from copper_probe.io.table import RepresentationTable, flatten_rep, rep_tokens
 from copper_probe.metrics.stats import summarize
 
 logger = logging.getLogger(__name__)

@@ -17,6 +17,10 @@ bench_geometry.py`` compares them with a thin SVD.
 
 from __future__ import annotations
 
+import dataclasses
+import math
+from collections.abc import Callable
+
 import torch
 
 from copper_probe.errors import UserInputError
@@ -156,3 +160,222 @@ def project_out(z: torch.Tensor, mean: torch.Tensor, basis: torch.Tensor) -> tor
     u = basis.to(torch.float64)
     z64 = z.to(torch.float64)
     return (z64 - ((z64 - mean.to(torch.float64)) @ u) @ u.T).to(z.dtype)
+
+
+# ---------------------------------------------------------------------- the fast route: top eigenpairs
+# Relative eigen-residual at which the block Krylov iteration stops: max_i ||A y_i − θ_i y_i|| / θ_1.
+KRYLOV_TOLERANCE = 1e-11
+# A subspace whose Davis–Kahan angle bound exceeds this is reported as ill-determined.
+ANGLE_TOLERANCE = 1e-6
+
+
+@dataclasses.dataclass(frozen=True)
+class EigenFit:
+    """The leading eigenpairs of a symmetric PSD matrix, with what certifies them."""
+
+    values: torch.Tensor  # float64 [m]: θ_1 >= ... >= θ_m, m = k + 1 where the matrix allows, else k
+    vectors: torch.Tensor  # float64 [n, k], orthonormal columns
+    residuals: torch.Tensor  # float64 [k]: ||A y_i − θ_i y_i||
+    route: str  # "eigh" (a full eigendecomposition) or "krylov"
+    products: int  # columns multiplied by A (0 for eigh)
+
+    def gap(self, k: int) -> float | None:
+        """σ_k / σ_{k+1} (singular values σ = sqrt(θ)); None where θ_{k+1} is not known."""
+        if k >= self.values.numel():
+            return None
+        lo = float(self.values[k].clamp_min(0))
+        hi = float(self.values[k - 1].clamp_min(0))
+        return math.inf if lo == 0 and hi > 0 else (math.sqrt(hi / lo) if lo > 0 else 1.0)
+
+    def angle_bound(self, k: int) -> float | None:
+        """Davis–Kahan bound on sin of the largest angle between span(y_1..y_k) and the exact subspace."""
+        if k >= self.values.numel():
+            return None
+        gap = float(self.values[k - 1] - self.values[k])
+        res = float(self.residuals[:k].norm())
+        if gap <= 0:  # a repeated eigenvalue at k: no bound below the trivial one
+            return 1.0 if res > 0 or float(self.values[k - 1]) > 0 else 0.0
+        return min(1.0, res / gap)
+
+    def relative_residual(self) -> float:
+        """max_i ||M v_i − σ_i u_i|| / σ_1 for the singular triplets (M Mᵀ = A): the eigen residual over σ_i σ_1."""
+        top = float(self.values[0].clamp_min(0))
+        if top == 0:
+            return 0.0
+        k = self.residuals.numel()
+        sig = self.values[:k].clamp_min(0).sqrt()
+        ok = sig > 0
+        if not bool(ok.any()):
+            return 0.0
+        return float((self.residuals[ok] / sig[ok]).max() / math.sqrt(top))
+
+
+def dense_eigenpairs(a: torch.Tensor, k: int) -> EigenFit:
+    """The leading ``k`` eigenpairs (and θ_{k+1}) of the symmetric PSD float64 matrix ``a`` by a full eigendecomposition."""
+    n = a.shape[0]
+    if not 1 <= k <= n:
+        raise UserInputError(f"rank {k} is not feasible for a {n} × {n} matrix")
+    sym = (a + a.T) / 2
+    vals, vecs = torch.linalg.eigh(sym)
+    vals, vecs = vals.flip(0), vecs.flip(1)
+    y = vecs[:, :k].contiguous()
+    res = (sym @ y - y * vals[:k]).norm(dim=0)
+    return EigenFit(vals[: min(n, k + 1)].clone(), y, res, "eigh", 0)
+
+
+def top_eigenpairs(
+    apply: Callable[[torch.Tensor], torch.Tensor],
+    n: int,
+    k: int,
+    seed: int,
+    tol: float = KRYLOV_TOLERANCE,
+    dense: Callable[[], torch.Tensor] | None = None,
+    budget: int | None = None,
+) -> EigenFit:
+    """Leading ``k`` eigenpairs (and θ_{k+1}) of a symmetric PSD operator ``A`` on R^n.
+
+    Restarted block Krylov with full reorthogonalisation, all in float64: the
+    Krylov space [Q, AQ, A²Q, ...] of a seeded Gaussian block of b = k + max(8, k/2) + 1
+    columns grows until the Rayleigh–Ritz pairs satisfy max_i ||A y_i − θ_i y_i|| <=
+    ``tol`` · θ_1 (i <= k + 1), restarting from the Ritz vectors when it reaches 8 blocks.
+    Where n is small against the block (n <= 16 b), or the iteration has not
+    converged after 60 restarts or within ``budget`` products (a spectrum without a
+    gap near k converges slowly, and a full eigendecomposition is then cheaper), the
+    full eigendecomposition of ``dense()`` (A as a matrix) is taken instead.
+
+    Args:
+        apply: Q [n, b] float64 -> A Q [n, b] float64.
+        dense: A as a float64 [n, n] matrix (the fallback); None builds it with ``apply``.
+        budget: the most columns to multiply by A before falling back (default: no limit but the restarts).
+    """
+    if not 1 <= k <= n:
+        raise UserInputError(f"rank {k} is not feasible for an operator of size {n}")
+    b = min(n, k + max(8, k // 2) + 1)
+    m = min(n, k + 1)
+
+    def _eigh() -> EigenFit:
+        return dense_eigenpairs(dense() if dense is not None else apply(torch.eye(n, dtype=torch.float64)), k)
+
+    if n <= 16 * b:  # the Krylov space (up to 8 blocks) would be a large part of R^n: a full eigh is cheaper
+        return _eigh()
+    gen = torch.Generator().manual_seed(seed)
+    q, _ = torch.linalg.qr(torch.randn(n, b, generator=gen, dtype=torch.float64))
+    blocks, images = [q], [apply(q)]
+    products = b
+    for _ in range(60):
+        while True:
+            basis, image = torch.cat(blocks, dim=1), torch.cat(images, dim=1)
+            t = basis.T @ image
+            theta, s = torch.linalg.eigh((t + t.T) / 2)
+            theta, s = theta.flip(0), s.flip(1)
+            # θ_{k+1} is converged too (to 1e-7 θ_1), so that the gap σ_k / σ_{k+1} the certificate states is the matrix's.
+            y, ay = basis @ s[:, :m], image @ s[:, :m]
+            res = (ay - y * theta[:m]).norm(dim=0)
+            top = float(theta[0].clamp_min(0))
+            # θ_{k+1} only needs to be good to ~1e-7 θ_1 for the gap (it may sit at the top of a dense bulk).
+            if top == 0 or (float(res[:k].max()) <= tol * top and (m == k or float(res[k:].max()) <= max(tol, 1e-7) * top)):
+                # The certificate from A itself, not from the products the restarts carried along.
+                y = y[:, :k].contiguous()
+                res = (apply(y) - y * theta[:k]).norm(dim=0)
+                return EigenFit(theta[:m].clone(), y, res, "krylov", products + k)
+            if budget is not None and products >= budget:
+                return _eigh()
+            if len(blocks) == 8 or basis.shape[1] + b > n:
+                break
+            w = images[-1]
+            for _ in range(2):  # twice is enough (Kahan–Parlett)
+                w = w - basis @ (basis.T @ w)
+            w, _ = torch.linalg.qr(w)
+            w = w - basis @ (basis.T @ w)
+            w, _ = torch.linalg.qr(w)
+            blocks.append(w)
+            images.append(apply(w))
+            products += b
+        # Thick restart: keep the leading b Ritz vectors (A of them is known: A K s = (A K) s).
+        keep = s[:, :b]
+        q, r = torch.linalg.qr(basis @ keep)
+        # q = (K s) r⁻¹, so A q = (A K s) r⁻¹ (r is near ±I: K s is already orthonormal up to rounding).
+        aq = torch.linalg.solve_triangular(r, image @ keep, upper=True, left=False)
+        blocks, images = [q], [aq]
+    return _eigh()
+
+
+def fast_singular_subspace(x: torch.Tensor, k: int, seed: int = 0,
+                           tol: float = KRYLOV_TOLERANCE) -> tuple[torch.Tensor, torch.Tensor, EigenFit]:  # fmt: skip
+    """:func:`top_singular_subspace` by block Krylov: (U float64 [D, k], σ float64 [k], its certificate).
+
+    The operator is the smaller of XᵀX (D <= n) and X Xᵀ (D > n), applied in float64
+    column (or row) blocks of ``x`` without forming it; for D > n the basis is mapped
+    back, U = Xᵀ V Σ⁻¹, in one more pass. Memory beyond ``x``: one float64 block and
+    the Krylov space (k + max(8, k/2) + 1 columns per block, at most 8 blocks).
+    """
+    n, d = x.shape
+    if not 1 <= k <= min(n, d):
+        raise UserInputError(f"rank {k} is not feasible for {n} change vectors of dimension {d} (max {min(n, d)})")
+    b = min(n, d, k + max(8, k // 2) + 1)
+    if 2 * min(n, d) <= 60 * b:
+        # Forming XᵀX or X Xᵀ once (2 m·n·D operations, m = min(n, D)) costs less than ~15 implicit products
+        # (4 n·D·b each): the exact route's matrix, its top eigenpairs taken as top_eigenpairs takes them.
+        return _dense_fast(x, k, seed, tol)
+    if d <= n:
+        step = max(1, _BLOCK_ELEMENTS // d)
+
+        def apply(q: torch.Tensor) -> torch.Tensor:  # XᵀX q, q [D, b]
+            out = torch.zeros_like(q)
+            for i in range(0, n, step):
+                b = x[i : i + step].to(torch.float64)
+                out += b.T @ (b @ q)
+            return out
+
+        fit = top_eigenpairs(apply, d, k, seed, tol)
+        u = fit.vectors
+    else:
+        rows = max(1, _BLOCK_ELEMENTS // d)
+
+        def apply(q: torch.Tensor) -> torch.Tensor:  # X (Xᵀ q), q [n, b], in contiguous row blocks
+            xtq = torch.zeros(d, q.shape[1], dtype=torch.float64)
+            for i in range(0, n, rows):
+                xtq += x[i : i + rows].to(torch.float64).T @ q[i : i + rows]
+            out = torch.empty_like(q)
+            for i in range(0, n, rows):
+                out[i : i + rows] = x[i : i + rows].to(torch.float64) @ xtq
+            return out
+
+        fit = top_eigenpairs(apply, n, k, seed, tol)
+        theta = fit.values[:k].clamp_min(0)
+        if bool((theta <= theta[0] * 1e-20).any()):
+            u, s = top_singular_subspace(x, k)  # rank-deficient: complete the basis as the exact route does
+            return u, s, fit
+        coef = fit.vectors / theta.sqrt()
+        u = torch.zeros(d, k, dtype=torch.float64)
+        for i in range(0, n, rows):
+            u += x[i : i + rows].to(torch.float64).T @ coef[i : i + rows]
+    return _fix_signs(u), fit.values[:k].clamp_min(0).sqrt(), fit
+
+
+def _dense_fast(x: torch.Tensor, k: int, seed: int, tol: float) -> tuple[torch.Tensor, torch.Tensor, EigenFit]:
+    """:func:`fast_singular_subspace` through the formed second-moment (D <= n) or Gram (D > n) matrix."""
+    n, d = x.shape
+    if d <= n:
+        a = torch.zeros(d, d, dtype=torch.float64)
+        step = max(1, _BLOCK_ELEMENTS // d)
+        for i in range(0, n, step):
+            blk = x[i : i + step].to(torch.float64)
+            a += blk.T @ blk
+        fit = top_eigenpairs(lambda q: a @ q, d, k, seed, tol, dense=lambda: a, budget=3 * d)
+        return _fix_signs(fit.vectors), fit.values[:k].clamp_min(0).sqrt(), fit
+    g = torch.zeros(n, n, dtype=torch.float64)
+    step = max(1, _BLOCK_ELEMENTS // n)
+    for j in range(0, d, step):
+        blk = x[:, j : j + step].to(torch.float64)
+        g += blk @ blk.T
+    fit = top_eigenpairs(lambda q: g @ q, n, k, seed, tol, dense=lambda: g, budget=3 * n)
+    theta = fit.values[:k].clamp_min(0)
+    if bool((theta <= theta[0] * 1e-20).any()):
+        u, sv = top_singular_subspace(x, k)
+        return u, sv, fit
+    coef = fit.vectors / theta.sqrt()
+    u = torch.empty(d, k, dtype=torch.float64)
+    for j in range(0, d, step):
+        u[j : j + step] = x[:, j : j + step].to(torch.float64).T @ coef
+    return _fix_signs(u), theta.sqrt(), fit

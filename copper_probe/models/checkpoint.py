@@ -44,6 +44,7 @@ from copper_probe.models.policy import (
     part_of,
     variant_parts,
 )
+from copper_probe.models.processor import check_normalization
 
 logger = logging.getLogger(__name__)
 
@@ -51,7 +52,6 @@ FORMAT_NAME = "copper-probe/policy"
 FORMAT_VERSION = 1
 CONFIG_FILE = "config.json"
 WEIGHTS_FILE = "model.safetensors"
-NORM_MODES = ("z-score", "min/max", "q01/q99")
 # config_overrides key that carries a full toolkit config through the released layout.
 TOOLKIT_CONFIG_KEY = "copper_probe_config"
 
@@ -149,26 +149,6 @@ def read_released(path: str | Path) -> RawCheckpoint:
         normalization=check_normalization(merged.get("checkpoint_normalization")),
         extra=extra,
     )
-
-
-def check_normalization(norm: Any) -> dict[str, Any] | None:
-    """Validate ``checkpoint_normalization`` ({"action": {...}, "proprio": {...}}); None passes."""
-    if norm is None:
-        return None
-    if not isinstance(norm, Mapping):
-        raise UserInputError(f"checkpoint_normalization is a {type(norm).__name__}; expected a dict")
-    for name, entry in norm.items():
-        if name not in ("action", "proprio"):
-            raise UserInputError(f"checkpoint_normalization has entry {name!r}; expected 'action' and/or 'proprio'")
-        if not isinstance(entry, Mapping) or entry.get("mode") not in NORM_MODES:
-            mode = entry.get("mode") if isinstance(entry, Mapping) else entry
-            raise UserInputError(
-                f"checkpoint_normalization.{name}.mode is {mode!r}; expected one of {NORM_MODES}"
-            )
-        for part in ("center", "scale"):
-            if part not in entry:
-                raise UserInputError(f"checkpoint_normalization.{name} has no {part!r}; it needs center and scale")
-    return dict(norm)
 
 
 def read_toolkit(folder: str | Path) -> RawCheckpoint:

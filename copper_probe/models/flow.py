@@ -37,10 +37,10 @@ from copper_probe.models.mot import (
     rope_1d,
     rope_3d,
 )
+from copper_probe.models.processor import NormalizationStats
 
 logger = logging.getLogger(__name__)
 
-NORMALIZATION_MODES: tuple[str, ...] = ("z-score", "min/max", "q01/q99")
 GRIPPER_MODES: tuple[str, ...] = ("none", "libero")
 
 
@@ -662,99 +662,6 @@ class FlowActionDecoder:
 # ---------------------------------------------------------------------------------------
 # Output: clip, denormalise, gripper convention
 # ---------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class NormalizationStats:
-    """Per-channel normalisation of actions or state, as stored in ``checkpoint_normalization``."""
-
-    mode: str  # "z-score" (center = mean, scale = std), "min/max" or "q01/q99" (center = low, scale = high)
-    center: tuple[float, ...]  # mean, or the low bound
-    scale: tuple[float, ...]  # std, or the high bound
-    zscore_exclude_dims: tuple[int, ...] = ()  # z-score only: channels passed through unnormalised
-    clip: float | None = None  # bound on normalised values (state: 5.0 in the release); None = no clamp
-
-    def __post_init__(self) -> None:
-        if self.mode not in NORMALIZATION_MODES:
-            raise UserInputError(
-                f"normalisation mode must be one of {NORMALIZATION_MODES}, got {self.mode!r}"
-            )
-        if len(self.center) == 0 or len(self.center) != len(self.scale):
-            raise UserInputError(
-                f"normalisation center and scale must be non-empty and of one length, got "
-                f"{len(self.center)} and {len(self.scale)}"
-            )
-        if not all(math.isfinite(x) for x in (*self.center, *self.scale)):
-            raise UserInputError("normalisation center/scale contain a non-finite value; fix the statistics")
-        bad = [d for d in self.zscore_exclude_dims if not 0 <= d < len(self.center)]
-        if bad:
-            raise UserInputError(f"zscore_exclude_dims {bad} are outside 0..{len(self.center) - 1}")
-        if self.clip is not None and not self.clip > 0:
-            raise UserInputError(f"normalisation clip must be > 0 or None, got {self.clip!r}")
-
-    @classmethod
-    def from_dict(cls, entry: dict[str, Any]) -> NormalizationStats:
-        """Build from one ``checkpoint_normalization`` entry (``{"mode", "center", "scale", ...}``)."""
-        missing = [k for k in ("mode", "center", "scale") if k not in entry]
-        if missing:
-            raise UserInputError(
-                f"normalisation entry lacks {missing}; expected keys mode, center, scale "
-                f"(optional zscore_exclude_dims, clip), got {sorted(entry)}"
-            )
-        clip = entry.get("clip")
-        return cls(
-            mode=str(entry["mode"]).lower(),
-            center=tuple(float(x) for x in torch.as_tensor(entry["center"]).flatten().tolist()),
-            scale=tuple(float(x) for x in torch.as_tensor(entry["scale"]).flatten().tolist()),
-            zscore_exclude_dims=tuple(int(d) for d in entry.get("zscore_exclude_dims", ())),
-            clip=None if clip is None else float(clip),
-        )
-
-    def _tensors(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        if x.shape[-1] != len(self.center):
-            raise UserInputError(
-                f"last axis has {x.shape[-1]} channels but the statistics have {len(self.center)}"
-            )
-        work = torch.promote_types(x.dtype, torch.float32)
-        center = torch.tensor(self.center, dtype=work, device=x.device)
-        scale = torch.tensor(self.scale, dtype=work, device=x.device)
-        return x.to(work), center, scale
-
-    def _excluded(self, out: torch.Tensor, raw: torch.Tensor) -> torch.Tensor:
-        if self.mode != "z-score" or not self.zscore_exclude_dims:
-            return out
-        keep = torch.zeros(raw.shape[-1], dtype=torch.bool, device=raw.device)
-        keep[list(self.zscore_exclude_dims)] = True
-        return torch.where(keep, raw, out)
-
-    def normalize(self, x: torch.Tensor) -> torch.Tensor:
-        """Physical ``[..., C]`` -> normalised ``[..., C]`` (then clamped to +-clip if set).
-
-        z-score: ``(x - mean) / (std + 1e-8)``. Bounds: ``(x - lo) * 2 / (hi - lo) - 1``; a
-        channel with ``hi - lo < 1e-4`` becomes ``x - lo`` instead of dividing by ~0.
-        """
-        xw, center, scale = self._tensors(x)
-        if self.mode == "z-score":
-            out = self._excluded((xw - center) / (scale + 1e-8), xw)
-        else:
-            span = scale - center
-            valid = span >= 1e-4
-            safe = torch.where(valid, span, torch.full_like(span, 2.0))
-            out = torch.where(valid, (xw - center) * (2.0 / safe) - 1.0, xw - center)
-        if self.clip is not None:
-            out = out.clamp(-self.clip, self.clip)
-        return out
-
-    def denormalize(self, x: torch.Tensor) -> torch.Tensor:
-        """Normalised ``[..., C]`` -> physical ``[..., C]``, the inverse of :meth:`normalize` (before its clamp)."""
-        xw, center, scale = self._tensors(x)
-        if self.mode == "z-score":
-            out = self._excluded(xw * (scale + 1e-8) + center, xw)
-        else:
-            span = scale - center
-            valid = span >= 1e-4
-            out = torch.where(valid, (xw + 1.0) * (span / 2.0) + center, xw + center)
-        return out
 
 
 def postprocess_actions(

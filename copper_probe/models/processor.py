@@ -1,25 +1,32 @@
-"""The model's input processing (REFERENCE.md section 4): frames as a checkpoint sees them.
+"""The model's input processing (REFERENCE.md section 4): frames and statistics as a checkpoint sees them.
 
 Resize with antialias (directly or after a centre crop), scale to [-1, 1], and the
 LIBERO two-frame V-JEPA clip. Dataset frames are used as stored: the 180° rotation
 and centre crop of the release's evaluation apply to simulator renders, not here.
 Extraction, training, the closed loop and ``verify`` all prepare frames with these.
+
+The normalisation statistics a checkpoint stores (``checkpoint_normalization``:
+per-channel action and state statistics, in z-score, min/max or q01/q99 mode) are
+here too: their validation, :class:`NormalizationStats` (normalise / denormalise as
+the release does) and the z-score entries the toolkit's training computes.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
+import torch
+import torch.nn.functional as F
 
 from copper_probe.errors import UserInputError
 
 
 def to_model_range(images: Any) -> Any:
     """uint8 images [..., H, W, 3] as float32 [..., 3, H, W] in [-1, 1] (x·2/255 − 1)."""
-    import torch
-
     tensor = torch.as_tensor(np.asarray(images)) if not isinstance(images, torch.Tensor) else images
     if tensor.dtype != torch.uint8 or tensor.ndim < 3 or tensor.shape[-1] != 3:
         raise UserInputError(
@@ -35,9 +42,6 @@ def resize_views(images: Any, size: tuple[int, int], mode: Literal["direct", "ce
     ``direct`` stretches to (h, w); ``center_crop`` first cuts the largest centred
     region with the target's aspect ratio.
     """
-    import torch
-    import torch.nn.functional as F
-
     if (
         not isinstance(images, torch.Tensor)
         or images.ndim != 4
@@ -91,10 +95,142 @@ def vjepa_clip_frame_ids(frame_ids: Sequence[int]) -> list[tuple[int, int]]:
 
 def vjepa_clip(previous: Any, current: Any) -> Any:
     """Stack two frames [B, 3, H, W] into a V-JEPA clip [B, 3, 2, H, W] (previous first)."""
-    import torch
-
     if previous.shape != current.shape or previous.ndim != 4:
         raise UserInputError(
             f"expected two [B, 3, H, W] batches of one shape, got {tuple(previous.shape)} and {tuple(current.shape)}"
         )
     return torch.stack([previous, current], dim=2)  # (B, 3, T=2, H, W)
+
+
+# ---------------------------------------------------------------------- normalisation statistics
+NORMALIZATION_MODES: tuple[str, ...] = ("z-score", "min/max", "q01/q99")
+# The smallest z-score scale the toolkit's training writes (a constant channel stays finite).
+STD_FLOOR = 1e-3
+
+
+@dataclass(frozen=True)
+class NormalizationStats:
+    """Per-channel normalisation of actions or state, as stored in ``checkpoint_normalization``."""
+
+    mode: str  # "z-score" (center = mean, scale = std), "min/max" or "q01/q99" (center = low, scale = high)
+    center: tuple[float, ...]  # mean, or the low bound
+    scale: tuple[float, ...]  # std, or the high bound
+    zscore_exclude_dims: tuple[int, ...] = ()  # z-score only: channels passed through unnormalised
+    clip: float | None = None  # bound on normalised values (state: 5.0 in the release); None = no clamp
+
+    def __post_init__(self) -> None:
+        if self.mode not in NORMALIZATION_MODES:
+            raise UserInputError(
+                f"normalisation mode must be one of {NORMALIZATION_MODES}, got {self.mode!r}"
+            )
+        if len(self.center) == 0 or len(self.center) != len(self.scale):
+            raise UserInputError(
+                f"normalisation center and scale must be non-empty and of one length, got "
+                f"{len(self.center)} and {len(self.scale)}"
+            )
+        if not all(math.isfinite(x) for x in (*self.center, *self.scale)):
+            raise UserInputError("normalisation center/scale contain a non-finite value; fix the statistics")
+        bad = [d for d in self.zscore_exclude_dims if not 0 <= d < len(self.center)]
+        if bad:
+            raise UserInputError(f"zscore_exclude_dims {bad} are outside 0..{len(self.center) - 1}")
+        if self.clip is not None and not self.clip > 0:
+            raise UserInputError(f"normalisation clip must be > 0 or None, got {self.clip!r}")
+
+    @classmethod
+    def from_dict(cls, entry: dict[str, Any]) -> NormalizationStats:
+        """Build from one ``checkpoint_normalization`` entry (``{"mode", "center", "scale", ...}``)."""
+        missing = [k for k in ("mode", "center", "scale") if k not in entry]
+        if missing:
+            raise UserInputError(
+                f"normalisation entry lacks {missing}; expected keys mode, center, scale "
+                f"(optional zscore_exclude_dims, clip), got {sorted(entry)}"
+            )
+        clip = entry.get("clip")
+        return cls(
+            mode=str(entry["mode"]).lower(),
+            center=tuple(float(x) for x in torch.as_tensor(entry["center"]).flatten().tolist()),
+            scale=tuple(float(x) for x in torch.as_tensor(entry["scale"]).flatten().tolist()),
+            zscore_exclude_dims=tuple(int(d) for d in entry.get("zscore_exclude_dims", ())),
+            clip=None if clip is None else float(clip),
+        )
+
+    def _tensors(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        if x.shape[-1] != len(self.center):
+            raise UserInputError(
+                f"last axis has {x.shape[-1]} channels but the statistics have {len(self.center)}"
+            )
+        work = torch.promote_types(x.dtype, torch.float32)
+        center = torch.tensor(self.center, dtype=work, device=x.device)
+        scale = torch.tensor(self.scale, dtype=work, device=x.device)
+        return x.to(work), center, scale
+
+    def _excluded(self, out: torch.Tensor, raw: torch.Tensor) -> torch.Tensor:
+        if self.mode != "z-score" or not self.zscore_exclude_dims:
+            return out
+        keep = torch.zeros(raw.shape[-1], dtype=torch.bool, device=raw.device)
+        keep[list(self.zscore_exclude_dims)] = True
+        return torch.where(keep, raw, out)
+
+    def normalize(self, x: torch.Tensor) -> torch.Tensor:
+        """Physical ``[..., C]`` -> normalised ``[..., C]`` (then clamped to +-clip if set).
+
+        z-score: ``(x - mean) / (std + 1e-8)``. Bounds: ``(x - lo) * 2 / (hi - lo) - 1``; a
+        channel with ``hi - lo < 1e-4`` becomes ``x - lo`` instead of dividing by ~0.
+        """
+        xw, center, scale = self._tensors(x)
+        if self.mode == "z-score":
+            out = self._excluded((xw - center) / (scale + 1e-8), xw)
+        else:
+            span = scale - center
+            valid = span >= 1e-4
+            safe = torch.where(valid, span, torch.full_like(span, 2.0))
+            out = torch.where(valid, (xw - center) * (2.0 / safe) - 1.0, xw - center)
+        if self.clip is not None:
+            out = out.clamp(-self.clip, self.clip)
+        return out
+
+    def denormalize(self, x: torch.Tensor) -> torch.Tensor:
+        """Normalised ``[..., C]`` -> physical ``[..., C]``, the inverse of :meth:`normalize` (before its clamp)."""
+        xw, center, scale = self._tensors(x)
+        if self.mode == "z-score":
+            out = self._excluded(xw * (scale + 1e-8) + center, xw)
+        else:
+            span = scale - center
+            valid = span >= 1e-4
+            out = torch.where(valid, (xw + 1.0) * (span / 2.0) + center, xw + center)
+        return out
+
+
+def check_normalization(norm: Any) -> dict[str, Any] | None:
+    """Validate ``checkpoint_normalization`` ({"action": {...}, "proprio": {...}}); None passes."""
+    if norm is None:
+        return None
+    if not isinstance(norm, Mapping):
+        raise UserInputError(f"checkpoint_normalization is a {type(norm).__name__}; expected a dict")
+    for name, entry in norm.items():
+        if name not in ("action", "proprio"):
+            raise UserInputError(f"checkpoint_normalization has entry {name!r}; expected 'action' and/or 'proprio'")
+        if not isinstance(entry, Mapping) or entry.get("mode") not in NORMALIZATION_MODES:
+            mode = entry.get("mode") if isinstance(entry, Mapping) else entry
+            raise UserInputError(
+                f"checkpoint_normalization.{name}.mode is {mode!r}; expected one of {NORMALIZATION_MODES}"
+            )
+        for part in ("center", "scale"):
+            if part not in entry:
+                raise UserInputError(f"checkpoint_normalization.{name} has no {part!r}; it needs center and scale")
+    return dict(norm)
+
+
+def zscore_entry(x: np.ndarray) -> dict[str, Any]:
+    """A z-score ``checkpoint_normalization`` entry for the rows of ``x`` [n, C]."""
+    x = np.asarray(x, dtype=np.float64)
+    mean = x.mean(axis=0)
+    std = np.maximum(x.std(axis=0), STD_FLOOR)
+    return {"mode": "z-score", "center": [float(v) for v in mean], "scale": [float(v) for v in std]}
+
+
+def apply_zscore(x: np.ndarray, entry: dict[str, Any]) -> np.ndarray:
+    """(x - center) / scale, float32."""
+    c = np.asarray(entry["center"], dtype=np.float64)
+    s = np.asarray(entry["scale"], dtype=np.float64)
+    return ((np.asarray(x, dtype=np.float64) - c) / s).astype(np.float32)

@@ -16,10 +16,22 @@ the action probe refitted on that task alone; the nuisance probe, the slowest fi
 only overall), and an ordering table states whether the overall ordering of the
 variants holds on every task.
 
-Beyond the paper's tables (:mod:`copper_probe.reports.measures`): the CKA and
-Procrustes similarity of each variant to the baseline on their shared frames, the
-attention focus of exports with attention on segmentation masks, and, with
-``patch_masking``, the patch-masking table from each export's checkpoint.
+What is compared, in which unit, and how each section reads comes from the
+diagnostics' registry (:data:`copper_probe.diagnostics.COMPARED`); this module pairs
+the values and writes the files.
+
+Beyond the paper's tables:
+
+* **Similarity** (on by default, ``ReportConfig.similarity``): linear CKA (plain and
+  debiased) and the orthogonal Procrustes distance of each variant's z and v against
+  the baseline's (:func:`copper_probe.diagnostics.similarity.against_baseline`), on the
+  clean frames both hold: rows matched by (dataset, episode, frame).
+* **Attention focus** (whenever an input is an export with attention and masks are
+  found): :func:`copper_probe.diagnostics.focus.focus_of_inputs` with its defaults, the
+  masks from ``--masks DIR`` or the ``masks/`` folder beside each dataset the export's
+  provenance names. An input without attention or masks is named in the notes.
+* **Patch masking** (only with ``patch_masking``: it runs the checkpoints again, so
+  it is run by :mod:`copper_probe.workflows.report`) from each export's checkpoint.
 
 Everything is built in a temporary folder beside the output folder and renamed
 into place at the end, so a report folder is either complete or absent.
@@ -43,11 +55,11 @@ import torch
 from tqdm import tqdm
 
 from copper_probe import __version__
-from copper_probe.diagnostics import geometry as geometry_diag
-from copper_probe.diagnostics import paired as paired_diag
-from copper_probe.diagnostics import probes as probe_diag
-from copper_probe.diagnostics import temporal as temporal_diag
-from copper_probe.diagnostics.base import write_json
+from copper_probe.diagnostics import COMPARED, Compared
+from copper_probe.diagnostics.base import split_values, write_json
+from copper_probe.diagnostics.focus import focus_of_inputs
+from copper_probe.diagnostics.similarity import against_baseline
+from copper_probe.diagnostics.temporal import csv as temporal_csv
 from copper_probe.errors import UserInputError
 from copper_probe.formatting import signed_interval
 from copper_probe.io import load_representations
@@ -56,12 +68,10 @@ from copper_probe.io.table import (
     RepresentationTable,
     validate_table,
 )
-from copper_probe.metrics.geometry import GeometryConfig, geometry
+from copper_probe.metrics.geometry import GeometryConfig
 from copper_probe.metrics.probes import (
     DEFAULT_ALPHAS,
     ProbeConfig,
-    action_probe,
-    nuisance_probe,
     parse_rep,
 )
 from copper_probe.metrics.splits import episode_tasks
@@ -80,12 +90,6 @@ from copper_probe.reports.closed_loop import (
 from copper_probe.reports.findings import verdict
 from copper_probe.reports.html import markdown_to_html
 from copper_probe.reports.markdown import report_markdown
-from copper_probe.reports.measures import (
-    FOCUS_JSON,
-    MASKING_JSON,
-    focus_section,
-    similarity_section,
-)
 from copper_probe.reports.plots import write_plots
 
 logger = logging.getLogger(__name__)
@@ -95,14 +99,11 @@ REPORT_HTML = "REPORT.html"
 COMPARISON_JSON = "comparison.json"
 TEMPORAL_CSV = "temporal_metrics.csv"
 # Default representations per diagnostic, each kept where the input has it.
-DEFAULT_REPS: dict[str, tuple[str, ...]] = {
-    "temporal": ("z", "v"),
-    "geometry": ("z",),
-    "paired": ("z", "v", "f", "f_k"),
-    "probe_action": ("z", "v", "z+v", "f", "f_k"),
-    "probe_perturbation": ("z", "v"),
-}
+DEFAULT_REPS: dict[str, tuple[str, ...]] = {c.key: c.default_reps for c in COMPARED}
 COMMANDS = tuple(DEFAULT_REPS)
+_SPECS: dict[str, Compared] = {c.key: c for c in COMPARED}
+FOCUS_JSON = "focus.json"
+MASKING_JSON = "masking.json"
 # The paper's main horizon; the largest requested one stands in when it is absent.
 MAIN_HORIZON = 16
 # Keys of the dataset provenance that identify a dataset, most specific first.
@@ -307,20 +308,6 @@ def subset_table(table: RepresentationTable, episodes: Sequence[int], tasks: Map
 # ----------------------------------------------------------------------------- representations
 
 
-def _has(table: RepresentationTable, rep: str, command: str) -> bool:
-    parts = parse_rep(rep)
-    if any(p not in table.reps for p in parts):
-        return False
-    if command == "temporal":
-        return "+" not in rep
-    if command == "probe_action":
-        return table.action is not None
-    p_reps = table.perturbed.reps if table.perturbed is not None and table.perturbed.count else {}
-    if command in ("geometry", "paired") and "+" in rep:
-        return False
-    return all(p in p_reps for p in parts)
-
-
 def reps_for(table: RepresentationTable, command: str, requested: Sequence[str] | None) -> list[str]:
     """The representations ``command`` analyses for this input.
 
@@ -328,12 +315,13 @@ def reps_for(table: RepresentationTable, command: str, requested: Sequence[str] 
     it in its error; one whose command needs data the input lacks (perturbed views,
     actions) is dropped, like a default. A ``+`` joint only applies to the probes.
     """
+    spec = _SPECS[command]
     if not requested:
-        return [r for r in DEFAULT_REPS[command] if _has(table, r, command)]
-    chosen = [r for r in requested if "+" not in r] if command in ("temporal", "geometry", "paired") else list(requested)
+        return [r for r in spec.default_reps if spec.applies(table, r)]
+    chosen = list(requested) if spec.joint else [r for r in requested if "+" not in r]
     if any(p not in table.reps for r in chosen for p in parse_rep(r)):
         return chosen
-    return [r for r in chosen if _has(table, r, command)]
+    return [r for r in chosen if spec.applies(table, r)]
 
 
 # ----------------------------------------------------------------------------- statistics
@@ -362,7 +350,7 @@ class _Analysis:
         own_tasks = None if t.task is None else episode_tasks(t.episode, t.task)
         if t.episodes() != list(shared) or own_tasks != (None if self.tasks is None else dict(self.tasks)):
             return
-        for command in ("geometry", "probe_action", "probe_perturbation"):
+        for command in (c.key for c in COMPARED if c.unit == "splits"):
             for rep, res in documents.get(command, {}).get("results", {}).items():
                 self._cache[(command, rep, tuple(shared))] = res
 
@@ -377,33 +365,15 @@ class _Analysis:
             self._cache[key] = fn()
         return self._cache[key]
 
-    def temporal(self, rep: str) -> dict[int, dict[str, dict[int, float]]]:
-        return self.get(("temporal", rep), lambda: temporal_diag.unit_values(self.v.table, rep, self.cfg.horizons, self.cfg.stride))
-
-    def paired(self, rep: str) -> dict[int, dict[str, float]]:
-        return self.get(("paired", rep), lambda: paired_diag.unit_values(self.v.table, rep))
+    def units(self, command: str, rep: str) -> dict[int, Any]:
+        """episode -> the values ``command`` (an episode-unit document: temporal, paired) pairs."""
+        spec = _SPECS[command]
+        return self.get((command, rep), lambda: spec.unit_values(self.v.table, rep, self.cfg))
 
     def fit(self, command: str, rep: str, episodes: Sequence[int]) -> dict[str, Any]:
         """The split-based result of ``command`` (geometry or a probe) refitted on ``episodes``."""
-        return self.get((command, rep, tuple(episodes)), lambda: SPLIT_FITS[command](self.table(episodes), rep, self.cfg))
-
-
-# The split-based diagnostics a comparison refits on a subset of episodes: command -> fit.
-SPLIT_FITS: dict[str, Callable[[RepresentationTable, str, ReportConfig], dict[str, Any]]] = {
-    "geometry": lambda t, rep, cfg: geometry(t, rep, cfg.geometry_config()),
-    "probe_action": lambda t, rep, cfg: action_probe(t, rep, cfg.probe_config()),
-    "probe_perturbation": lambda t, rep, cfg: nuisance_probe(t, rep, cfg.probe_config()),
-}
-
-# The paired differences against the baseline, per command: (command, statistics, unit). Episodes are
-# paired by id (temporal per horizon, paired distances); splits by index (the same deterministic splits).
-COMPARED: tuple[tuple[str, tuple[str, ...], str], ...] = (
-    ("temporal", ("cosine", "displacement"), "episodes"),
-    ("geometry", ("overlap", "energy"), "splits"),
-    ("paired", ("normalized_l2", "cosine"), "episodes"),
-    ("probe_action", ("r2", "r2_variance_weighted"), "splits"),
-    ("probe_perturbation", ("balanced_accuracy",), "splits"),
-)
+        spec = _SPECS[command]
+        return self.get((command, rep, tuple(episodes)), lambda: spec.refit(self.table(episodes), rep, self.cfg))
 
 
 def _documents(v: Variant, cfg: ReportConfig, notes: list[str]) -> dict[str, dict[str, Any]]:
@@ -414,24 +384,14 @@ def _documents(v: Variant, cfg: ReportConfig, notes: list[str]) -> dict[str, dic
     """
     t = v.table
     docs: dict[str, dict[str, Any]] = {}
-    steps = [c for c in COMMANDS if cfg.probes or not c.startswith("probe")]
-    for command in tqdm(steps, desc=f"report {v.label}", unit="diagnostic", disable=None, leave=False):
-        reps = reps_for(t, command, cfg.reps)
+    steps = [c for c in COMPARED if cfg.probes or not c.key.startswith("probe")]
+    for spec in tqdm(steps, desc=f"report {v.label}", unit="diagnostic", disable=None, leave=False):
+        reps = reps_for(t, spec.key, cfg.reps)
         if not reps:
-            needs = {"temporal": "", "probe_action": " and actions"}.get(command, " with perturbed views")
-            notes.append(f"{v.label}: no {command.replace('_', ' ')} (the input has none of "
-                         f"{', '.join(cfg.reps or DEFAULT_REPS[command])}{needs})")
+            notes.append(f"{v.label}: no {spec.key.replace('_', ' ')} (the input has none of "
+                         f"{', '.join(cfg.reps or spec.default_reps)}{spec.lacking()})")
             continue
-        if command == "temporal":
-            docs[command] = temporal_diag.run(t, temporal_diag.TemporalOptions(cfg.horizons, cfg.stride, reps), v.label)
-        elif command == "geometry":
-            docs[command] = geometry_diag.document(t, cfg.geometry_config(), reps, v.label)
-        elif command == "paired":
-            docs[command] = paired_diag.run(t, paired_diag.PairedOptions(reps), v.label)
-        elif command == "probe_action":
-            docs[command] = probe_diag.document(t, "action", cfg.probe_config(), reps, v.label)
-        else:
-            docs[command] = probe_diag.document(t, "perturbation", cfg.probe_config(), reps, v.label)
+        docs[spec.key] = spec.document(t, cfg, reps, v.label)
     return docs
 
 
@@ -456,18 +416,18 @@ def _metric_values(a: _Analysis, metric: str, rep: str, episodes: Sequence[int],
     Unit values are keyed by episode id (temporal, paired) or split index (geometry, probes).
     """
     command, stat, _ = TASK_METRICS[metric]
-    if command == "temporal":
-        per = a.temporal(rep)
-        h = cfg.main_horizon
-        vals = {e: per[e]["cosine"][h] for e in episodes if h in per[e]["cosine"]}
-        if not vals:
-            raise UserInputError(f"no episode here is longer than Δ = {h} frames")
-        return mean_ci(list(vals.values()), unit="episodes"), vals
-    if command == "paired":
-        per = a.paired(rep)
-        vals = {e: per[e][stat] for e in episodes if e in per}
-        if not vals:
-            raise UserInputError("no episode here has perturbed views")
+    spec = _SPECS[command]
+    if spec.unit == "episodes":
+        per = a.units(command, rep)
+        if spec.per_horizon:
+            h = cfg.main_horizon
+            vals = {e: per[e][stat][h] for e in episodes if e in per and h in per[e][stat]}
+            if not vals:
+                raise UserInputError(f"no episode here is longer than Δ = {h} frames")
+        else:
+            vals = {e: per[e][stat] for e in episodes if e in per}
+            if not vals:
+                raise UserInputError("no episode here has perturbed views")
         return mean_ci(list(vals.values()), unit="episodes"), vals
     res = a.fit(command, rep, episodes)
     vals = {int(s["split"]): float(s[stat]) for s in res["splits"]}
@@ -535,28 +495,26 @@ class _RepIndex:
         return [lb for lb in self.labels if rep in self.of(lb, command)]
 
 
-def _difference(a: _Analysis, base: _Analysis, command: str, stats: Sequence[str], unit: str, rep: str,
-                shared: Sequence[int], cfg: ReportConfig) -> Any:  # fmt: skip
-    """``a − base`` for one command and representation, paired over ``unit`` (episodes or splits)."""
-    if command == "temporal":
-        rows = []
-        for h in cfg.horizons:
-            row: dict[str, Any] = {"horizon": h}
-            for stat in stats:
-                row[stat] = _paired_episode_diff(
-                    {e: x[stat][h] for e, x in a.temporal(rep).items() if h in x[stat]},
-                    {e: x[stat][h] for e, x in base.temporal(rep).items() if h in x[stat]}, shared)
-            rows.append(row)
-        return rows
-    if unit == "episodes":
-        pa, pb = a.paired(rep), base.paired(rep)
+def _difference(a: _Analysis, base: _Analysis, spec: Compared, rep: str, shared: Sequence[int], cfg: ReportConfig) -> Any:
+    """``a − base`` for one document and representation, paired over its unit (episodes or splits)."""
+    if spec.unit == "episodes":
+        pa, pb = a.units(spec.key, rep), base.units(spec.key, rep)
+        if spec.per_horizon:
+            rows = []
+            for h in cfg.horizons:
+                row: dict[str, Any] = {"horizon": h}
+                for stat in spec.stats:
+                    row[stat] = _paired_episode_diff({e: x[stat][h] for e, x in pa.items() if h in x[stat]},
+                                                     {e: x[stat][h] for e, x in pb.items() if h in x[stat]}, shared)
+                rows.append(row)
+            return rows
         return {stat: _paired_episode_diff({e: x[stat] for e, x in pa.items()}, {e: x[stat] for e, x in pb.items()}, shared)
-                for stat in stats}  # fmt: skip
-    ra, rb = a.fit(command, rep, shared), base.fit(command, rep, shared)
-    _check_same_splits(ra, rb, f"{command} {rep}")
-    return {stat: mean_ci([x - y for x, y in zip(geometry_diag.split_values(ra, stat), geometry_diag.split_values(rb, stat),
-                                                  strict=True)], difference=True, unit="splits")
-            for stat in stats}  # fmt: skip
+                for stat in spec.stats}  # fmt: skip
+    ra, rb = a.fit(spec.key, rep, shared), base.fit(spec.key, rep, shared)
+    _check_same_splits(ra, rb, f"{spec.key} {rep}")
+    return {stat: mean_ci([x - y for x, y in zip(split_values(ra, stat), split_values(rb, stat), strict=True)],
+                          difference=True, unit="splits")
+            for stat in spec.stats}  # fmt: skip
 
 
 def compare(variants: Sequence[Variant], cfg: ReportConfig) -> dict[str, Any]:
@@ -591,13 +549,12 @@ def compare(variants: Sequence[Variant], cfg: ReportConfig) -> dict[str, Any]:
     reps = _RepIndex(documents, labels, baseline)
     differences: dict[str, dict[str, Any]] = {lb: {} for lb in others}
     for lb in others:
-        for command, stats, unit in COMPARED:
-            for rep in reps.common(command, [baseline, lb]):
-                differences[lb].setdefault(command, {})[rep] = _difference(
-                    analyses[lb], base, command, stats, unit, rep, shared, cfg)
+        for spec in COMPARED:
+            for rep in reps.common(spec.key, [baseline, lb]):
+                differences[lb].setdefault(spec.key, {})[rep] = _difference(analyses[lb], base, spec, rep, shared, cfg)
     per_task = _per_task(analyses, labels, baseline, shared, by_task, tasks is not None, cfg,
                          lambda command: reps.common(command, [baseline]), reps.holders, notes)
-    similarity = similarity_section(variants, baseline, notes) if cfg.similarity else None
+    similarity = against_baseline(variants, baseline, notes) if cfg.similarity else None
     comparison = {
         "command": "report",
         "toolkit": {"name": "copper-probe", "version": __version__},
@@ -788,7 +745,7 @@ def temporal_metrics_csv(documents: Mapping[str, Mapping[str, Any]], rep: str) -
         doc = docs.get("temporal")
         if doc is None or rep not in doc["results"]:
             continue
-        lines += temporal_diag.csv(doc, rep, label).splitlines()[1:]
+        lines += temporal_csv(doc, rep, label).splitlines()[1:]
     return "\n".join(lines) + "\n"
 
 
@@ -829,7 +786,7 @@ def build_report(
     Writes ``REPORT.md``, ``REPORT.html``, ``temporal_metrics.csv``,
     ``comparison.json``, ``<variant>/<command>.json``, ``plots/*.png`` and, when the
     inputs allow, ``focus.json`` (exports with attention and masks) and ``masking.json``
-    (with ``cfg.patch_masking``); see :mod:`copper_probe.reports.measures`.
+    (with ``cfg.patch_masking``); see the module docstring.
 
     Args:
         patch_masking: with ``cfg.patch_masking``, the runner of the patch-masking document
@@ -853,7 +810,7 @@ def build_report(
     with _staging(out) as tmp:
         result = compare(variants, cfg)
         documents, comparison = result["documents"], result["comparison"]
-        focus = focus_section(variants, cfg.masks, comparison["notes"])
+        focus = focus_of_inputs(variants, cfg.masks, comparison["notes"])
         masking = patch_masking(variants, cfg.masks, cfg.device) if cfg.patch_masking and patch_masking else None
         extras = {"focus": focus, "masking": masking}
         for name, doc in ((FOCUS_JSON, focus), (MASKING_JSON, masking)):

@@ -26,11 +26,10 @@ import numpy as np
 import torch
 
 from copper_probe.errors import UserInputError
-from copper_probe.models.processor import preprocess_views
+from copper_probe.models.processor import apply_zscore, preprocess_views, zscore_entry
 
 logger = logging.getLogger(__name__)
 
-STD_FLOOR = 1e-3
 
 
 @dataclass
@@ -59,21 +58,6 @@ class TrainingData:
         """The views of frames ``rows`` as the model reads them: float32 [B, 3, h, w] in [-1, 1]
         (x·2/255 − 1, exactly what ``to_model_range`` gives)."""
         return [v[rows].to(torch.float32) * (2.0 / 255.0) - 1.0 for v in self.views]
-
-
-def zscore_entry(x: np.ndarray) -> dict[str, Any]:
-    """A z-score ``checkpoint_normalization`` entry for the rows of ``x`` [n, C]."""
-    x = np.asarray(x, dtype=np.float64)
-    mean = x.mean(axis=0)
-    std = np.maximum(x.std(axis=0), STD_FLOOR)
-    return {"mode": "z-score", "center": [float(v) for v in mean], "scale": [float(v) for v in std]}
-
-
-def apply_zscore(x: np.ndarray, entry: dict[str, Any]) -> np.ndarray:
-    """(x - center) / scale, float32."""
-    c = np.asarray(entry["center"], dtype=np.float64)
-    s = np.asarray(entry["scale"], dtype=np.float64)
-    return ((np.asarray(x, dtype=np.float64) - c) / s).astype(np.float32)
 
 
 def chunk_indices(length: int, horizon: int) -> np.ndarray:

@@ -44,17 +44,20 @@ from copper_probe.models.flow import (
     ActionDecoderParts,
     FlowActionDecoder,
     FlowConfig,
-    NormalizationStats,
 )
 from copper_probe.models.policy import decoder_layout
 from copper_probe.models.pretrained import TEXT_EMBEDDINGS_FILE
-from copper_probe.models.processor import preprocess_views
+from copper_probe.models.processor import (
+    NormalizationStats,
+    apply_zscore,
+    preprocess_views,
+)
 from copper_probe.models.shipped import shipped_name
 from copper_probe.models.text_encoder import (
     PrecomputedTextEmbeddings,
     TextEncoderConfig,
 )
-from copper_probe.training.data import apply_zscore, chunk_indices
+from copper_probe.training.data import chunk_indices
 from copper_probe.training.trainer import (
     BLIND_VARIANTS,
     TRAINING_FILE,

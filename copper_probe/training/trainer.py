@@ -43,6 +43,7 @@ from typing import Any
 import torch
 
 from copper_probe._atomic import atomic_path, atomic_write_text
+from copper_probe._device import busy_note
 from copper_probe.data.cameras import map_cameras
 from copper_probe.data.lerobot import open_dataset
 from copper_probe.data.sim.recipe import dataset_record
@@ -414,7 +415,7 @@ def train(dataset: str | Path, out: str | Path, tcfg: TrainConfig, *, resume: bo
         step, log, window = _load_resume(out, policy, opt, gen, identity)
         logger.info("resuming %s at step %d of %d", out, step, tcfg.steps)
     n = data.num_frames
-    bar = tqdm(total=tcfg.steps, initial=step, desc=f"train {tcfg.variant}", unit="step", disable=not show_progress)
+    bar = tqdm(total=tcfg.steps, initial=step, desc=f"train {tcfg.variant}{busy_note()}", unit="step", disable=not show_progress)
     t0 = time.perf_counter()
     done_here = 0
     while step < tcfg.steps:

@@ -19,8 +19,14 @@ import numpy as np
 import torch
 
 from copper_probe.errors import UserInputError
-from copper_probe.metrics.maps import SIGMA_PX, gaussian_smooth, minmax, resize_bicubic, split_views
 from copper_probe.io.layout import ViewLayout
+from copper_probe.metrics.maps import (
+    SIGMA_PX,
+    gaussian_smooth,
+    minmax,
+    resize_bicubic,
+    split_views,
+)
 
 HEAT_WEIGHT = 0.45  # share of the coloured map in the overlay
 RGB_WEIGHT = 0.55  # share of the min–max-normalised frame in the overlay

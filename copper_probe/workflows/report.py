@@ -14,6 +14,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+from copper_probe.diagnostics.base import provenance_of
 from copper_probe.diagnostics.masking import mask_patches_document
 from copper_probe.errors import UserInputError
 from copper_probe.extractors.cache import cached_checkpoint_hash
@@ -21,7 +22,6 @@ from copper_probe.extractors.masking import MaskingConfig
 from copper_probe.extractors.sampling import SamplingConfig
 from copper_probe.io.table import RepresentationTable
 from copper_probe.models.shipped import local_path
-from copper_probe.reports.measures import provenance_of
 from copper_probe.reports.report import ReportConfig, build_report
 
 

@@ -18,13 +18,13 @@ from typing import Any
 from tqdm import tqdm
 
 from copper_probe._atomic import atomic_write_text
+from copper_probe.diagnostics import geometry, paired, probes, temporal
+from copper_probe.diagnostics.base import write_json
 from copper_probe.io import load_feature_file, save_feature_file
 from copper_probe.io.synthetic import SYNTHETIC_VARIANTS, SyntheticSpec, synthetic_table
 from copper_probe.metrics.geometry import GeometryConfig
 from copper_probe.metrics.probes import ProbeConfig
 from copper_probe.metrics.temporal import DEFAULT_HORIZONS
-from copper_probe.diagnostics import geometry, paired, probes, temporal
-from copper_probe.diagnostics.base import write_json
 from copper_probe.reports.markdown import comparison_report
 
 logger = logging.getLogger(__name__)

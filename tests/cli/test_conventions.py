@@ -91,3 +91,56 @@ def test_an_internal_failure_exits_1_with_one_line(capsys, features, monkeypatch
     assert "internal error in 'paired': RuntimeError: an invariant broke" in err and "rerun with -v" in err
     rc, out, err = _run(capsys, "-v", "paired", features)
     assert rc == 1 and "Traceback" in err and "the traceback is above" in err
+
+
+# Flags that several commands share with a different default or kind, and why that is still one meaning.
+SHARED_FLAG_EXCEPTIONS = {
+    "--threads": "train and evaluate pin 1 thread (their numbers depend on the thread count); the rest take torch's",
+    "--batch-size": "train's batch is frames per optimizer step, the others' rows per model call: both the batch of one call",
+    "--port": "each server has its own default port",
+    "--out": "each command's output place, defaulted where it has one",
+    "--masks": "the segmentation-mask folder: simulate --masks writes OUT/masks/, the folder the others read by default",
+    "--dataset": "the LeRobot dataset (repeatable where several are read)",
+    "--episodes-per-task": "episodes per task: drawn from a dataset, or simulated by demo / simulate",
+    "--frames": "frames per episode (simulated), or of the episode (verify)",
+    "--dtype": "the model's dtype: init's stored one, verify's compared one, the others' run one",
+    "--world-encoder": "auto, pixels or a V-JEPA 2.1 file; inspect and verify leave it unset (meaning auto) to tell a given flag",
+    "--variant": "the ablation variant: recorded (diagnostics, extract) or built (inspect, init, train)",
+    "--device": "the torch device (doctor checks the one the run will use)",
+    "--resize": "how frames reach the view sizes (verify's default, direct, is applied later)",
+    "--space": "the vector space of each analysis (geometry: channel, similarity: flat, its paper's default)",
+}
+
+
+def _shared_flags() -> dict[str, list[tuple[str, object, str]]]:
+    import argparse
+
+    sub = build_parser()._subparsers._group_actions[0]
+    uses: dict[str, list[tuple[str, object, str]]] = {}
+    for name, p in sub.choices.items():
+        for a in p._actions:
+            if a.help == argparse.SUPPRESS:
+                continue
+            kind = "switch" if a.nargs == 0 else "value"
+            for flag in a.option_strings:
+                uses.setdefault(flag, []).append((name, repr(a.default), kind))
+    return {f: u for f, u in uses.items() if len(u) > 1 and f not in ("-h", "--help")}
+
+
+def test_a_flag_that_several_commands_take_has_one_default_and_kind_or_a_stated_reason():
+    for flag, uses in _shared_flags().items():
+        defaults = {d for _, d, _ in uses}
+        kinds = {k for _, _, k in uses}
+        if len(defaults) > 1 or len(kinds) > 1:
+            assert flag in SHARED_FLAG_EXCEPTIONS, f"{flag} differs across {[u[0] for u in uses]}: {uses}"
+        elif flag in SHARED_FLAG_EXCEPTIONS:
+            raise AssertionError(f"{flag} no longer differs: drop it from SHARED_FLAG_EXCEPTIONS")
+
+
+def test_steps_means_optimizer_steps_and_attention_draws_frames_shown():
+    sub = build_parser()._subparsers._group_actions[0]
+    assert [n for n, u, _ in _shared_flags().get("--steps", [])] == []  # only train shows --steps
+    attention = {a.dest: a for a in sub.choices["attention"]._actions}
+    assert "--frames-shown" in attention["steps"].option_strings
+    args = sub.choices["attention"].parse_args(["EXPORT", "--out", "x.rrd", "--steps", "3"])
+    assert args.steps_legacy == 3  # the former name still parses (mapped with a warning)

@@ -35,3 +35,22 @@ def test_commands_stop_before_any_work(tmp_path, capsys, command):
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "--device 'bogus' is not a torch device" in err
     assert not (tmp_path / "OUT").exists()
+
+
+def test_the_progress_line_says_when_the_machine_is_busy(monkeypatch):
+    import os
+
+    from copper_probe._device import busy_note
+
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1})
+    monkeypatch.setattr(os, "getloadavg", lambda: (4.6, 3.0, 2.0))
+    assert busy_note(2) == " [busy: load 4.6 on 2 cores, 2 torch threads; --threads 1 may be faster]"
+    assert busy_note(1) == " [busy: load 4.6 on 2 cores, 1 torch thread]"
+    monkeypatch.setattr(os, "getloadavg", lambda: (1.2, 1.0, 1.0))
+    assert busy_note(2) == ""
+
+    def no_load():
+        raise OSError("no load average here")
+
+    monkeypatch.setattr(os, "getloadavg", no_load)
+    assert busy_note(2) == ""

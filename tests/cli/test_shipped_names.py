@@ -8,7 +8,12 @@ import pytest
 
 from copper_probe.cli import main
 from copper_probe.errors import UserInputError
-from copper_probe.models.shipped import resolve_checkpoint, shipped_name, shipped_names, variants_root
+from copper_probe.models.shipped import (
+    resolve_checkpoint,
+    shipped_name,
+    shipped_names,
+    variants_root,
+)
 
 
 def test_names_resolve_and_a_path_wins(tmp_path, monkeypatch):

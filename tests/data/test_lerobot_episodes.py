@@ -10,11 +10,17 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from copper_probe.data.episodes import SELECTION_RNG, select_episodes
-from copper_probe.models.processor import preprocess_views, resize_views, to_model_range, vjepa_clip, vjepa_clip_frame_ids
 from copper_probe.data.cameras import VIEW_SIZES, map_cameras, preset_cameras
+from copper_probe.data.episodes import SELECTION_RNG, select_episodes
 from copper_probe.data.lerobot import EpisodeInfo, open_dataset
 from copper_probe.errors import UserInputError
+from copper_probe.models.processor import (
+    preprocess_views,
+    resize_views,
+    to_model_range,
+    vjepa_clip,
+    vjepa_clip_frame_ids,
+)
 
 FIXTURES = Path(__file__).resolve().parents[1] / "fixtures" / "lerobot"
 TEXTS = ["hang the mug", "place the cup", "scan the object", "stack three blocks"]

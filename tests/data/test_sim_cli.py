@@ -11,7 +11,12 @@ import pytest
 
 from copper_probe.cli import main
 from copper_probe.data.lerobot import open_dataset
-from copper_probe.data.sim.generate import SimulateConfig, episode_seed, simulate_episode, write_simulated_dataset
+from copper_probe.data.sim.generate import (
+    SimulateConfig,
+    episode_seed,
+    simulate_episode,
+    write_simulated_dataset,
+)
 from copper_probe.errors import UserInputError
 
 SIZES = ["--image-size", "cam_high=24x32", "--image-size", "cam_left_wrist=16x20", "--image-size", "cam_right_wrist=16x20"]

@@ -9,7 +9,12 @@ from copper_probe.data.sim.env import MASK_GRIPPER, MASK_OBJECT, MASK_TARGET, ma
 from copper_probe.data.sim.expert import expert
 from copper_probe.data.sim.generate import episode_seed, simulate_episode
 from copper_probe.data.sim.physical import render_moved_camera, render_relit
-from copper_probe.data.sim.scene import DEFAULT_IMAGE_SIZES, LAYOUT_CAMERAS, TASKS, make_layout
+from copper_probe.data.sim.scene import (
+    DEFAULT_IMAGE_SIZES,
+    LAYOUT_CAMERAS,
+    TASKS,
+    make_layout,
+)
 from copper_probe.errors import UserInputError
 
 SMALL = {"cam_high": (32, 40), "cam_left_wrist": (16, 20), "cam_right_wrist": (16, 20)}

@@ -10,8 +10,16 @@ import numpy as np
 import pytest
 
 from copper_probe.cli import main
-from copper_probe.data.sim.generate import SimulateConfig, simulate_episode, write_simulated_dataset
-from copper_probe.data.sim.recipe import dataset_fingerprint, dataset_record, simulate_command
+from copper_probe.data.sim.generate import (
+    SimulateConfig,
+    simulate_episode,
+    write_simulated_dataset,
+)
+from copper_probe.data.sim.recipe import (
+    dataset_fingerprint,
+    dataset_record,
+    simulate_command,
+)
 from copper_probe.data.sim.scene import TASKS
 from copper_probe.errors import UserInputError
 

@@ -405,9 +405,9 @@ def test_umt5_embeds_each_instruction_once_and_caches_it(setup, tmp_path, monkey
 def test_released_width_needs_the_vjepa_file(setup, tmp_path):
     _, ds, text, _ = setup
     from copper_probe.models.checkpoint import write_toolkit
-    from copper_probe.training.init import lerobot_cameras
     from copper_probe.models.config import tiny_preset
     from copper_probe.models.policy import CopperPolicy
+    from copper_probe.training.init import lerobot_cameras
 
     cams, a, s = lerobot_cameras(ds)
     cfg = tiny_preset("robotwin", cams, a, s).replace(world_dim=1024)

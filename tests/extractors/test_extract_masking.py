@@ -11,9 +11,9 @@ import pytest
 import torch
 
 from copper_probe.cli import main
+from copper_probe.diagnostics.masking import mask_patches_document
 from copper_probe.errors import UserInputError
 from copper_probe.extractors.masking import MaskingConfig, mask_patches, open_mask_sets
-from copper_probe.diagnostics.masking import mask_patches_document
 from copper_probe.extractors.sampling import SamplingConfig
 
 pytestmark = pytest.mark.slow  # one simulation and three tiny trainings: about 12 s on the 2-core CI machine

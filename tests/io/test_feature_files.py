@@ -6,7 +6,13 @@ import pytest
 import torch
 
 from copper_probe.errors import UserInputError
-from copper_probe.io import load_export, load_feature_file, load_representations, save_feature_file, write_export
+from copper_probe.io import (
+    load_export,
+    load_feature_file,
+    load_representations,
+    save_feature_file,
+    write_export,
+)
 from copper_probe.io.export import ExportWriter
 from copper_probe.io.synthetic import SyntheticSpec, synthetic_table
 from copper_probe.io.table import RepresentationTable

@@ -8,8 +8,15 @@ import math
 import pytest
 import torch
 
-from copper_probe.data.sim.env import MASK_BACKGROUND, MASK_CLASSES, MASK_GRIPPER, MASK_OBJECT, MASK_TARGET
+from copper_probe.data.sim.env import (
+    MASK_BACKGROUND,
+    MASK_CLASSES,
+    MASK_GRIPPER,
+    MASK_OBJECT,
+    MASK_TARGET,
+)
 from copper_probe.errors import UserInputError
+from copper_probe.io.layout import ViewLayout
 from copper_probe.metrics.focus import (
     TASK_RELEVANT,
     FrameFocus,
@@ -24,7 +31,6 @@ from copper_probe.metrics.focus import (
     view_image_maps,
     view_shares,
 )
-from copper_probe.io.layout import ViewLayout
 
 REGIONS = mask_regions(MASK_CLASSES)
 NAMES = list(REGIONS)

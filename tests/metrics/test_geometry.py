@@ -3,12 +3,17 @@ import math
 import numpy as np
 import pytest
 import torch
+from tablemakers import angle_table
 
 from copper_probe.errors import UserInputError
 from copper_probe.io.table import RepresentationTable
-from copper_probe.metrics.geometry import GeometryConfig, change_vectors, geometry, surgery_bases
+from copper_probe.metrics.geometry import (
+    GeometryConfig,
+    change_vectors,
+    geometry,
+    surgery_bases,
+)
 from copper_probe.metrics.subspace import project_out
-from tablemakers import angle_table
 
 
 @pytest.mark.parametrize("theta", [0.0, 0.4, 1.1, math.pi / 2])

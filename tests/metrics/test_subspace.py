@@ -5,7 +5,13 @@ import pytest
 import torch
 
 from copper_probe.errors import UserInputError
-from copper_probe.metrics.subspace import energy_sweep, haar_subspaces, overlap_sweep, project_out, top_singular_subspace
+from copper_probe.metrics.subspace import (
+    energy_sweep,
+    haar_subspaces,
+    overlap_sweep,
+    project_out,
+    top_singular_subspace,
+)
 
 
 def _projector(u: torch.Tensor) -> torch.Tensor:

@@ -3,11 +3,11 @@ import math
 import numpy as np
 import pytest
 import torch
+from tablemakers import rotating_table
 
 from copper_probe.errors import UserInputError
 from copper_probe.metrics.stats import student_t_ppf
 from copper_probe.metrics.temporal import episode_temporal, frame_spacing, temporal_rows
-from tablemakers import rotating_table
 
 
 def test_rotation_gives_closed_form_cosine_and_displacement():

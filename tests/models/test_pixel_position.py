@@ -9,7 +9,11 @@ import torch
 
 from copper_probe.errors import UserInputError
 from copper_probe.models.config import PolicyConfig, tiny_preset
-from copper_probe.models.world_encoder import PixelPatchEncoder, WorldEncoderConfig, build_world_encoder
+from copper_probe.models.world_encoder import (
+    PixelPatchEncoder,
+    WorldEncoderConfig,
+    build_world_encoder,
+)
 
 
 def test_position_code_known_values_and_layout():

@@ -236,7 +236,11 @@ def test_z_rope_positions_follow_the_view_origins():
 
 
 def test_encoded_tokens_drive_the_action_decoder(tiny):
-    from copper_probe.models.flow import ActionDecoderParts, FlowActionDecoder, FlowConfig
+    from copper_probe.models.flow import (
+        ActionDecoderParts,
+        FlowActionDecoder,
+        FlowConfig,
+    )
     from copper_probe.models.policy import decoder_layout
 
     cfg, model, inputs = tiny

@@ -15,7 +15,6 @@ from pathlib import Path
 import pytest
 import torch
 from safetensors.torch import save_file
-
 from umt5_helpers import write_umt5_tree
 
 from copper_probe.errors import UserInputError

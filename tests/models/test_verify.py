@@ -17,15 +17,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-
 from copper_ckpt_helpers import forget_reference, write_reference
 from umt5_helpers import write_umt5_tree
 
 from copper_probe.cli import main
 from copper_probe.data.lerobot_write import write_dataset
 from copper_probe.errors import UserInputError
-from copper_probe.models.checkpoint import load_policy, read_checkpoint, write_toolkit
 from copper_probe.extractors.verify import verify_against_reference
+from copper_probe.models.checkpoint import load_policy, read_checkpoint, write_toolkit
 from copper_probe.models.text_encoder import save_text_embeddings
 from copper_probe.models.world_encoder import WorldEncoderConfig, build_world_encoder
 

@@ -4,7 +4,11 @@ from __future__ import annotations
 
 import pytest
 
-from copper_probe.reports.closed_loop import closed_loop_checks, closed_loop_markdown, closed_loop_plot
+from copper_probe.reports.closed_loop import (
+    closed_loop_checks,
+    closed_loop_markdown,
+    closed_loop_plot,
+)
 from copper_probe.reports.findings import verdict
 from copper_probe.training.evaluate import wilson_interval
 

@@ -7,9 +7,9 @@ from reportmakers import (
     one_torch_thread,  # noqa: F401  (autouse)
 )
 
+from copper_probe.diagnostics import geometry, temporal
 from copper_probe.io.synthetic import SyntheticSpec, synthetic_table
 from copper_probe.metrics.geometry import GeometryConfig
-from copper_probe.diagnostics import geometry, temporal
 from copper_probe.reports.plots import (
     DPI,
     PAPER_STYLES,

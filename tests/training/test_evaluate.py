@@ -10,7 +10,13 @@ import pytest
 
 from copper_probe.cli import main
 from copper_probe.errors import UserInputError
-from copper_probe.training.evaluate import EvalConfig, PolicyRunner, chunk_error, closed_loop, evaluate_many
+from copper_probe.training.evaluate import (
+    EvalConfig,
+    PolicyRunner,
+    chunk_error,
+    closed_loop,
+    evaluate_many,
+)
 from copper_probe.training.trainer import TrainConfig, train
 
 SIZES = (("cam_high", 64, 80), ("cam_left_wrist", 32, 48), ("cam_right_wrist", 32, 48))

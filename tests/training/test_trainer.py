@@ -13,7 +13,14 @@ from copper_probe.cli import main
 from copper_probe.errors import UserInputError
 from copper_probe.training.data import chunk_indices, future_frames
 from copper_probe.training.text import word_table_embeddings, word_vector
-from copper_probe.training.trainer import TrainConfig, build_policy, ema_update, lr_at, shifted, train
+from copper_probe.training.trainer import (
+    TrainConfig,
+    build_policy,
+    ema_update,
+    lr_at,
+    shifted,
+    train,
+)
 
 SIZES = (("cam_high", 64, 80), ("cam_left_wrist", 32, 48), ("cam_right_wrist", 32, 48))
 

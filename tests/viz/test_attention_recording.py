@@ -16,6 +16,7 @@ from viz_fixtures import tiny_layout, write_attention_export, write_frames_datas
 from copper_probe.cli import main
 from copper_probe.data.lerobot import open_dataset
 from copper_probe.errors import UserInputError
+from copper_probe.extractors.attention import load_attention_export
 from copper_probe.viz.attention import render_maps
 from copper_probe.viz.recording import (
     AttentionRecordingConfig,
@@ -23,7 +24,6 @@ from copper_probe.viz.recording import (
     viewer_command,
     write_attention_recording,
 )
-from copper_probe.extractors.attention import load_attention_export
 
 VIEWS = ("cam_high", "cam_left_wrist", "cam_right_wrist")
 
@@ -348,8 +348,8 @@ def test_three_exports_side_by_side_and_panels_name_the_maps(world, tmp_path):
     rec = Recording(out)
     for name in ("full_1", "no_future_2", "full_3"):
         assert rec.column(f"/episode_0/{name}/cam_high/attention_z/overlay", "frame"), name
-    from copper_probe.viz.recording import build_blueprint
     from copper_probe.extractors.attention import load_attention_export
+    from copper_probe.viz.recording import build_blueprint
 
     layout = load_attention_export(world["full"]).require_layout()
     bp = build_blueprint(layout, ["full", "no_future", "full_3"], [0])

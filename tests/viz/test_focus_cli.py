@@ -27,8 +27,8 @@ def world(tmp_path_factory):
     from copper_probe.extractors.copper import ExtractOptions, extract_checkpoint
     from copper_probe.extractors.sampling import SamplingConfig
     from copper_probe.models.checkpoint import read_checkpoint, resolve_config
-    from copper_probe.training.init import init_checkpoint
     from copper_probe.models.text_encoder import save_text_embeddings
+    from copper_probe.training.init import init_checkpoint
 
     threads = torch.get_num_threads()
     torch.set_num_threads(1)

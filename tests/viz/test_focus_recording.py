@@ -7,15 +7,22 @@ import json
 import numpy as np
 import pytest
 from rerun.chunk import RrdReader
-from viz_fixtures import write_attention_export, write_frames_dataset
+from viz_fixtures import (
+    CLASSES,
+    write_attention_export,
+    write_frames_dataset,
+    write_masks,
+)
 
 from copper_probe.cli import main
 from copper_probe.data.masks import open_masks
-from copper_probe.viz.recording import AttentionRecordingConfig, write_attention_recording
 from copper_probe.extractors.attention import load_attention_export
+from copper_probe.viz.recording import (
+    AttentionRecordingConfig,
+    write_attention_recording,
+)
 
 VIEWS = {"cam_high": (64, 64), "cam_left_wrist": (32, 32), "cam_right_wrist": (32, 32)}
-CLASSES = ["background", "manipulated_object", "target", "gripper"]
 
 
 @pytest.fixture(autouse=True)
@@ -23,23 +30,6 @@ def _private_home(tmp_path, monkeypatch):
     for var in ("HOME", "XDG_CONFIG_HOME", "XDG_DATA_HOME", "XDG_CACHE_HOME"):
         monkeypatch.setenv(var, str(tmp_path / "home"))
     monkeypatch.setenv("RERUN_ANALYTICS", "0")
-
-
-def write_masks(root, lengths=(7, 5)):
-    """Front view: the manipulated object is the top-left 48x48 block; wrists: the gripper in the bottom half."""
-    root.mkdir(parents=True)
-    (root / "info.json").write_text(json.dumps({"classes": CLASSES}))
-    for e, t in enumerate(lengths):
-        folder = root / f"episode_{e:06d}"
-        folder.mkdir()
-        for view, (h, w) in VIEWS.items():
-            m = np.zeros((t, h, w), np.uint8)
-            if view == "cam_high":
-                m[:, :48, :48] = 1
-            else:
-                m[:, h // 2 :, :] = 3
-            np.savez(folder / f"{view}.npz", mask=m)
-    return root
 
 
 @pytest.fixture(scope="module")

@@ -10,8 +10,8 @@ import torch
 from viz_fixtures import write_frames_dataset
 
 from copper_probe.cli import main
-from copper_probe.viz.explorer import Explorer, load_variants
 from copper_probe.extractors.attention import load_attention_export
+from copper_probe.viz.explorer import Explorer, load_variants
 
 pytestmark = pytest.mark.slow  # two tiny extractions: about 20 s on the 2-core CI machine
 
@@ -21,8 +21,8 @@ def extracted(tmp_path_factory):
     from copper_probe.extractors.copper import ExtractOptions, extract_checkpoint
     from copper_probe.extractors.sampling import SamplingConfig
     from copper_probe.models.checkpoint import read_checkpoint, resolve_config
-    from copper_probe.training.init import init_checkpoint
     from copper_probe.models.text_encoder import save_text_embeddings
+    from copper_probe.training.init import init_checkpoint
 
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
@@ -87,7 +87,7 @@ def test_attention_straight_from_a_checkpoint(extracted, tmp_path, capsys):
     out = tmp_path / "ckpt.rrd"
     rc = main(["attention", str(extracted["ckpt_full"]), "--dataset", str(extracted["ds"]), "--text-embeddings",
                str(extracted["text_full"]), "--frames-per-episode", "2", "--perturbations", "blur", "--threads", "1",
-               "--episodes", "0", "--steps", "3", "--out", str(out), "--json"])  # fmt: skip
+               "--episodes", "0", "--frames-shown", "3", "--out", str(out), "--json"])  # fmt: skip
     assert rc == 0, capsys.readouterr().err
     summary = json.loads(capsys.readouterr().out)
     assert summary["steps"] == {"0": [0, 14, 35]}  # three of the six attention frames the extraction kept

@@ -8,10 +8,13 @@ import json
 import pytest
 import torch
 import torch.nn.functional as F
-from test_focus_recording import CLASSES, write_masks
-from viz_fixtures import write_attention_export, write_frames_dataset
+from viz_fixtures import (
+    CLASSES,
+    write_attention_export,
+    write_frames_dataset,
+    write_masks,
+)
 
-from copper_probe.models.processor import resize_views
 from copper_probe.data.masks import open_masks
 from copper_probe.diagnostics import focus as focus_diag
 from copper_probe.diagnostics.focus import (
@@ -22,6 +25,7 @@ from copper_probe.diagnostics.focus import (
 )
 from copper_probe.errors import UserInputError
 from copper_probe.extractors.attention import load_attention_export
+from copper_probe.models.processor import resize_views
 
 
 @pytest.fixture(scope="module")

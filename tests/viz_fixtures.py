@@ -11,9 +11,9 @@ import torch
 from copper_probe.data.lerobot_write import write_dataset
 from copper_probe.io.export import ExportWriter
 from copper_probe.io.features import file_sha256
+from copper_probe.io.layout import ViewLayout
 from copper_probe.io.safetensors_io import save_safetensors
 from copper_probe.models.config import tiny_preset
-from copper_probe.io.layout import ViewLayout
 
 CAMS = (
     ("observation.images.cam_high", 64, 64),
@@ -147,4 +147,25 @@ def write_attention_export(
         prov["dataset"] = [{"path": str(dataset)}]
     writer.finalize(entries, variant=variant, perturbation_names=("blur", "noise") if perturbed_rows else (), reps={"z": [k, D_Z], "v": [TOKENS, D_V]},
                     provenance=prov)  # fmt: skip
+    return root
+
+
+MASK_VIEWS = {"cam_high": (64, 64), "cam_left_wrist": (32, 32), "cam_right_wrist": (32, 32)}
+CLASSES = ["background", "manipulated_object", "target", "gripper"]
+
+
+def write_masks(root, lengths=(7, 5)):
+    """Front view: the manipulated object is the top-left 48x48 block; wrists: the gripper in the bottom half."""
+    root.mkdir(parents=True)
+    (root / "info.json").write_text(json.dumps({"classes": CLASSES}))
+    for e, t in enumerate(lengths):
+        folder = root / f"episode_{e:06d}"
+        folder.mkdir()
+        for view, (h, w) in MASK_VIEWS.items():
+            m = np.zeros((t, h, w), np.uint8)
+            if view == "cam_high":
+                m[:, :48, :48] = 1
+            else:
+                m[:, h // 2 :, :] = 3
+            np.savez(folder / f"{view}.npz", mask=m)
     return root

@@ -12,10 +12,10 @@ from reportmakers import (
     variant_file,
 )
 
+from copper_probe.diagnostics.similarity import shared_frame_tables
 from copper_probe.errors import UserInputError
 from copper_probe.io import load_representations
 from copper_probe.metrics.similarity import table_similarity
-from copper_probe.reports.measures import shared_frame_tables
 from copper_probe.reports.report import ReportConfig, build_report, subset_table
 from copper_probe.workflows.report import run_report
 

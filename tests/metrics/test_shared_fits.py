@@ -1,0 +1,174 @@
+"""The geometry's fast route: shared statistics and block Krylov fits against the exact route, and their certificate."""
+
+import json
+import math
+
+import pytest
+import torch
+from tablemakers import angle_table
+
+import copper_probe.metrics.shared_fits as shared_fits
+from copper_probe.cli import main
+from copper_probe.errors import UserInputError
+from copper_probe.io import save_feature_file
+from copper_probe.io.table import PerturbedViews, RepresentationTable, validate_table
+from copper_probe.metrics.geometry import GeometryConfig, geometry
+from copper_probe.metrics.subspace import (
+    ANGLE_TOLERANCE,
+    dense_eigenpairs,
+    fast_singular_subspace,
+    top_eigenpairs,
+    top_singular_subspace,
+)
+
+
+def _noisy(table: RepresentationTable, sd: float, seed: int) -> RepresentationTable:
+    g = torch.Generator().manual_seed(seed)
+    z = table.reps["z"] + sd * torch.randn(table.reps["z"].shape, generator=g, dtype=torch.float64)
+    p = table.perturbed
+    pz = p.reps["z"] + sd * torch.randn(p.reps["z"].shape, generator=g, dtype=torch.float64)
+    return validate_table(RepresentationTable(reps={"z": z}, episode=table.episode, frame=table.frame, task=table.task,
+                                              perturbed=PerturbedViews(reps={"z": pz}, row=p.row, kind=p.kind,
+                                                                       names=p.names)))  # fmt: skip
+
+
+def _max_difference(a, b, path="") -> float:
+    """Largest |Δ| over every float of two result objects whose other values must be equal (certificates aside)."""
+    if isinstance(a, dict):
+        assert set(a) == set(b), path
+        return max([_max_difference(a[k], b[k], f"{path}.{k}") for k in a if k != "certificate"] + [0.0])
+    if isinstance(a, list):
+        assert len(a) == len(b), path
+        return max([_max_difference(x, y, path) for x, y in zip(a, b)] + [0.0])
+    if isinstance(a, float) and isinstance(b, float):
+        return abs(a - b)
+    assert a == b, (path, a, b)
+    return 0.0
+
+
+@pytest.fixture(scope="module")
+def planted():
+    """Temporal changes in e_0..e_2, perturbation changes at 0.6 rad from them, small isotropic noise: a clear gap at 3."""
+    return _noisy(angle_table(0.6, k=3, dim=16, tokens=3, episodes=20, frames=16, kinds=3, tasks=True), 0.01, 4)
+
+
+@pytest.mark.parametrize("space", ["channel", "flat"])
+@pytest.mark.parametrize("statistics", ["moments", "gram", "per fit"])
+def test_the_fast_route_gives_the_exact_numbers_on_a_planted_subspace(planted, space, statistics, monkeypatch):
+    if statistics != "moments":
+        monkeypatch.setattr(shared_fits, "MOMENTS_MAX_BYTES", 0)
+    if statistics == "per fit":  # neither sum fits: every subset is fitted on its own, by block Krylov
+        monkeypatch.setattr(shared_fits, "GRAM_MAX_BYTES", 0)
+    cfg = dict(rank=3, ranks=(1, 2, 3, 4), n_splits=3, space=space)
+    exact = geometry(planted, "z", GeometryConfig(**cfg, solver="exact"))
+    fast = geometry(planted, "z", GeometryConfig(**cfg))
+    worst = _max_difference(exact, fast)
+    print(f"{space}/{statistics}: max |fast − exact| over every number = {worst:.2e}")
+    assert worst < 1e-9
+    if space == "channel":  # the planted answer, up to the noise
+        assert fast["overlap"]["mean"] == pytest.approx(math.cos(0.6) ** 2, abs=5e-3)
+    cert = fast["certificate"]
+    assert cert["solver"] == "fast" and cert["statistics"] == statistics and cert["fits"] == 3 * (3 + 2 * 3)
+    assert cert["max_relative_residual"] < 1e-9
+    assert 3 not in cert["ill_determined_ranks"]  # the planted rank has a gap
+    by_rank = {r["rank"]: r for r in cert["ranks"]}
+    assert by_rank[3]["angle_bound"] < ANGLE_TOLERANCE
+    if space == "channel":  # the planted rank-3 structure per token: a clear gap after σ_3
+        assert by_rank[3]["gap"] > 10
+    if statistics == "gram" and space == "flat":
+        assert cert["routes"].get("krylov", 0) > 0  # the larger sub-blocks go through block Krylov
+    assert exact["certificate"]["solver"] == "exact"
+
+
+def test_two_runs_of_the_gram_route_are_identical(planted, monkeypatch):
+    monkeypatch.setattr(shared_fits, "MOMENTS_MAX_BYTES", 0)
+    cfg = GeometryConfig(rank=3, ranks=(1, 2, 3, 4), n_splits=3, space="flat")
+    a, b = geometry(planted, "z", cfg), geometry(planted, "z", cfg)
+    assert json.dumps(a, allow_nan=False) == json.dumps(b, allow_nan=False)
+
+
+def _degenerate_table() -> RepresentationTable:
+    """Each sampled frame shifted by 1 along every coordinate (one kind per coordinate): the δ_N moments are
+    multiples of I, so no leading subspace of them is determined."""
+    g = torch.Generator().manual_seed(0)
+    dim, z, ep, fr, pz, prow, pkind = 6, [], [], [], [], [], []
+    for e in range(10):
+        pos = torch.zeros(1, dim, dtype=torch.float64)
+        for t in range(8):
+            pos = pos.clone()
+            pos[0, :2] += torch.randn(2, generator=g, dtype=torch.float64)
+            row = len(z)
+            z.append(pos)
+            ep.append(e)
+            fr.append(t)
+            if t in (1, 3, 5):
+                for j in range(dim):
+                    shifted = pos.clone()
+                    shifted[0, j] += 1.0
+                    pz.append(shifted)
+                    prow.append(row)
+                    pkind.append(j)
+    return validate_table(RepresentationTable(
+        reps={"z": torch.stack(z)}, episode=torch.tensor(ep), frame=torch.tensor(fr),
+        perturbed=PerturbedViews(reps={"z": torch.stack(pz)}, row=torch.tensor(prow), kind=torch.tensor(pkind),
+                                 names=tuple(f"shift{j}" for j in range(dim)))))  # fmt: skip
+
+
+def test_a_repeated_singular_value_is_reported_as_ill_determined():
+    res = geometry(_degenerate_table(), "z", GeometryConfig(rank=2, ranks=(1, 2, 3), n_splits=2))
+    cert = res["certificate"]
+    # Every U_N is a rank-k slice of an isotropic spectrum: no subspace is determined, exact or not.
+    assert cert["ill_determined_ranks"] == [1, 2, 3]
+    assert all(r["angle_bound"] == 1.0 for r in cert["ranks"])
+    from copper_probe.diagnostics.geometry import certificate_reading
+
+    assert "ill-determined at ranks 1, 2, 3" in certificate_reading(cert)
+
+
+def test_top_eigenpairs_known_spectrum_residuals_and_gaps():
+    g = torch.Generator().manual_seed(1)
+    n, k = 400, 10
+    q = torch.linalg.qr(torch.randn(n, n, generator=g, dtype=torch.float64))[0]
+    lam = torch.cat([torch.linspace(100.0, 50.0, k, dtype=torch.float64), torch.linspace(5.0, 0.0, n - k, dtype=torch.float64)])
+    a = (q * lam) @ q.T
+    fit = top_eigenpairs(lambda x: a @ x, n, k, seed=0)
+    assert fit.route == "krylov" and fit.products > 0
+    torch.testing.assert_close(fit.values[:k], lam[:k], rtol=0, atol=1e-9)
+    assert float(fit.residuals.max()) <= 1e-11 * 100 * 1.01
+    assert fit.gap(k) == pytest.approx(math.sqrt(50.0 / 5.0), rel=1e-9)
+    exact = q[:, :k]
+    assert float(((exact.T @ fit.vectors) ** 2).sum() / k) == pytest.approx(1.0, abs=1e-12)
+    assert fit.angle_bound(k) < 1e-10
+    small = dense_eigenpairs(a[:20, :20], 3)
+    assert small.route == "eigh" and small.values.numel() == 4
+    with pytest.raises(UserInputError, match="rank 0 is not feasible"):
+        top_eigenpairs(lambda x: a @ x, n, 0, seed=0)
+
+
+@pytest.mark.parametrize("shape", [(300, 40), (200, 3000), (2000, 600), (600, 2000)])  # formed matrix; implicit products
+def test_fast_singular_subspace_equals_the_exact_fit(shape):
+    g = torch.Generator().manual_seed(2)
+    n, d = shape
+    k = 8
+    signal = torch.randn(n, k, generator=g) * torch.logspace(1, 0, k) @ torch.linalg.qr(torch.randn(d, k, generator=g))[0].T
+    x = signal + 0.01 * torch.randn(n, d, generator=g)
+    u_f, s_f, fit = fast_singular_subspace(x, k)
+    u_e, s_e = top_singular_subspace(x, k)
+    torch.testing.assert_close(s_f, s_e, rtol=1e-10, atol=0)
+    m = u_f.T @ u_e
+    assert max(abs(1 - float((m[:j, :j] ** 2).sum()) / j) for j in range(1, k + 1)) < 1e-10
+    assert fit.relative_residual() < 1e-9
+
+
+def test_solver_flag_and_config_errors(tmp_path, planted, capsys):
+    with pytest.raises(UserInputError, match="solver"):
+        GeometryConfig(solver="randomized")
+    path = save_feature_file(planted, tmp_path / "planted.npz")
+    out = tmp_path / "exact.json"
+    assert main(["geometry", str(path), "--rank", "3", "--ranks", "1,2,3", "--splits", "2", "--solver", "exact",
+                 "--json", str(out)]) == 0  # fmt: skip
+    doc = json.loads(out.read_text())
+    assert doc["settings"]["solver"] == "exact" and doc["results"]["z"]["certificate"]["solver"] == "exact"
+    assert "exact" in doc["readings"]["solver"] and "65" not in doc["readings"]["certificate"]["z"]
+    assert main(["geometry", str(path), "--solver", "randomized"]) == 2
+    assert "invalid choice: 'randomized'" in capsys.readouterr().err
