@@ -97,7 +97,10 @@ def run_child(script: str, args: Sequence[str], timeout_s: float | None = None) 
     crashed must not pass as a number.
     """
     try:
-        proc = subprocess.run([sys.executable, script, *args], capture_output=True, text=True, timeout=timeout_s, check=False)
+        # The parent's thread count (fix_threads put it in the environment), which the child sets again from its argv.
+        threads = ["--threads", os.environ.get("OMP_NUM_THREADS", "1")]
+        proc = subprocess.run([sys.executable, script, *args, *threads], capture_output=True, text=True, timeout=timeout_s,
+                              check=False)  # fmt: skip
     except subprocess.TimeoutExpired:
         return None
     if proc.returncode != 0:

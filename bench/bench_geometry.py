@@ -292,14 +292,15 @@ def run_compare(table: Any, seed: int, results: dict[str, Any], failures: list[s
                  "max|Δ overlap|", "max|Δ energy|", "max|Δ pooled|"], rows)  # fmt: skip
 
 
-def run_e2e(features: Path, seed: int, results: dict[str, Any], failures: list[str], solvers: str = "fast,exact",
+def run_e2e(features: Path, seed: int, results: dict[str, Any], failures: list[str], solvers: Any = "fast,exact",
             label: str = "paper scale", yardstick: bool = True) -> None:  # fmt: skip
     """geometry() in both spaces, each in a child process reading ``features``, per solver, with the yardstick."""
     script = str(Path(__file__).resolve())
     e2e = {}
     for space in ("channel", "flat"):
+        chosen = solvers if isinstance(solvers, str) else solvers[space]
         e2e[space] = run_child(script, ["--step", "e2e", "--features", str(features), "--space", space, "--seed", str(seed),
-                                        "--solvers", solvers, *([] if yardstick else ["--no-yardstick"])])  # fmt: skip
+                                        "--solvers", chosen, *([] if yardstick else ["--no-yardstick"])])  # fmt: skip
     results.setdefault("end_to_end", {})[label] = e2e
     rows = []
     base = results["end_to_end"].get("paper scale", {})
@@ -386,6 +387,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--threads", type=int, default=1, help="BLAS/torch threads of every step (children too)")
     parser.add_argument("--only", action="append", choices=PARTS,
                         help="run only this part (repeatable): the split-0 comparison, geometry() end to end, the wide fit")
+    parser.add_argument("--channel-solvers", default="fast,exact", help="solvers timed in the channel space (default fast,exact)")
+    parser.add_argument("--flat-solvers", default="fast,exact",
+                        help="solvers timed in the flat space (default fast,exact; the exact one takes ~8 minutes)")
     parser.add_argument("--wide-exact", action="store_true", help="also run the exact wide fit (about 10 minutes at D = 10^5)")
     parser.add_argument("--growth", action="store_true",
                         help="also time the fast route at 4x the episodes and at 4x the token width (no exact route)")
@@ -428,7 +432,7 @@ def main(argv: list[str] | None = None) -> int:
             features = tmp / "table.safetensors"
             save_feature_file(table, features)
             del table
-            run_e2e(features, args.seed, results, failures)
+            run_e2e(features, args.seed, results, failures, {"channel": args.channel_solvers, "flat": args.flat_solvers})
             if args.growth:
                 for label, change in (("4x episodes", {"episodes_per_task": spec.episodes_per_task * 4}),
                                       ("4x token width", {"dim": spec.dim * 4})):  # fmt: skip

@@ -232,6 +232,7 @@ class Compared:
     unit_values: Callable[[RepresentationTable, str, Any], dict[int, Any]] | None = None  # episodes
     refit: Callable[[RepresentationTable, str, Any], dict[str, Any]] | None = None  # splits
     per_horizon: bool = False
+    overview: Callable[[Mapping[str, Mapping[str, Any]]], list[str]] | None = None  # the demo's short section
 
     def applies(self, table: RepresentationTable, rep: str) -> bool:
         """Whether ``table`` holds what this document needs for ``rep``."""

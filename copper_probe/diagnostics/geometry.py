@@ -142,7 +142,7 @@ def text(doc: Mapping[str, Any]) -> str:
 COMPARED = (
     Compared("geometry", ("overlap", "energy"), "splits", DEFAULT_REPS,
              document=lambda t, s, reps, label: document(t, s.geometry_config(), reps, label), needs="perturbed",
-             refit=lambda t, rep, s: geometry(t, rep, s.geometry_config())),
+             refit=lambda t, rep, s: geometry(t, rep, s.geometry_config()), overview=lambda docs: overview_markdown(docs)),
 )  # fmt: skip
 
 

@@ -79,7 +79,7 @@ def text(doc: Mapping[str, Any]) -> str:
 COMPARED = (
     Compared("paired", ("normalized_l2", "cosine"), "episodes", DEFAULT_REPS,
              document=lambda t, s, reps, label: run(t, PairedOptions(reps), label), needs="perturbed",
-             unit_values=lambda t, rep, s: unit_values(t, rep)),
+             unit_values=lambda t, rep, s: unit_values(t, rep), overview=lambda docs: overview_markdown(docs)),
 )  # fmt: skip
 
 

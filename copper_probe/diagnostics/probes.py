@@ -105,10 +105,12 @@ def text(doc: Mapping[str, Any]) -> str:
 COMPARED = (
     Compared("probe_action", ("r2", "r2_variance_weighted"), "splits", DEFAULT_REPS,
              document=lambda t, s, reps, label: document(t, "action", s.probe_config(), reps, label),
-             needs="action", joint=True, refit=lambda t, rep, s: action_probe(t, rep, s.probe_config())),
+             needs="action", joint=True, refit=lambda t, rep, s: action_probe(t, rep, s.probe_config()),
+             overview=lambda docs: overview_markdown(docs, "action")),
     Compared("probe_perturbation", ("balanced_accuracy",), "splits", ("z", "v"),
              document=lambda t, s, reps, label: document(t, "perturbation", s.probe_config(), reps, label),
-             needs="perturbed", joint=True, refit=lambda t, rep, s: nuisance_probe(t, rep, s.probe_config())),
+             needs="perturbed", joint=True, refit=lambda t, rep, s: nuisance_probe(t, rep, s.probe_config()),
+             overview=lambda docs: overview_markdown(docs, "perturbation")),
 )  # fmt: skip
 
 

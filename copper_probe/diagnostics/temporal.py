@@ -104,7 +104,8 @@ def csv(doc: Mapping[str, Any], rep: str, variant: str) -> str:
 COMPARED = (
     Compared("temporal", ("cosine", "displacement"), "episodes", DEFAULT_REPS,
              document=lambda t, s, reps, label: run(t, TemporalOptions(s.horizons, s.stride, reps), label),
-             unit_values=lambda t, rep, s: unit_values(t, rep, s.horizons, s.stride), per_horizon=True),
+             unit_values=lambda t, rep, s: unit_values(t, rep, s.horizons, s.stride), per_horizon=True,
+             overview=lambda docs: overview_markdown(docs)),
 )  # fmt: skip
 
 

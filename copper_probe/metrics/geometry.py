@@ -264,25 +264,10 @@ def _sweep_of(m: torch.Tensor, ranks: Sequence[int]) -> dict[int, float]:
     return {k: float((m[:k, :k] ** 2).sum() / k) for k in ranks}
 
 
-def _energies(cum: torch.Tensor, norms: torch.Tensor, ranks: Sequence[int]) -> tuple[dict[int, float], dict[int, float], int]:
-    """Energy fractions (as :func:`energy_sweep`) from the squared projections ``cum`` [m, len(ranks)] and norms [m]."""
-    keep = norms > 0
-    skipped = int((~keep).sum())
-    if not bool(keep.any()):
-        zero = {k: 0.0 for k in ranks}
-        return zero, dict(zero), skipped
-    nk = norms[keep]
-    c = cum[keep]
-    mean = {k: float((c[:, i] / nk).mean()) for i, k in enumerate(ranks)}
-    pooled = {k: float(c[:, i].sum() / nk.sum()) for i, k in enumerate(ranks)}
-    return mean, pooled, skipped
-
-
-def _evaluate_fast(stats: SharedStatistics, u_t: Fit, train: Group, test: Group, rows: torch.Tensor,
-                   cum: torch.Tensor, ranks: list[int]) -> tuple[dict[str, dict[int, list[float]]], int]:  # fmt: skip
-    """:func:`_evaluate` from the shared statistics: ``rows`` are the held-out δ_N, ``cum`` their energy in U_T."""
-    norms = stats.norms[rows]
-    energy, pooled, skipped = _energies(cum, norms, ranks)
+def _evaluate_fast(stats: SharedStatistics, u_t: Fit, train: Group, test: Group,
+                   ranks: list[int]) -> tuple[dict[str, dict[int, list[float]]], int]:  # fmt: skip
+    """:func:`_evaluate` from the shared statistics."""
+    energy, pooled, skipped = stats.energies(u_t, test)
     out: dict[str, dict[int, list[float]]] = {key: {k: [] for k in ranks} for key in STAT_KEYS}
     u_n = stats.fit(train)
     if u_n is not None:
@@ -296,15 +281,13 @@ def _evaluate_fast(stats: SharedStatistics, u_t: Fit, train: Group, test: Group,
         out["energy"][k].append(energy[k])
         out["energy_pooled"][k].append(pooled[k])
     random_m = stats.random_overlap_matrices(u_n) if u_n is not None else None
-    for d in range(stats.randoms.shape[0]):
+    for d, e_r in enumerate(stats.random_energies(test)):
         if random_m is not None:
             for k, v in _sweep_of(random_m[d], ranks).items():
                 out["random_overlap"][k].append(v)
-        e_r, _, _ = _energies(stats.random_cum[rows, d], norms, ranks)
         for k in ranks:
             out["random_energy"][k].append(e_r[k])
     return out, skipped
-
 
 def _merge(acc: dict[str, dict[int, list[float]]], new: dict[str, dict[int, list[float]]]) -> None:
     for key, per_rank in new.items():
@@ -352,14 +335,10 @@ def geometry(table: RepresentationTable, rep: str = "z", cfg: GeometryConfig = G
     stats = SharedStatistics(cv, splits, len(pert.names), randoms, ranks, cfg.seed, route) if route != "per fit" else None
     per_fit_krylov = cfg.solver == "fast" and stats is None
     seen: list[Any] = []
-    idx = torch.tensor([k - 1 for k in ranks])
     for s in tqdm(splits, desc=f"geometry {rep}{busy_note()}", unit="split", disable=None, leave=False):
         if stats is not None:
             u_t = stats.fit(Group("T", s.index, "train"), required=True)
-            rows = stats.rows(Group("N", s.index, "test"))
-            cum = (stats.project("N", rows, u_t) ** 2).cumsum(dim=1)[:, idx]
-            res, skipped = _evaluate_fast(stats, u_t, Group("N", s.index, "train"), Group("N", s.index, "test"),
-                                          rows, cum, ranks)  # fmt: skip
+            res, skipped = _evaluate_fast(stats, u_t, Group("N", s.index, "train"), Group("N", s.index, "test"), ranks)
         else:
             tr_t = torch.isin(cv.temporal_episode, torch.tensor(s.train))
             tr_n = torch.isin(cv.nuisance_episode, torch.tensor(s.train))
@@ -373,9 +352,8 @@ def geometry(table: RepresentationTable, rep: str = "z", cfg: GeometryConfig = G
                           "overlap": main_overlap[0] if main_overlap else None, "energy": res["energy"][cfg.rank][0]})
         for k in kinds:
             if stats is not None:
-                of_kind = cv.nuisance_kind[rows] == k
                 kres, _ = _evaluate_fast(stats, u_t, Group("N", s.index, "train", k), Group("N", s.index, "test", k),
-                                         rows[of_kind], cum[of_kind], ranks)  # fmt: skip
+                                         ranks)  # fmt: skip
             else:
                 kind = cv.nuisance_kind == k
                 kres, _ = _evaluate(u_t, cv.nuisance[tr_n & kind], cv.nuisance[te_n & kind], randoms, ranks, seen,

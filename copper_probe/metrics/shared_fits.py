@@ -114,7 +114,6 @@ class SharedStatistics:
             self._moments(splits)
         else:
             self._gram()
-        self._random_energy_sums()
 
     # ------------------------------------------------------------------ the one pass
     def _parts(self, splits: Sequence[Any]) -> dict[int, dict[int, str]]:
@@ -127,72 +126,112 @@ class SharedStatistics:
         return out
 
     def _moments(self, splits: Sequence[Any]) -> None:
+        """One pass over the change vectors, sorted by (episode, kind): each segment's D × D moment, added into
+        every split's training or held-out sums, with each δ_N's squared norm and random projections."""
         cv, d = self.cv, self.cv.dim
         self.sums: dict[Group, torch.Tensor] = {}
-        t_eps, n_eps = cv.temporal_episode, cv.nuisance_episode
-        t_order, n_order = torch.argsort(t_eps, stable=True), torch.argsort(n_eps, stable=True)
-        t_sorted, n_sorted = t_eps[t_order], n_eps[n_order]
-        for e in torch.unique(torch.cat([t_eps, n_eps])).tolist():
-            lo, hi = torch.searchsorted(t_sorted, e), torch.searchsorted(t_sorted, e, right=True)
-            xt = cv.temporal[t_order[lo:hi]].to(torch.float64)
-            m_t = xt.T @ xt if xt.shape[0] else None
-            lo, hi = torch.searchsorted(n_sorted, e), torch.searchsorted(n_sorted, e, right=True)
-            rows = n_order[lo:hi]
-            kinds = cv.nuisance_kind[rows]
-            m_n = {}
-            for k in torch.unique(kinds).tolist():
-                xn = cv.nuisance[rows[kinds == k]].to(torch.float64)
-                m_n[int(k)] = xn.T @ xn
+        t_order = torch.argsort(cv.temporal_episode, stable=True)
+        t_eps = cv.temporal_episode[t_order]
+        for e, count in zip(*(x.tolist() for x in torch.unique_consecutive(t_eps, return_counts=True))):
+            lo = int(torch.searchsorted(t_eps, e))
+            xt = cv.temporal[t_order[lo : lo + count]].to(torch.float64)
+            m_t = xt.T @ xt
             for split, parts in self._episode_part.items():
-                part = parts.get(int(e))
-                if part is None:
-                    continue
-                if part == "train" and m_t is not None:
+                if parts.get(int(e)) == "train":
                     self._add(Group("T", split, "train"), m_t, d)
-                for k, m in m_n.items():
-                    self._add(Group("N", split, part, k), m, d)
-                    self._add(Group("N", split, part), m, d)
-        self.norms = (cv.nuisance.to(torch.float64) ** 2).sum(dim=1)
+        kinds = max(1, self.kinds)
+        key = cv.nuisance_episode * kinds + cv.nuisance_kind
+        n_order = torch.argsort(key, stable=True)
+        keys = key[n_order]
+        # Besides Σ δδᵀ, the sum of δδᵀ/||δ||² over the non-zero δ and their counts: the mean energy fraction of
+        # any basis U is then trace(Uᵀ M̂ U) / n, with no projection of a single vector.
+        self.unit_sums: dict[Group, torch.Tensor] = {}
+        self.counts: dict[Group, list[int]] = {}  # [non-zero, zero]
+        lo = 0
+        for k, count in zip(*(x.tolist() for x in torch.unique_consecutive(keys, return_counts=True))):
+            e, kind = divmod(int(k), kinds)
+            for start in range(lo, lo + count, _ROW_BLOCK):
+                rows = n_order[start : min(start + _ROW_BLOCK, lo + count)]
+                xn = cv.nuisance[rows].to(torch.float64)
+                m = xn.T @ xn
+                norms = (xn * xn).sum(dim=1)
+                keep = norms > 0
+                xu = xn[keep] / norms[keep].sqrt()[:, None]
+                mu = xu.T @ xu
+                counts = [int(keep.sum()), int((~keep).sum())]
+                for split, parts in self._episode_part.items():
+                    part = parts.get(e)
+                    if part is None:
+                        continue
+                    g = Group("N", split, part, kind)
+                    self._add(g, m, d)
+                    self._add(g, mu, d, self.unit_sums)
+                    c = self.counts.setdefault(g, [0, 0])
+                    c[0] += counts[0]
+                    c[1] += counts[1]
+            lo += count
+        # Every kind together: the sum of the kinds' sums.
+        for g in [g for g in self.sums if g.space == "N" and g.kind is not None]:
+            whole = Group("N", g.split, g.part)
+            self._add(whole, self.sums[g], d)
+            self._add(whole, self.unit_sums[g], d, self.unit_sums)
+            c = self.counts.setdefault(whole, [0, 0])
+            c[0] += self.counts[g][0]
+            c[1] += self.counts[g][1]
 
-    def _add(self, g: Group, m: torch.Tensor, d: int) -> None:
-        acc = self.sums.get(g)
+    def _cumulative(self, p: torch.Tensor) -> torch.Tensor:
+        """[m, draws·r_max] projections onto the random bases -> [m, draws, len(ranks)] energies at each swept rank."""
+        draws = self.randoms.shape[0]
+        p = p.reshape(-1, self.r_max)
+        p.mul_(p)
+        upto = (torch.arange(self.r_max)[:, None] < torch.tensor(self.ranks)[None, :]).to(torch.float64)  # (r_max, R)
+        return (p @ upto).reshape(-1, draws, len(self.ranks))
+
+    def _add(self, g: Group, m: torch.Tensor, d: int, into: dict[Group, torch.Tensor] | None = None) -> None:
+        sums = self.sums if into is None else into
+        acc = sums.get(g)
         if acc is None:
-            self.sums[g] = m.clone()
+            sums[g] = m.clone()
         else:
             acc += m
 
     def _gram(self) -> None:
+        """Inner products of every pair of change vectors (δ_N first, then δ_T), symmetric: blocks I <= J only."""
         cv = self.cv
         n_n, n_t, d = cv.nuisance.shape[0], cv.temporal.shape[0], cv.dim
-        self.g_nn = torch.zeros(n_n, n_n, dtype=torch.float64)
-        self.g_nt = torch.zeros(n_n, n_t, dtype=torch.float64)
-        self.g_tt = torch.zeros(n_t, n_t, dtype=torch.float64)
+        n_all = n_n + n_t
         flat_r = self.randoms.permute(1, 0, 2).reshape(d, -1)  # (D, draws·r_max)
-        self._p_n = torch.zeros(n_n, flat_r.shape[1], dtype=torch.float64)
-        step = max(1, _BLOCK_ELEMENTS // (n_n + n_t))
-        for j in range(0, d, step):
-            bn = cv.nuisance[:, j : j + step].to(torch.float64)
-            bt = cv.temporal[:, j : j + step].to(torch.float64)
-            self.g_nn += bn @ bn.T
-            self.g_nt += bn @ bt.T
-            self.g_tt += bt @ bt.T
-            self._p_n += bn @ flat_r[j : j + step]
-        self.norms = torch.diagonal(self.g_nn).clone()
+        self._p_n = torch.empty(n_n, flat_r.shape[1], dtype=torch.float64)
+        gram = torch.empty(n_all, n_all, dtype=torch.float64)
+        rows = max(1, _BLOCK_ELEMENTS // d)
+        starts = list(range(0, n_all, rows))
 
-    def _random_energy_sums(self) -> None:
-        """Per δ_N row, per draw and swept rank: the squared norm of its projection onto U_R[:, :k]."""
-        draws = self.randoms.shape[0]
-        idx = torch.tensor([k - 1 for k in self.ranks])
-        n_n = self.cv.nuisance.shape[0]
-        self.random_cum = torch.empty(n_n, draws, len(self.ranks), dtype=torch.float64)
-        if self.route == "gram":
-            p = self._p_n.reshape(n_n, draws, self.r_max)
-            self.random_cum[:] = (p**2).cumsum(dim=2)[:, :, idx]
-            return
-        flat_r = self.randoms.permute(1, 0, 2).reshape(self.cv.dim, -1)
+        def block(i: int) -> torch.Tensor:  # rows i .. i + rows of [δ_N; δ_T], float64
+            hi = min(i + rows, n_all)
+            parts = []
+            if i < n_n:
+                parts.append(cv.nuisance[i : min(hi, n_n)])
+            if hi > n_n:
+                parts.append(cv.temporal[max(i, n_n) - n_n : hi - n_n])
+            return torch.cat(parts).to(torch.float64) if len(parts) > 1 else parts[0].to(torch.float64)
+
+        for a, i in enumerate(starts):
+            bi = block(i)
+            if i < n_n:
+                self._p_n[i : min(i + rows, n_n)] = bi[: min(i + rows, n_n) - i] @ flat_r
+            for j in starts[a:]:
+                bj = bi if j == i else block(j)
+                g = bi @ bj.T
+                gram[i : i + rows, j : j + rows] = g
+                if j != i:
+                    gram[j : j + rows, i : i + rows] = g.T
+        self.g_nn = gram[:n_n, :n_n]
+        self.g_nt = gram[:n_n, n_n:]
+        self.g_tt = gram[n_n:, n_n:]
+        self.random_cum = torch.empty(n_n, self.randoms.shape[0], len(self.ranks), dtype=torch.float64)
         for i in range(0, n_n, _ROW_BLOCK):
-            p = (self.cv.nuisance[i : i + _ROW_BLOCK].to(torch.float64) @ flat_r).reshape(-1, draws, self.r_max)
-            self.random_cum[i : i + _ROW_BLOCK] = (p**2).cumsum(dim=2)[:, :, idx]
+            self.random_cum[i : i + _ROW_BLOCK] = self._cumulative(self._p_n[i : i + _ROW_BLOCK].clone())
+        self.norms = torch.diagonal(self.g_nn).clone()
 
     # ------------------------------------------------------------------ fits
     def rows(self, g: Group) -> torch.Tensor:
@@ -254,6 +293,40 @@ class SharedStatistics:
             return self._vectors(space, rows) @ f.u
         return self._gram_block(space, f.group.space)[rows][:, f.rows] @ f.coef
 
+    def energies(self, f: Fit, g: Group) -> tuple[dict[int, float], dict[int, float], int]:
+        """Energy fractions of the δ_N of ``g`` in span(U_f[:, :k]) per swept rank (as ``energy_sweep``)."""
+        if self.route == "moments":
+            n, skipped = self.counts.get(g, [0, 0])
+            if n == 0:
+                zero = {k: 0.0 for k in self.ranks}
+                return zero, dict(zero), skipped
+            m, mu = self.sums[g], self.unit_sums[g]
+            u = f.u if f.u is not None else None
+            assert u is not None
+            mean = ((u * (mu @ u)).sum(dim=0).cumsum(dim=0)) / n
+            pooled = ((u * (m @ u)).sum(dim=0).cumsum(dim=0)) / torch.trace(m)
+            return ({k: float(mean[k - 1]) for k in self.ranks}, {k: float(pooled[k - 1]) for k in self.ranks}, skipped)
+        rows = self.rows(g)
+        cum = (self.project("N", rows, f) ** 2).cumsum(dim=1)[:, [k - 1 for k in self.ranks]]
+        return _energies(cum, self.norms[rows], self.ranks)
+
+    def random_energies(self, g: Group) -> list[dict[int, float]]:
+        """Per random draw, the mean energy fraction of the δ_N of ``g`` in span(U_R[:, :k]) per swept rank."""
+        draws = self.randoms.shape[0]
+        if self.route == "moments":
+            n, _ = self.counts.get(g, [0, 0])
+            if n == 0:
+                return [{k: 0.0 for k in self.ranks} for _ in range(draws)]
+            mu = self.unit_sums[g]
+            out = []
+            for u in self.randoms:
+                mean = (u * (mu @ u)).sum(dim=0).cumsum(dim=0) / n
+                out.append({k: float(mean[k - 1]) for k in self.ranks})
+            return out
+        rows = self.rows(g)
+        norms = self.norms[rows]
+        return [_energies(self.random_cum[rows, d], norms, self.ranks)[0] for d in range(draws)]
+
     def overlap_matrix(self, a: Fit, b: Fit) -> torch.Tensor:
         """U_aᵀ U_b [r, r]."""
         if a.u is not None and b.u is not None:
@@ -306,3 +379,17 @@ def certificate_of(fits: Sequence[EigenFit], ranks: Sequence[int]) -> dict[str, 
         "ill_determined_ranks": [r["rank"] for r in rows if r["angle_bound"] is not None
                                  and r["angle_bound"] > ANGLE_TOLERANCE],  # fmt: skip
     }
+
+
+def _energies(cum: torch.Tensor, norms: torch.Tensor, ranks: Sequence[int]) -> tuple[dict[int, float], dict[int, float], int]:
+    """Energy fractions (as ``energy_sweep``) from the squared projections ``cum`` [m, len(ranks)] and norms [m]."""
+    keep = norms > 0
+    skipped = int((~keep).sum())
+    if not bool(keep.any()):
+        zero = {k: 0.0 for k in ranks}
+        return zero, dict(zero), skipped
+    nk = norms[keep]
+    c = cum[keep]
+    mean = {k: float((c[:, i] / nk).mean()) for i, k in enumerate(ranks)}
+    pooled = {k: float(c[:, i].sum() / nk.sum()) for i, k in enumerate(ranks)}
+    return mean, pooled, skipped

@@ -259,20 +259,24 @@ def top_eigenpairs(
     if n <= 16 * b:  # the Krylov space (up to 8 blocks) would be a large part of R^n: a full eigh is cheaper
         return _eigh()
     gen = torch.Generator().manual_seed(seed)
-    q, _ = torch.linalg.qr(torch.randn(n, b, generator=gen, dtype=torch.float64))
-    blocks, images = [q], [apply(q)]
-    products = b
+    cap = 8 * b  # columns of the Krylov space before a restart
+    basis = torch.empty(n, cap, dtype=torch.float64)
+    image = torch.empty(n, cap, dtype=torch.float64)
+    t = torch.empty(cap, cap, dtype=torch.float64)
+    q = _orthonormal(torch.randn(n, b, generator=gen, dtype=torch.float64))
+    basis[:, :b], image[:, :b] = q, apply(q)
+    t[:b, :b] = q.T @ image[:, :b]
+    c, products = b, b
     for _ in range(60):
         while True:
-            basis, image = torch.cat(blocks, dim=1), torch.cat(images, dim=1)
-            t = basis.T @ image
-            theta, s = torch.linalg.eigh((t + t.T) / 2)
+            tc = t[:c, :c]
+            theta, s = torch.linalg.eigh((tc + tc.T) / 2)
             theta, s = theta.flip(0), s.flip(1)
-            # θ_{k+1} is converged too (to 1e-7 θ_1), so that the gap σ_k / σ_{k+1} the certificate states is the matrix's.
-            y, ay = basis @ s[:, :m], image @ s[:, :m]
+            # θ_{k+1} is converged too (to 1e-7 θ_1, enough for the gap σ_k / σ_{k+1} the certificate states;
+            # it may sit at the top of a dense bulk).
+            y, ay = basis[:, :c] @ s[:, :m], image[:, :c] @ s[:, :m]
             res = (ay - y * theta[:m]).norm(dim=0)
             top = float(theta[0].clamp_min(0))
-            # θ_{k+1} only needs to be good to ~1e-7 θ_1 for the gap (it may sit at the top of a dense bulk).
             if top == 0 or (float(res[:k].max()) <= tol * top and (m == k or float(res[k:].max()) <= max(tol, 1e-7) * top)):
                 # The certificate from A itself, not from the products the restarts carried along.
                 y = y[:, :k].contiguous()
@@ -280,24 +284,42 @@ def top_eigenpairs(
                 return EigenFit(theta[:m].clone(), y, res, "krylov", products + k)
             if budget is not None and products >= budget:
                 return _eigh()
-            if len(blocks) == 8 or basis.shape[1] + b > n:
+            if c + b > cap or c + b > n:
                 break
-            w = images[-1]
-            for _ in range(2):  # twice is enough (Kahan–Parlett)
-                w = w - basis @ (basis.T @ w)
-            w, _ = torch.linalg.qr(w)
-            w = w - basis @ (basis.T @ w)
-            w, _ = torch.linalg.qr(w)
-            blocks.append(w)
-            images.append(apply(w))
+            w = image[:, c - b : c]
+            for _ in range(2):  # block Gram–Schmidt twice ("twice is enough"), then within the block
+                w = w - basis[:, :c] @ (basis[:, :c].T @ w)
+                w = _orthonormal(w)
+            basis[:, c : c + b], image[:, c : c + b] = w, apply(w)
+            t[: c + b, c : c + b] = basis[:, : c + b].T @ image[:, c : c + b]
+            t[c : c + b, :c] = t[:c, c : c + b].T
+            c += b
             products += b
-        # Thick restart: keep the leading b Ritz vectors (A of them is known: A K s = (A K) s).
-        keep = s[:, :b]
-        q, r = torch.linalg.qr(basis @ keep)
-        # q = (K s) r⁻¹, so A q = (A K s) r⁻¹ (r is near ±I: K s is already orthonormal up to rounding).
-        aq = torch.linalg.solve_triangular(r, image @ keep, upper=True, left=False)
-        blocks, images = [q], [aq]
+        # Thick restart from the leading b Ritz vectors; A of them is known: A (K s) = (A K) s.
+        q, aq = basis[:, :c] @ s[:, :b], image[:, :c] @ s[:, :b]
+        r = _orthonormalizer(q)
+        q, aq = q @ r, aq @ r
+        basis[:, :b], image[:, :b] = q, aq
+        t[:b, :b] = q.T @ aq
+        c = b
     return _eigh()
+
+
+def _orthonormalizer(w: torch.Tensor) -> torch.Tensor:
+    """R⁻¹ with w R⁻¹ orthonormal (Cholesky of wᵀw; Householder where that fails)."""
+    chol, info = torch.linalg.cholesky_ex(w.T @ w)
+    if int(info) != 0:
+        q, r = torch.linalg.qr(w)
+        return torch.linalg.solve_triangular(r, torch.eye(r.shape[0], dtype=w.dtype), upper=True)
+    return torch.linalg.solve_triangular(chol.T, torch.eye(chol.shape[0], dtype=w.dtype), upper=True)
+
+
+def _orthonormal(w: torch.Tensor) -> torch.Tensor:
+    """An orthonormal basis of w's columns: Cholesky QR, Householder QR where the Gram matrix is not definite."""
+    chol, info = torch.linalg.cholesky_ex(w.T @ w)
+    if int(info) != 0:
+        return torch.linalg.qr(w)[0]
+    return torch.linalg.solve_triangular(chol.T, w, upper=True, left=False)
 
 
 def fast_singular_subspace(x: torch.Tensor, k: int, seed: int = 0,

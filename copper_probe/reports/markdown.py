@@ -6,14 +6,10 @@ import json
 from collections.abc import Mapping
 from typing import Any
 
-from copper_probe.diagnostics import TABLE_DIAGNOSTICS
+from copper_probe.diagnostics import COMPARED, TABLE_DIAGNOSTICS
 from copper_probe.diagnostics import focus as focus_diag
-from copper_probe.diagnostics import geometry as geometry_diag
 from copper_probe.diagnostics import masking as masking_diag
-from copper_probe.diagnostics import paired as paired_diag
-from copper_probe.diagnostics import probes as probe_diag
 from copper_probe.diagnostics import similarity as similarity_diag
-from copper_probe.diagnostics import temporal as temporal_diag
 from copper_probe.diagnostics.base import DIFFERENCE_HEAD, difference_cells
 from copper_probe.formatting import markdown_table, mean_pm, pm
 
@@ -31,14 +27,10 @@ def comparison_report(title: str, docs: Mapping[str, Mapping[str, Mapping[str, A
     if preface:
         out += [preface, ""]
     variants = list(docs)
-    sections = (("temporal", temporal_diag.overview_markdown), ("geometry", geometry_diag.overview_markdown),
-                ("paired", paired_diag.overview_markdown),
-                ("probe_action", lambda d: probe_diag.overview_markdown(d, "action")),
-                ("probe_perturbation", lambda d: probe_diag.overview_markdown(d, "perturbation")))  # fmt: skip
-    for key, overview in sections:
-        present = {v: d[key] for v, d in docs.items() if key in d}
-        if present:
-            out += overview(present)
+    for spec in COMPARED:
+        present = {v: d[spec.key] for v, d in docs.items() if spec.key in d}
+        if present and spec.overview is not None:
+            out += spec.overview(present)
     out += ["## Provenance", ""]
     for v in variants:
         for name, d in docs[v].items():

@@ -18,7 +18,7 @@ from typing import Any
 from tqdm import tqdm
 
 from copper_probe._atomic import atomic_write_text
-from copper_probe.diagnostics import geometry, paired, probes, temporal
+from copper_probe.diagnostics import COMPARED
 from copper_probe.diagnostics.base import write_json
 from copper_probe.io import load_feature_file, save_feature_file
 from copper_probe.io.synthetic import SYNTHETIC_VARIANTS, SyntheticSpec, synthetic_table
@@ -36,6 +36,21 @@ PREFACE = (
     "the expected answers are overlap and energy near 0 for `shaped` and near 1 for `unshaped`, random "
     "baselines at k/D, and perturbation identity decodable from both."
 )
+
+
+@dataclasses.dataclass(frozen=True)
+class _Settings:
+    """What the demo fixes for every diagnostic (a :class:`~copper_probe.diagnostics.base.ComparisonSettings`)."""
+
+    seed: int
+    horizons: tuple[int, ...] = DEFAULT_HORIZONS
+    stride: int = 1
+
+    def geometry_config(self) -> GeometryConfig:
+        return GeometryConfig(seed=self.seed)
+
+    def probe_config(self) -> ProbeConfig:
+        return ProbeConfig(seed=self.seed)
 
 
 def run_synthetic_demo(
@@ -57,7 +72,9 @@ def run_synthetic_demo(
         ``{"report": path, "documents": {variant: {command: path}}, "features": {variant: path}}``.
     """
     root = Path(out)
-    steps = [(v, c) for v in SYNTHETIC_VARIANTS for c in ("temporal", "geometry", "paired", "probe_action", "probe_perturbation")]
+    by_key = {c.key: c for c in COMPARED}
+    settings = _Settings(seed)
+    steps = [(v, c) for v in SYNTHETIC_VARIANTS for c in by_key]
     docs: dict[str, dict[str, dict]] = {}
     paths: dict[str, dict[str, str]] = {}
     features: dict[str, str] = {}
@@ -72,16 +89,10 @@ def run_synthetic_demo(
             features[variant] = str(path)
             logger.info("wrote %s (%s)", path, dataclasses.asdict(spec))
         table = load_feature_file(features[variant])
-        if command == "temporal":
-            doc = temporal.run(table, temporal.TemporalOptions(DEFAULT_HORIZONS))
-        elif command == "geometry":
-            doc = geometry.document(table, GeometryConfig(seed=seed))
-        elif command == "paired":
-            doc = paired.run(table)
-        elif command == "probe_action":
-            doc = probes.document(table, "action", ProbeConfig(seed=seed))
-        else:
-            doc = probes.document(table, "perturbation", ProbeConfig(seed=seed), reps=["z", "v"])
+        compared = by_key[command]
+        # The nuisance probe on its comparison representations (z, v); the others on their defaults.
+        reps = list(compared.default_reps) if command == "probe_perturbation" else None
+        doc = compared.document(table, settings, reps, None)
         doc["synthetic"] = dataclasses.asdict(specs[variant])
         dest = root / variant / f"{command}.json"
         write_json(doc, dest)
