@@ -178,20 +178,28 @@ class EigenFit:
     residuals: torch.Tensor  # float64 [k]: ||A y_i − θ_i y_i||
     route: str  # "eigh" (a full eigendecomposition) or "krylov"
     products: int  # columns multiplied by A (0 for eigh)
+    # ||A y_{k+1} − θ_{k+1} y_{k+1}|| of the (k+1)-th Ritz pair: λ_{k+1} lies below θ_{k+1} + this, so the gap
+    # at the fitted rank is stated with it (conservatively); 0 for a full eigendecomposition.
+    next_residual: float = 0.0
+
+    def _below(self, k: int) -> float:
+        """An upper bound on λ_{k+1} (θ_{k+1}, plus the residual at the fitted rank)."""
+        extra = self.next_residual if k == self.vectors.shape[1] else 0.0
+        return float(self.values[k].clamp_min(0)) + extra
 
     def gap(self, k: int) -> float | None:
         """σ_k / σ_{k+1} (singular values σ = sqrt(θ)); None where θ_{k+1} is not known."""
         if k >= self.values.numel():
             return None
-        lo = float(self.values[k].clamp_min(0))
+        lo = self._below(k)
         hi = float(self.values[k - 1].clamp_min(0))
-        return math.inf if lo == 0 and hi > 0 else (math.sqrt(hi / lo) if lo > 0 else 1.0)
+        return math.inf if lo == 0 and hi > 0 else (math.sqrt(max(hi, lo) / lo) if lo > 0 else 1.0)
 
     def angle_bound(self, k: int) -> float | None:
         """Davis–Kahan bound on sin of the largest angle between span(y_1..y_k) and the exact subspace."""
         if k >= self.values.numel():
             return None
-        gap = float(self.values[k - 1] - self.values[k])
+        gap = float(self.values[k - 1]) - self._below(k)
         res = float(self.residuals[:k].norm())
         if gap <= 0:  # a repeated eigenvalue at k: no bound below the trivial one
             return 1.0 if res > 0 or float(self.values[k - 1]) > 0 else 0.0
@@ -231,6 +239,8 @@ def top_eigenpairs(
     tol: float = KRYLOV_TOLERANCE,
     dense: Callable[[], torch.Tensor] | None = None,
     budget: int | None = None,
+    start: torch.Tensor | None = None,
+    fallback: bool = True,
 ) -> EigenFit:
     """Leading ``k`` eigenpairs (and θ_{k+1}) of a symmetric PSD operator ``A`` on R^n.
 
@@ -247,6 +257,10 @@ def top_eigenpairs(
         apply: Q [n, b] float64 -> A Q [n, b] float64.
         dense: A as a float64 [n, n] matrix (the fallback); None builds it with ``apply``.
         budget: the most columns to multiply by A before falling back (default: no limit but the restarts).
+        start: float64 [n, j] columns to start from (a good guess, e.g. a lower-precision fit), completed to
+            the block with seeded Gaussian columns.
+        fallback: False returns the Ritz pairs reached (unconverged) where the budget or the restarts run out,
+            instead of the full eigendecomposition.
     """
     if not 1 <= k <= n:
         raise UserInputError(f"rank {k} is not feasible for an operator of size {n}")
@@ -263,7 +277,11 @@ def top_eigenpairs(
     basis = torch.empty(n, cap, dtype=torch.float64)
     image = torch.empty(n, cap, dtype=torch.float64)
     t = torch.empty(cap, cap, dtype=torch.float64)
-    q = _orthonormal(torch.randn(n, b, generator=gen, dtype=torch.float64))
+    q = torch.randn(n, b, generator=gen, dtype=torch.float64)
+    if start is not None:
+        j = min(b, start.shape[1])
+        q[:, :j] = start[:, :j]
+    q = _orthonormal(q)
     basis[:, :b], image[:, :b] = q, apply(q)
     t[:b, :b] = q.T @ image[:, :b]
     c, products = b, b
@@ -272,17 +290,24 @@ def top_eigenpairs(
             tc = t[:c, :c]
             theta, s = torch.linalg.eigh((tc + tc.T) / 2)
             theta, s = theta.flip(0), s.flip(1)
-            # θ_{k+1} is converged too (to 1e-7 θ_1, enough for the gap σ_k / σ_{k+1} the certificate states;
-            # it may sit at the top of a dense bulk).
+            # θ_{k+1} only bounds the gap the certificate states (it may sit at the top of a dense bulk, where
+            # it converges slowly): its residual need only be small against that gap.
             y, ay = basis[:, :c] @ s[:, :m], image[:, :c] @ s[:, :m]
             res = (ay - y * theta[:m]).norm(dim=0)
             top = float(theta[0].clamp_min(0))
-            if top == 0 or (float(res[:k].max()) <= tol * top and (m == k or float(res[k:].max()) <= max(tol, 1e-7) * top)):
+            nxt = float(res[k]) if m > k else 0.0
+            # Enough for the gap: within a tenth of θ_k − θ_{k+1}, or 1e-3 of θ_{k+1} where that gap is tiny.
+            enough = max(0.1 * float(theta[k - 1] - theta[k]), 1e-3 * float(theta[k].clamp_min(0)), tol * top) if m > k else 0
+            if top == 0 or (float(res[:k].max()) <= tol * top and (m == k or nxt <= enough)):
                 # The certificate from A itself, not from the products the restarts carried along.
-                y = y[:, :k].contiguous()
-                res = (apply(y) - y * theta[:k]).norm(dim=0)
-                return EigenFit(theta[:m].clone(), y, res, "krylov", products + k)
+                y = y.contiguous()
+                res = (apply(y) - y * theta[:m]).norm(dim=0)
+                nxt = float(res[k]) if m > k else 0.0
+                return EigenFit(theta[:m].clone(), y[:, :k].contiguous(), res[:k].clone(), "krylov", products + m, nxt)
             if budget is not None and products >= budget:
+                if not fallback:
+                    return EigenFit(theta[:m].clone(), y[:, :k].contiguous(), res[:k].clone(), "krylov", products,
+                                    float(res[k]) if m > k else 0.0)  # fmt: skip
                 return _eigh()
             if c + b > cap or c + b > n:
                 break
@@ -302,6 +327,9 @@ def top_eigenpairs(
         basis[:, :b], image[:, :b] = q, aq
         t[:b, :b] = q.T @ aq
         c = b
+    if not fallback:
+        return EigenFit(theta[:m].clone(), y[:, :k].contiguous(), res[:k].clone(), "krylov", products,
+                        float(res[k]) if m > k else 0.0)  # fmt: skip
     return _eigh()
 
 
@@ -363,7 +391,14 @@ def fast_singular_subspace(x: torch.Tensor, k: int, seed: int = 0,
                 out[i : i + rows] = x[i : i + rows].to(torch.float64) @ xtq
             return out
 
-        fit = top_eigenpairs(apply, n, k, seed, tol)
+        def apply32(q: torch.Tensor) -> torch.Tensor:  # the same in float32 products: no conversion of x
+            q32 = q.to(torch.float32)
+            xtq = torch.zeros(d, q.shape[1], dtype=torch.float32)
+            for i in range(0, n, rows):
+                xtq += x[i : i + rows].T @ q32[i : i + rows]
+            return (x @ xtq).to(torch.float64)
+
+        fit = _two_precisions(apply, apply32 if x.dtype == torch.float32 else None, n, k, seed, tol)
         theta = fit.values[:k].clamp_min(0)
         if bool((theta <= theta[0] * 1e-20).any()):
             u, s = top_singular_subspace(x, k)  # rank-deficient: complete the basis as the exact route does
@@ -401,3 +436,16 @@ def _dense_fast(x: torch.Tensor, k: int, seed: int, tol: float) -> tuple[torch.T
     for j in range(0, d, step):
         u[j : j + step] = x[:, j : j + step].to(torch.float64).T @ coef
     return _fix_signs(u), theta.sqrt(), fit
+
+
+def _two_precisions(apply: Callable[[torch.Tensor], torch.Tensor], apply32: Callable[[torch.Tensor], torch.Tensor] | None,
+                    n: int, k: int, seed: int, tol: float) -> EigenFit:  # fmt: skip
+    """Block Krylov first with float32 products (to 1e-5, about where their rounding stops it), then in float64 from
+    those Ritz vectors to ``tol``: most products avoid converting the data, and the certificate is float64's."""
+    if apply32 is None:
+        return top_eigenpairs(apply, n, k, seed, tol)
+    # k + 1 pairs, so that the float64 phase also starts from the pair its gap needs.
+    kr = min(n, k + 1)
+    rough = top_eigenpairs(apply32, n, kr, seed, 1e-5, budget=40 * (kr + max(8, kr // 2) + 1), fallback=False)
+    fine = top_eigenpairs(apply, n, k, seed, tol, start=rough.vectors)
+    return dataclasses.replace(fine, products=fine.products + rough.products)

@@ -135,7 +135,9 @@ def test_top_eigenpairs_known_spectrum_residuals_and_gaps():
     assert fit.route == "krylov" and fit.products > 0
     torch.testing.assert_close(fit.values[:k], lam[:k], rtol=0, atol=1e-9)
     assert float(fit.residuals.max()) <= 1e-11 * 100 * 1.01
-    assert fit.gap(k) == pytest.approx(math.sqrt(50.0 / 5.0), rel=1e-9)
+    # The gap at the fitted rank is stated conservatively (θ_{k+1} plus its residual, which the iteration brings
+    # within a tenth of θ_k − θ_{k+1}): never above the true one.
+    assert math.sqrt(50.0 / (5.0 + 0.1 * 45.0)) <= fit.gap(k) <= math.sqrt(50.0 / 5.0) * (1 + 1e-12)
     exact = q[:, :k]
     assert float(((exact.T @ fit.vectors) ** 2).sum() / k) == pytest.approx(1.0, abs=1e-12)
     assert fit.angle_bound(k) < 1e-10
