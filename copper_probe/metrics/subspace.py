@@ -354,9 +354,11 @@ def fast_singular_subspace(x: torch.Tensor, k: int, seed: int = 0,
                            tol: float = KRYLOV_TOLERANCE) -> tuple[torch.Tensor, torch.Tensor, EigenFit]:  # fmt: skip
     """:func:`top_singular_subspace` by block Krylov: (U float64 [D, k], σ float64 [k], its certificate).
 
-    The operator is the smaller of XᵀX (D <= n) and X Xᵀ (D > n), applied in float64
-    column (or row) blocks of ``x`` without forming it; for D > n the basis is mapped
-    back, U = Xᵀ V Σ⁻¹, in one more pass. Memory beyond ``x``: one float64 block and
+    The operator is the smaller of XᵀX (D <= n) and X Xᵀ (D > n), applied in row blocks
+    of ``x`` without forming it (where forming it costs less, it is formed); for D > n
+    a float32 ``x`` is iterated first with float32 products (no conversion of the data)
+    to 1e-5, then in float64 from those Ritz vectors to ``tol``, and the basis is
+    mapped back, U = Xᵀ V Σ⁻¹, in one more pass. Memory beyond ``x``: one float64 block and
     the Krylov space (k + max(8, k/2) + 1 columns per block, at most 8 blocks).
     """
     n, d = x.shape
