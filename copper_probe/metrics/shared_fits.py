@@ -300,9 +300,8 @@ class SharedStatistics:
             if n == 0:
                 zero = {k: 0.0 for k in self.ranks}
                 return zero, dict(zero), skipped
-            m, mu = self.sums[g], self.unit_sums[g]
-            u = f.u if f.u is not None else None
-            assert u is not None
+            m, mu, u = self.sums[g], self.unit_sums[g], f.u
+            assert u is not None  # the moments route holds every basis explicitly
             mean = ((u * (mu @ u)).sum(dim=0).cumsum(dim=0)) / n
             pooled = ((u * (m @ u)).sum(dim=0).cumsum(dim=0)) / torch.trace(m)
             return ({k: float(mean[k - 1]) for k in self.ranks}, {k: float(pooled[k - 1]) for k in self.ranks}, skipped)

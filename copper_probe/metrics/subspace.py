@@ -270,6 +270,11 @@ def top_eigenpairs(
     def _eigh() -> EigenFit:
         return dense_eigenpairs(dense() if dense is not None else apply(torch.eye(n, dtype=torch.float64)), k)
 
+    def _reached(theta: torch.Tensor, y: torch.Tensor, res: torch.Tensor, products: int) -> EigenFit:
+        """The Ritz pairs an unconverged iteration reached (``fallback=False``)."""
+        return EigenFit(theta[:m].clone(), y[:, :k].contiguous(), res[:k].clone(), "krylov", products,
+                        float(res[k]) if m > k else 0.0)  # fmt: skip
+
     if n <= 16 * b:  # the Krylov space (up to 8 blocks) would be a large part of R^n: a full eigh is cheaper
         return _eigh()
     gen = torch.Generator().manual_seed(seed)
@@ -305,10 +310,7 @@ def top_eigenpairs(
                 nxt = float(res[k]) if m > k else 0.0
                 return EigenFit(theta[:m].clone(), y[:, :k].contiguous(), res[:k].clone(), "krylov", products + m, nxt)
             if budget is not None and products >= budget:
-                if not fallback:
-                    return EigenFit(theta[:m].clone(), y[:, :k].contiguous(), res[:k].clone(), "krylov", products,
-                                    float(res[k]) if m > k else 0.0)  # fmt: skip
-                return _eigh()
+                return _eigh() if fallback else _reached(theta, y, res, products)
             if c + b > cap or c + b > n:
                 break
             w = image[:, c - b : c]
@@ -327,10 +329,7 @@ def top_eigenpairs(
         basis[:, :b], image[:, :b] = q, aq
         t[:b, :b] = q.T @ aq
         c = b
-    if not fallback:
-        return EigenFit(theta[:m].clone(), y[:, :k].contiguous(), res[:k].clone(), "krylov", products,
-                        float(res[k]) if m > k else 0.0)  # fmt: skip
-    return _eigh()
+    return _eigh() if fallback else _reached(theta, y, res, products)
 
 
 def _orthonormalizer(w: torch.Tensor) -> torch.Tensor:

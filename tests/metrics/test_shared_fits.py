@@ -174,3 +174,17 @@ def test_solver_flag_and_config_errors(tmp_path, planted, capsys):
     assert "exact" in doc["readings"]["solver"] and "65" not in doc["readings"]["certificate"]["z"]
     assert main(["geometry", str(path), "--solver", "randomized"]) == 2
     assert "invalid choice: 'randomized'" in capsys.readouterr().err
+
+
+def test_an_unconverged_iteration_returns_what_it_reached_or_falls_back():
+    g = torch.Generator().manual_seed(3)
+    n, k = 600, 8
+    q = torch.linalg.qr(torch.randn(n, n, generator=g, dtype=torch.float64))[0]
+    lam = torch.linspace(1.0, 0.9, n, dtype=torch.float64)  # no gap anywhere: slow to converge
+    a = (q * lam) @ q.T
+    reached = top_eigenpairs(lambda x: a @ x, n, k, seed=0, budget=34, fallback=False)
+    assert reached.route == "krylov" and reached.products >= 34 and reached.vectors.shape == (n, k)
+    assert float(reached.residuals.max()) > 1e-11  # not converged, and it says so in its residuals
+    fell_back = top_eigenpairs(lambda x: a @ x, n, k, seed=0, budget=34)
+    assert fell_back.route == "eigh"
+    torch.testing.assert_close(fell_back.values[:k], lam[:k], rtol=0, atol=1e-12)
