@@ -42,6 +42,7 @@ from copper_probe.errors import UserInputError
 from copper_probe.io.safetensors_io import save_safetensors
 from copper_probe.io.table import (
     REP_NAMES,
+    check_row_counts,
     PerturbedViews,
     RepresentationTable,
     validate_table,
@@ -64,28 +65,130 @@ def file_sha256(path: str | os.PathLike[str]) -> str:
     return h.hexdigest()
 
 
-def _read_npz(path: Path) -> tuple[dict[str, np.ndarray], dict[str, str]]:
+def available_memory_bytes() -> int:
+    """Memory the kernel says a new allocation can take now (MemAvailable), else physical memory."""
     try:
-        with np.load(path, allow_pickle=False) as npz:
-            arrays: dict[str, np.ndarray] = {}
-            for key in npz.files:
-                try:
-                    arrays[key] = npz[key]
-                except ValueError as exc:
-                    raise UserInputError(
-                        f"{path}: key '{key}' is an object array that needs pickle, which is never "
-                        "loaded; store it as a numeric or fixed-width string array"
-                    ) from exc
+        with open("/proc/meminfo", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        return int(os.sysconf("SC_PHYS_PAGES")) * int(os.sysconf("SC_PAGE_SIZE"))
+    except (AttributeError, OSError, ValueError):
+        return 1 << 62
+
+
+def _gib(n: int) -> str:
+    return f"{n / 2**30:.1f} GiB" if n >= 2**30 else f"{n / 2**20:.1f} MiB"
+
+
+def _npz_entry_header(path: Path, zf: zipfile.ZipFile, info: zipfile.ZipInfo) -> tuple[Any, int]:
+    """(shape, fortran, dtype) and the data's byte count, read from one entry's .npy header only."""
+    key = info.filename[: -len(".npy")]
+    with zf.open(info) as fh:
+        try:
+            version = np.lib.format.read_magic(fh)
+            if version == (1, 0):
+                shape, fortran, dtype = np.lib.format.read_array_header_1_0(fh)
+            elif version in ((2, 0), (3, 0)):
+                shape, fortran, dtype = np.lib.format.read_array_header_2_0(fh)
+            else:
+                raise ValueError(f"unsupported .npy format version {version}")
+        except (ValueError, SyntaxError, TypeError) as exc:
+            raise UserInputError(
+                f"{path}: entry '{info.filename}' is not a readable .npy array ({exc}); rewrite the file with numpy.savez"
+            ) from exc
+        header_len = fh.tell()
+    if dtype.hasobject:
+        raise UserInputError(
+            f"{path}: key '{key}' is an object array that needs pickle, which is never "
+            "loaded; store it as a numeric or fixed-width string array"
+        )
+    nbytes = dtype.itemsize
+    for size in shape:
+        nbytes *= int(size)
+    if info.file_size != header_len + nbytes:
+        raise UserInputError(
+            f"{path}: key '{key}' declares shape {tuple(shape)} of {dtype.str} ({nbytes:,} bytes) but its entry "
+            f"holds {max(info.file_size - header_len, 0):,} bytes of data (truncated or forged); rewrite the file "
+            "with numpy.savez"
+        )
+    return (tuple(int(d) for d in shape), bool(fortran), dtype), nbytes
+
+
+def _read_npz_entry(path: Path, zf: zipfile.ZipFile, info: zipfile.ZipInfo, header: Any, nbytes: int) -> np.ndarray:
+    """The entry's array, decompressed into a buffer of exactly its declared size and no further."""
+    shape, fortran, dtype = header
+    flat = np.empty(nbytes // dtype.itemsize if dtype.itemsize else 0, dtype=dtype)
+    buf = memoryview(flat.view(np.uint8) if nbytes else bytearray())
+    key = info.filename[: -len(".npy")]
+    with zf.open(info) as fh:
+        fh.seek(info.file_size - nbytes)  # past the header, whose length the size check fixed
+        done = 0
+        while done < nbytes:
+            got = fh.readinto(buf[done : done + (1 << 24)])
+            if not got:
+                raise UserInputError(
+                    f"{path}: key '{key}' ends after {done:,} of its {nbytes:,} bytes (truncated); "
+                    "rewrite the file with numpy.savez"
+                )
+            done += got
+        if fh.read(1):
+            raise UserInputError(
+                f"{path}: key '{key}' holds more bytes than its shape {shape} declares (forged); "
+                "rewrite the file with numpy.savez"
+            )
+    if fortran:
+        return flat.reshape(shape[::-1]).transpose()
+    return flat.reshape(shape)
+
+
+def _read_npz(path: Path) -> tuple[dict[str, np.ndarray], dict[str, str]]:
+    """The arrays of an npz archive, read without pickle and only after every header checks out.
+
+    Each entry's .npy header is read first; its declared size must equal the bytes the entry
+    holds, the per-row keys must agree on N, and the total must fit in available memory, all
+    before any data is read. So a header declaring terabytes, or a small deflated entry that
+    would expand to gigabytes of mismatched rows, is refused without allocating or
+    decompressing it.
+    """
+    try:
+        with zipfile.ZipFile(path) as zf:
+            infos = [i for i in zf.infolist() if not i.is_dir()]
+            names = [i.filename for i in infos]
+            infos = [i for i in infos if not i.filename.startswith("extra.")]  # ignored, never read
+            bad = [n for n in names if not n.endswith(".npy")]
+            if bad:
+                raise UserInputError(
+                    f"{path}: entry '{bad[0]}' is not an .npy array; an npz archive holds only <key>.npy entries "
+                    "(write it with numpy.savez)"
+                )
+            dup = sorted({n for n in names if names.count(n) > 1})
+            if dup:
+                raise UserInputError(f"{path}: entry '{dup[0]}' appears twice; write the archive with numpy.savez")
+            headers = {i.filename[: -len(".npy")]: (i, *_npz_entry_header(path, zf, i)) for i in infos}
+            check_row_counts(str(path), {k: h[1][0] for k, h in headers.items()})
+            total = sum(h[2] for h in headers.values())
+            free = available_memory_bytes()
+            if total > free:
+                raise UserInputError(
+                    f"{path}: its arrays declare {_gib(total)} but only {_gib(free)} of memory is available; "
+                    "split the file or free memory"
+                )
+            arrays = {k: _read_npz_entry(path, zf, info, header, nbytes) for k, (info, header, nbytes) in headers.items()}
     except UserInputError:
         raise
-    except ValueError as exc:
-        if "pickle" in str(exc):
-            raise UserInputError(
-                f"{path} is a pickle, not an npz archive; pickles are never loaded "
-                "(they can run code): save with numpy.savez or safetensors"
-            ) from exc
-        raise UserInputError(f"{path} is not a readable npz archive ({exc}); rewrite it with numpy.savez") from exc
-    except (zipfile.BadZipFile, EOFError, OSError) as exc:
+    except (zipfile.BadZipFile, zipfile.LargeZipFile, EOFError, OSError, NotImplementedError, ValueError) as exc:
+        if not zipfile.is_zipfile(path):
+            with open(path, "rb") as fh:
+                head = fh.read(2)
+            if head[:1] == b"\x80":
+                raise UserInputError(
+                    f"{path} is a pickle, not an npz archive; pickles are never loaded "
+                    "(they can run code): save with numpy.savez or safetensors"
+                ) from exc
         raise UserInputError(
             f"{path} is not a readable npz archive (truncated or corrupt: {exc}); rewrite it with numpy.savez"
         ) from exc
@@ -105,7 +208,21 @@ def _read_safetensors(path: Path) -> tuple[dict[str, np.ndarray], dict[str, str]
     try:
         with safe_open(str(path), framework="np") as fh:
             meta = dict(fh.metadata() or {})
-            arrays = {key: fh.get_tensor(key) for key in fh.keys()}
+            keys = [k for k in fh.keys() if not k.startswith("extra.")]
+            shapes = {k: tuple(fh.get_slice(k).get_shape()) for k in keys}
+            # The library has checked every tensor's offsets against the file's size; before
+            # copying anything, check that the rows agree and that the copy fits in memory.
+            check_row_counts(str(path), shapes)
+            total = os.path.getsize(path)
+            free = available_memory_bytes()
+            if total > free:
+                raise UserInputError(
+                    f"{path}: its arrays take {_gib(total)} but only {_gib(free)} of memory is available; "
+                    "split the file or free memory"
+                )
+            arrays = {key: fh.get_tensor(key) for key in keys}
+    except UserInputError:
+        raise
     except (SafetensorError, OSError, ValueError, TypeError) as exc:
         raise UserInputError(
             f"{path} is not a readable safetensors file (truncated or corrupt: {exc}); "

@@ -122,6 +122,20 @@ def _check_int(name: str, x: torch.Tensor, n: int, path: str) -> None:
         )
 
 
+def check_row_counts(path: str, shapes: Mapping[str, tuple[int, ...]]) -> None:
+    """Every per-row key (episode, frame, task, action, z, v, f, f_k) has the same first dimension.
+
+    Takes shapes only, so a reader can check what a file declares before it reads the data.
+    """
+    order = ("episode", "frame", *REP_NAMES, "task", "action")
+    lengths = {k: (shapes[k][0] if shapes[k] else 0) for k in order if k in shapes}
+    if len(set(lengths.values())) > 1:
+        listing = ", ".join(f"{k} {v}" for k, v in lengths.items())
+        raise UserInputError(
+            f"{path}: mismatched lengths ({listing} rows); every per-row key needs the same first dimension N"
+        )
+
+
 def validate_table(table: RepresentationTable) -> RepresentationTable:
     """Check every file-level invariant of PROTOCOL.md section 8; return the table.
 
@@ -131,18 +145,13 @@ def validate_table(table: RepresentationTable) -> RepresentationTable:
     path = str(table.source.get("path", "input"))
     if not table.reps:
         raise UserInputError(f"{path}: no representation found; expected at least one of z, v")
-    lengths = {"episode": table.episode.shape[0] if table.episode.ndim else 0,
-               "frame": table.frame.shape[0] if table.frame.ndim else 0}
-    lengths.update({k: v.shape[0] if v.ndim else 0 for k, v in table.reps.items()})
+    shapes = {"episode": tuple(table.episode.shape), "frame": tuple(table.frame.shape)}
+    shapes.update({k: tuple(v.shape) for k, v in table.reps.items()})
     if table.task is not None:
-        lengths["task"] = table.task.shape[0] if table.task.ndim else 0
+        shapes["task"] = tuple(table.task.shape)
     if table.action is not None:
-        lengths["action"] = table.action.shape[0] if table.action.ndim else 0
-    if len(set(lengths.values())) > 1:
-        listing = ", ".join(f"{k} {v}" for k, v in lengths.items())
-        raise UserInputError(
-            f"{path}: mismatched lengths ({listing} rows); every per-row key needs the same first dimension N"
-        )
+        shapes["action"] = tuple(table.action.shape)
+    check_row_counts(path, shapes)
     n = table.num_rows
     _check_int("episode", table.episode, n, path)
     _check_int("frame", table.frame, n, path)
