@@ -21,6 +21,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from copper_probe import __version__
+from copper_probe._atomic import place_failure
 from copper_probe._device import check_device
 from copper_probe.errors import UserInputError
 from copper_probe.models.shipped import shipped_names, variants_root
@@ -134,6 +135,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         print("copper-probe: interrupted", file=sys.stderr)
         return 130
     except Exception as exc:  # an internal failure, not the user's: exit 1 (PROTOCOL.md section 8)
+        reason = place_failure(exc)
+        if reason is not None:  # the place written to or read from (full, read-only, no permission)
+            where = getattr(exc, "filename", None)
+            print(f"copper-probe: error: {where + ': ' if where else ''}{reason}; free space, or choose a place "
+                  "this user can write and read", file=sys.stderr)  # fmt: skip
+            return 2
         verbose = bool(args is not None and getattr(args, "verbose", 0))
         if verbose:
             traceback.print_exc()

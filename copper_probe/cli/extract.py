@@ -10,6 +10,7 @@ import argparse
 from pathlib import Path
 from typing import Any
 
+from copper_probe._atomic import check_writable, check_writable_folder
 from copper_probe.cli.output import STDOUT, add_json_flag, emit
 from copper_probe.errors import UserInputError
 from copper_probe.extractors.copper import ExtractOptions, extract_checkpoint
@@ -119,6 +120,9 @@ def run_extract(args: argparse.Namespace) -> int:
         raise UserInputError("extract needs --dataset DS (a LeRobot dataset root; repeat for several)")
     if args.feature_file and Path(args.feature_file).suffix not in (".npz", ".safetensors"):
         raise UserInputError(f"--feature-file must end in .npz or .safetensors, got '{args.feature_file}'")
+    check_writable_folder(args.out, "--out")
+    if args.feature_file:
+        check_writable(args.feature_file, "--feature-file")
     ranks = torchrun_ranks()
     series = len(args.checkpoint) > 1
     if series and args.variant:

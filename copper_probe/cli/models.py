@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import argparse
 import json
+from pathlib import Path
 from typing import Any
 
+from copper_probe._atomic import check_writable, check_writable_folder
 from copper_probe.cli.output import STDOUT, add_json_flag, emit, json_file
 from copper_probe.extractors.verify import VERIFY_DTYPES, verify_against_reference
 from copper_probe.models.checkpoint import (
@@ -112,7 +114,7 @@ def _inspect(args: argparse.Namespace) -> int:
 def _init(args: argparse.Namespace) -> int:
     import torch
 
-
+    check_writable_folder(args.out, "init: output folder")
     out = init_checkpoint(args.preset, args.out, seed=args.seed, dataset=args.dataset, variant=args.variant,
                           dtype=getattr(torch, args.dtype))  # fmt: skip
     print(f"wrote untrained {args.preset} checkpoint (seed {args.seed}) to {out}")
@@ -120,6 +122,11 @@ def _init(args: argparse.Namespace) -> int:
 
 
 def _convert(args: argparse.Namespace) -> int:
+    dst = Path(args.dst)
+    if dst.suffix == ".pt" or dst.is_file():
+        check_writable(dst, "convert: destination")
+    else:
+        check_writable_folder(dst, "convert: destination")
     preset = resolve_config(read_checkpoint(args.src), args.preset).preset
     out = convert(args.src, args.dst, preset=args.preset)
     # The written file is hashed as read back, under the source's preset.

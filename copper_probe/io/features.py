@@ -42,9 +42,9 @@ from copper_probe.errors import UserInputError
 from copper_probe.io.safetensors_io import save_safetensors
 from copper_probe.io.table import (
     REP_NAMES,
-    check_row_counts,
     PerturbedViews,
     RepresentationTable,
+    check_row_counts,
     validate_table,
 )
 

@@ -28,7 +28,7 @@ from typing import Any
 
 import torch
 
-from copper_probe._atomic import atomic_path, atomic_write_text
+from copper_probe._atomic import atomic_path, atomic_write_text, new_folder
 from copper_probe.errors import UserInputError
 from copper_probe.io.torch_files import safe_torch_load
 from copper_probe.models.config import (
@@ -417,16 +417,25 @@ def _jsonable(name: str, value: Any) -> Any:
 def write_toolkit(out: str | Path, cfg: PolicyConfig, tensors: Mapping[str, torch.Tensor],
                   normalization: Mapping[str, Any] | None = None, released: Mapping[str, Any] | None = None,
                   ) -> Path:  # fmt: skip
-    """Write ``config.json`` + ``model.safetensors`` into folder ``out`` (each file atomically)."""
-    from safetensors.torch import save_file
+    """Write ``config.json`` + ``model.safetensors`` into folder ``out`` (each file atomically).
 
+    A folder this call creates is removed again when writing fails (a full disk).
+    """
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise UserInputError(f"output {out} exists and is not a folder; give a folder path for the checkpoint")
     check = key_diff(tensor_shapes(build_on_meta(cfg).state_dict()), tensor_shapes(tensors))
     if not check.ok:
         raise UserInputError(f"refusing to write a checkpoint that does not match its config: {check.summary()}")
-    out.mkdir(parents=True, exist_ok=True)
+    with new_folder(out):
+        _write_toolkit_files(out, cfg, tensors, normalization, released)
+    return out
+
+
+def _write_toolkit_files(out: Path, cfg: Any, tensors: Mapping[str, torch.Tensor],
+                         normalization: Any, released: Mapping[str, Any] | None) -> None:  # fmt: skip
+    from safetensors.torch import save_file
+
     meta = {
         "format": FORMAT_NAME,
         "format_version": FORMAT_VERSION,
@@ -440,7 +449,6 @@ def write_toolkit(out: str | Path, cfg: PolicyConfig, tensors: Mapping[str, torc
                   # One metadata key: safetensors writes several in no fixed order.
                   metadata={"copper_probe": _canonical_json({"format": FORMAT_NAME, "hash": meta["content_hash"]})})
     atomic_write_text(out / CONFIG_FILE, json.dumps(meta, indent=2, sort_keys=True) + "\n")
-    return out
 
 
 def write_released(path: str | Path, tensors: Mapping[str, torch.Tensor], model_config: Mapping[str, Any],

@@ -32,7 +32,13 @@ from typing import Any
 import numpy as np
 
 from copper_probe import __version__
-from copper_probe._atomic import atomic_path, atomic_write_text
+from copper_probe._atomic import (
+    atomic_path,
+    atomic_write_text,
+    check_writable_folder,
+    place_error,
+    place_failure,
+)
 from copper_probe.data.lerobot_write import write_dataset
 from copper_probe.data.sim.env import MASK_CLASSES, make_env
 from copper_probe.data.sim.expert import expert
@@ -223,6 +229,8 @@ def _check_output(out: Path, overwrite: bool) -> None:
                 f"output folder {out} is not a LeRobot dataset (no meta/info.json): --overwrite only replaces "
                 "a dataset; empty it yourself or choose another folder"
             )
+    # The dataset is staged beside OUT and renamed onto it: that folder must take new files.
+    check_writable_folder(out.parent if out.parent.exists() else out, "output folder")
 
 
 def _save_npz(path: Path, **arrays: np.ndarray) -> None:
@@ -307,6 +315,13 @@ def write_simulated_dataset(
         if out.exists():
             shutil.rmtree(out)
         root.rename(out)
+    except UserInputError:
+        raise
+    except Exception as exc:
+        reason = place_failure(exc, staging)
+        if reason is None:
+            raise
+        raise place_error(out, reason) from exc
     finally:
         shutil.rmtree(staging, ignore_errors=True)
     successes = sum(ep.success for ep in episodes)
