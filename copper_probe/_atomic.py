@@ -61,7 +61,7 @@ def place_error(target: Path, reason: str) -> UserInputError:
     )
 
 
-def _first_missing(folder: Path) -> Path | None:
+def first_missing(folder: Path) -> Path | None:
     """The outermost of ``folder`` and its ancestors that does not exist yet (None: it exists)."""
     missing: Path | None = None
     for p in (folder, *folder.parents):
@@ -81,7 +81,7 @@ def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
     :class:`UserInputError` naming the file.
     """
     target = Path(path)
-    created = _first_missing(target.parent)
+    created = first_missing(target.parent)
     try:
         target.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp_name = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
@@ -116,7 +116,7 @@ def new_folder(path: str | os.PathLike[str]) -> Iterator[Path]:
     An existing folder is used as it is and never removed.
     """
     target = Path(path)
-    first_missing = _first_missing(target)
+    created = first_missing(target)
     try:
         target.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
@@ -127,8 +127,8 @@ def new_folder(path: str | os.PathLike[str]) -> Iterator[Path]:
     try:
         yield target
     except BaseException:
-        if first_missing is not None:
-            shutil.rmtree(first_missing, ignore_errors=True)
+        if created is not None:
+            shutil.rmtree(created, ignore_errors=True)
         raise
 
 

@@ -14,11 +14,13 @@ while the next is computed; the order of batches is fixed by the plan.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import logging
 import os
 import queue
+import shutil
 import sys
 import threading
 import time
@@ -33,7 +35,7 @@ import torch
 from safetensors import SafetensorError, safe_open
 
 from copper_probe import __version__
-from copper_probe._atomic import atomic_write_text
+from copper_probe._atomic import atomic_write_text, first_missing
 from copper_probe._device import busy_note
 from copper_probe.data.perturbations import apply_to_views
 from copper_probe.errors import UserInputError
@@ -413,6 +415,22 @@ def _check_plan_file(root: Path, job: ExtractionJob, overwrite: bool) -> None:
     atomic_write_text(path, json.dumps(want, indent=2, sort_keys=True) + "\n")
 
 
+def _remove_unfinished(root: Path, created: Path | None, keep_plan: bool) -> None:
+    """After a failure with no finished shard, leave the output place as it was: nothing to resume from."""
+    shards = root / "shards"
+    if any(shards.glob("shard-*.safetensors")) or (root / MANIFEST).exists():
+        return  # finished shards stay: the same command resumes from them
+    if created is not None:
+        shutil.rmtree(created, ignore_errors=True)
+        return
+    if not keep_plan:
+        (root / PLAN_FILE).unlink(missing_ok=True)
+    for tmp in shards.glob(".*.tmp"):
+        tmp.unlink(missing_ok=True)
+    with contextlib.suppress(OSError):
+        shards.rmdir()
+
+
 def run_extraction(out: str | os.PathLike[str], job: ExtractionJob, encoder: BatchEncoder, *,
                    overwrite: bool = False, ranks: Ranks | None = None,
                    on_shard: Callable[[int], None] | None = None) -> dict[str, Any]:  # fmt: skip
@@ -439,81 +457,88 @@ def run_extraction(out: str | os.PathLike[str], job: ExtractionJob, encoder: Bat
         return {"rows": 0, "reused": True, "shards_written": 0}
     if root.exists() and not root.is_dir():
         raise UserInputError(f"--out {root} is a file; give a directory for the export")
+    created = first_missing(root)
+    had_plan = (root / PLAN_FILE).exists() and not overwrite
     try:
-        writer = ExportWriter(root, overwrite=overwrite)
-        if ranks.rank == 0:
-            _check_plan_file(root, job, overwrite)
-    except OSError as exc:
-        raise UserInputError(f"cannot write the export to {root}: {exc.strerror}; choose a writable --out") from exc
-    if ranks.rank == 0:
-        for path in sorted((root / "shards").glob("shard-*.safetensors")):
-            _check_finished_shard(path)
-        # Only rank 0 cleans up temporaries: another rank's cleanup could remove a file being written.
-        for i, entry in writer.completed_shards().items():
-            planned = sorted(p.episode_id for p in job.groups[i]) if i < len(job.groups) else None
-            if entry["episodes"] != planned:
-                raise UserInputError(
-                    f"{writer.shard_path(i)} holds episodes {entry['episodes']}, the plan puts {planned} there; "
-                    "the export was made with other settings: pass --overwrite"
-                )
-    _barrier(ranks)
-    if ranks.rank != 0:
-        _check_plan_file(root, job, overwrite=False)
-    done = {int(p.stem.split("-")[1]) for p in (root / "shards").glob("shard-*.safetensors")}
-    todo = [i for i in range(len(job.groups)) if ranks.owns(i) and i not in done]
-    n_items = len(job.perturbations)
-    total = sum(len(p.frames) + len(p.sampled) * n_items for i in todo for p in job.groups[i])
-    times = ShardTimes()
-    start = time.perf_counter()
-    bar = tqdm(total=total, unit="frame", desc=(f"extract (rank {ranks.rank})" if ranks.world > 1 else "extract") + busy_note(),
-               disable=None, file=sys.stderr, smoothing=0.1)  # fmt: skip
-    def write(i: int, arrays: dict[str, np.ndarray], meta: dict[str, str]) -> None:
-        t0 = time.perf_counter()
         try:
-            save_safetensors(arrays, writer.shard_path(i), meta)
+            writer = ExportWriter(root, overwrite=overwrite)
+            if ranks.rank == 0:
+                _check_plan_file(root, job, overwrite)
         except OSError as exc:
-            raise UserInputError(
-                f"cannot write shard {writer.shard_path(i)}: {exc.strerror}; free space or choose another --out "
-                "(finished shards are kept: rerun the same command to resume)"
-            ) from exc
-        times.write += time.perf_counter() - t0
+            raise UserInputError(f"cannot write the export to {root}: {exc.strerror}; choose a writable --out") from exc
+        if ranks.rank == 0:
+            for path in sorted((root / "shards").glob("shard-*.safetensors")):
+                _check_finished_shard(path)
+            # Only rank 0 cleans up temporaries: another rank's cleanup could remove a file being written.
+            for i, entry in writer.completed_shards().items():
+                planned = sorted(p.episode_id for p in job.groups[i]) if i < len(job.groups) else None
+                if entry["episodes"] != planned:
+                    raise UserInputError(
+                        f"{writer.shard_path(i)} holds episodes {entry['episodes']}, the plan puts {planned} there; "
+                        "the export was made with other settings: pass --overwrite"
+                    )
+        _barrier(ranks)
+        if ranks.rank != 0:
+            _check_plan_file(root, job, overwrite=False)
+        done = {int(p.stem.split("-")[1]) for p in (root / "shards").glob("shard-*.safetensors")}
+        todo = [i for i in range(len(job.groups)) if ranks.owns(i) and i not in done]
+        n_items = len(job.perturbations)
+        total = sum(len(p.frames) + len(p.sampled) * n_items for i in todo for p in job.groups[i])
+        times = ShardTimes()
+        start = time.perf_counter()
+        bar = tqdm(total=total, unit="frame", desc=(f"extract (rank {ranks.rank})" if ranks.world > 1 else "extract") + busy_note(),
+                   disable=None, file=sys.stderr, smoothing=0.1)  # fmt: skip
+        def write(i: int, arrays: dict[str, np.ndarray], meta: dict[str, str]) -> None:
+            t0 = time.perf_counter()
+            try:
+                save_safetensors(arrays, writer.shard_path(i), meta)
+            except OSError as exc:
+                raise UserInputError(
+                    f"cannot write shard {writer.shard_path(i)}: {exc.strerror}; free space or choose another --out "
+                    "(finished shards are kept: rerun the same command to resume)"
+                ) from exc
+            times.write += time.perf_counter() - t0
 
-    # Shard i is written on a second thread while shard i + 1 is computed; at most one
-    # write is in flight, and its errors surface before the next one starts.
-    pending: tuple[int, Future[None]] | None = None
-    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="shard-writer") as pool:
-        try:
-            for i in todo:
-                arrays, meta = compute_shard(job, encoder, job.groups[i], times, bar.update)
+        # Shard i is written on a second thread while shard i + 1 is computed; at most one
+        # write is in flight, and its errors surface before the next one starts.
+        pending: tuple[int, Future[None]] | None = None
+        with ThreadPoolExecutor(max_workers=1, thread_name_prefix="shard-writer") as pool:
+            try:
+                for i in todo:
+                    arrays, meta = compute_shard(job, encoder, job.groups[i], times, bar.update)
+                    if pending is not None:
+                        pending[1].result()
+                        if on_shard is not None:
+                            on_shard(pending[0])
+                    pending = (i, pool.submit(write, i, arrays, meta))
                 if pending is not None:
                     pending[1].result()
                     if on_shard is not None:
                         on_shard(pending[0])
-                pending = (i, pool.submit(write, i, arrays, meta))
-            if pending is not None:
-                pending[1].result()
-                if on_shard is not None:
-                    on_shard(pending[0])
-        finally:
-            bar.close()
-    elapsed = time.perf_counter() - start
-    _barrier(ranks)
-    if ranks.rank == 0:
-        done = writer.completed_shards()
-        missing = [i for i in range(len(job.groups)) if i not in done]
-        if missing:
-            raise UserInputError(f"{root}: shards {missing[:5]} are missing after the run; rerun the command to resume")
-        entries = [done[i] for i in range(len(job.groups))]
-        first = _first_shard_shapes(writer.shard_path(0))
-        try:
-            writer.finalize(entries, variant=job.variant, perturbation_names=job.perturbations, reps=first,
-                            provenance={**job.provenance, "toolkit": {"name": "copper-probe", "version": __version__}})  # fmt: skip
-        except OSError as exc:
-            raise UserInputError(f"cannot write {root / MANIFEST}: {exc.strerror}; free space and rerun") from exc
-        for entry in entries:
-            if file_sha256(root / entry["file"]) != entry["sha256"]:
-                raise UserInputError(f"{root}: shard {entry['file']} changed while the manifest was written; rerun")
-    _barrier(ranks)
+            finally:
+                bar.close()
+        elapsed = time.perf_counter() - start
+        _barrier(ranks)
+        if ranks.rank == 0:
+            done = writer.completed_shards()
+            missing = [i for i in range(len(job.groups)) if i not in done]
+            if missing:
+                raise UserInputError(f"{root}: shards {missing[:5]} are missing after the run; rerun the command to resume")
+            entries = [done[i] for i in range(len(job.groups))]
+            first = _first_shard_shapes(writer.shard_path(0))
+            try:
+                writer.finalize(entries, variant=job.variant, perturbation_names=job.perturbations, reps=first,
+                                provenance={**job.provenance, "toolkit": {"name": "copper-probe", "version": __version__}})  # fmt: skip
+            except OSError as exc:
+                raise UserInputError(f"cannot write {root / MANIFEST}: {exc.strerror}; free space and rerun") from exc
+            for entry in entries:
+                if file_sha256(root / entry["file"]) != entry["sha256"]:
+                    raise UserInputError(f"{root}: shard {entry['file']} changed while the manifest was written; rerun")
+        _barrier(ranks)
+    except BaseException:
+        if ranks.world == 1:
+            _remove_unfinished(root, created, keep_plan=had_plan)
+        raise
     summary = {
         "rows": times.rows,
         "seconds": round(elapsed, 3),

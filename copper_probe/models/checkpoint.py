@@ -311,6 +311,18 @@ def check_keys(raw: RawCheckpoint, cfg: PolicyConfig) -> None:
         )
 
 
+def check_finite_weights(path: str | Path, tensors: Mapping[str, torch.Tensor]) -> None:
+    """Every floating weight is finite: a NaN or inf weight is damage, refused before any output is planned."""
+    for key in sorted(tensors):
+        t = tensors[key]
+        if t.is_floating_point() and t.numel() and not bool(torch.isfinite(t).all()):
+            bad = int((~torch.isfinite(t)).sum())
+            raise UserInputError(
+                f"{path}: weight {key!r} holds {bad} NaN or inf value{'s' if bad > 1 else ''} of {t.numel()}; "
+                "the checkpoint is damaged (or diverged in training): use an earlier or intact copy"
+            )
+
+
 # ---- loading ----------------------------------------------------------------------------
 @dataclass
 class LoadedPolicy:
@@ -368,6 +380,7 @@ def load_policy(path: str | Path, task: str = "extract", preset: str | None = No
         raise UserInputError(f"{path}: variant {cfg.variant!r} has nothing to extract")
     policy = build_on_meta(cfg, wanted)
     state = {k: v for k, v in raw.tensors.items() if part_of(k) in wanted}
+    check_finite_weights(path, state)
     policy.load_state_dict(state, strict=True, assign=True)
     if dtype is not None:
         policy = policy.to(dtype)
