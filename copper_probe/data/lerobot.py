@@ -26,6 +26,7 @@ import json
 import logging
 import math
 import string
+from collections.abc import Mapping
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
@@ -189,6 +190,100 @@ def read_parquet(path: Path, columns: list[str] | None = None) -> Any:
         ) from None
 
 
+# Limits on what info.json may declare: far above any robot dataset, far below what would exhaust memory.
+MAX_FEATURE_DIM = 1 << 16
+MAX_FEATURE_ELEMENTS = 1 << 26
+_SPECIAL_DTYPES = ("video", "image", "string")
+
+
+def _known_dtype(dtype: Any) -> bool:
+    """A LeRobot feature dtype: video, image, string, or a numpy dtype name (float32, int64, bool, ...)."""
+    if not isinstance(dtype, str):
+        return False
+    if dtype in _SPECIAL_DTYPES:
+        return True
+    try:
+        return np.dtype(dtype).kind in "biuf" and dtype.isidentifier()
+    except TypeError:
+        return False
+
+
+def _video_codecs() -> frozenset[str]:
+    import av
+
+    return frozenset(av.codecs_available)
+
+
+def check_features(features: Mapping[str, Any], where: Path, fps: float | None = None) -> None:
+    """info.json's ``features``: each an object with a known dtype and a bounded shape; video codecs known."""
+    if not features:
+        raise UserInputError(f"{where}: 'features' is empty; a LeRobot dataset declares its columns there")
+    for key, feature in features.items():
+        if not isinstance(feature, dict):
+            raise UserInputError(
+                f"{where}: feature {key!r} must be an object with dtype and shape, got {type(feature).__name__}; "
+                "the metadata is damaged"
+            )
+        dtype, shape = feature.get("dtype"), feature.get("shape")
+        if not _known_dtype(dtype):
+            raise UserInputError(
+                f"{where}: feature {key!r} has dtype {str(dtype)[:40]!r}; expected video, image, string or a numeric "
+                "type name such as float32 or int64"
+            )
+        ok = isinstance(shape, list) and all(isinstance(s, int) and not isinstance(s, bool) and 1 <= s <= MAX_FEATURE_DIM
+                                             for s in shape)  # fmt: skip
+        if not ok or math.prod(shape) > MAX_FEATURE_ELEMENTS:
+            raise UserInputError(
+                f"{where}: feature {key!r} has shape {str(shape)[:60]}; expected a list of integers from 1 to "
+                f"{MAX_FEATURE_DIM} with at most {MAX_FEATURE_ELEMENTS} elements in all"
+            )
+        names = feature.get("names")
+        if names is not None and not isinstance(names, (list, dict)):
+            raise UserInputError(f"{where}: feature {key!r} has names {names!r}; expected a list, an object or null")
+        if dtype in ("video", "image") and isinstance(names, list) and not all(isinstance(n, str) for n in names):
+            raise UserInputError(f"{where}: camera {key!r} has names {names!r}; expected strings such as 'height'")
+        info = feature.get("info", feature.get("video_info"))
+        if info is not None and not isinstance(info, dict):
+            raise UserInputError(f"{where}: feature {key!r} has info {info!r}; expected an object or null")
+        codec = (info or {}).get("video.codec")
+        video_fps = (info or {}).get("video.fps")
+        if dtype == "video" and video_fps is not None and fps is not None:
+            if isinstance(video_fps, bool) or not isinstance(video_fps, (int, float)) or abs(video_fps - fps) > 1e-6 * fps:
+                raise UserInputError(
+                    f"{where}: camera {key!r} declares video.fps {video_fps!r} but the dataset's fps is {fps:g}; "
+                    "the metadata contradicts itself: fix it or copy the dataset again"
+                )
+        if dtype == "video" and codec is not None:
+            if not isinstance(codec, str) or codec not in _video_codecs():
+                raise UserInputError(
+                    f"{where}: camera {key!r} declares video codec {codec!r}, which no installed decoder knows "
+                    "(LeRobot writes av1, h264 or hevc); fix the metadata or install an FFmpeg that decodes it"
+                )
+
+
+def _task_list(value: Any, where: Path, episode: int) -> tuple[str, ...]:
+    """An episode's ``tasks``: a list of task strings (a bare string would read as its characters)."""
+    if isinstance(value, np.ndarray):
+        value = value.tolist()
+    if not isinstance(value, (list, tuple)) or not all(isinstance(t, str) for t in value):
+        raise UserInputError(
+            f"{where}: episode {episode} has tasks {str(value)[:60]!r}; expected a list of task strings, "
+            "e.g. [\"lift the cube\"]; the metadata is damaged"
+        )
+    return tuple(value)
+
+
+def _is_numeric(arrow_type: Any) -> bool:
+    """Whether a pyarrow type is numbers (or fixed lists of numbers, to any depth)."""
+    import pyarrow as pa
+
+    while pa.types.is_list(arrow_type) or pa.types.is_large_list(arrow_type) or pa.types.is_fixed_size_list(arrow_type):
+        arrow_type = arrow_type.value_type
+    if isinstance(arrow_type, pa.ExtensionType):
+        arrow_type = arrow_type.storage_type
+    return bool(pa.types.is_integer(arrow_type) or pa.types.is_floating(arrow_type) or pa.types.is_boolean(arrow_type))
+
+
 def _column_to_numpy(column: Any, where: str) -> np.ndarray:
     """A numeric pyarrow column (scalars or fixed-length, possibly nested, lists) as an array.
 
@@ -216,6 +311,11 @@ def _column_to_numpy(column: Any, where: str) -> np.ndarray:
             )
         shape.append(width)
         array = array.flatten()
+    if not _is_numeric(array.type):
+        raise UserInputError(
+            f"{where} holds {array.type} values, not numbers; only numeric columns are read as arrays "
+            "(cameras are read with frames(), and must be declared as image or video in info.json)"
+        )
     values = array.to_numpy(zero_copy_only=False)
     return values.reshape(shape)  # (rows, *feature_shape)
 
@@ -234,6 +334,8 @@ class LeRobotDataset:
             )
         self.version: str = version
         try:
+            if isinstance(self.info.get("fps"), bool):
+                raise TypeError(f"fps is {self.info['fps']!r}")
             fps = float(self.info["fps"])
             # LeRobot stores an integer fps; keep it an int so JSON summaries match info.json.
             self.fps: float | int = int(fps) if fps.is_integer() else fps
@@ -244,6 +346,7 @@ class LeRobotDataset:
             ) from None
         if not self.fps > 0:
             raise UserInputError(f"{root / 'meta' / 'info.json'}: expected fps > 0, found {self.fps}; fix the metadata")
+        check_features(self.features, root / "meta" / "info.json", self.fps)
         self.cameras: dict[str, CameraInfo] = self._cameras()
         try:
             if self.version == "v2.1":
@@ -342,7 +445,7 @@ class LeRobotDataset:
         episodes, files = [], {}
         for row in _read_jsonl(meta / "episodes.jsonl"):
             index = int(row["episode_index"])
-            texts = tuple(str(t) for t in row.get("tasks", []))
+            texts = _task_list(row.get("tasks", []), meta / "episodes.jsonl", index)
             missing = [t for t in texts if t not in by_text]
             if missing:
                 raise UserInputError(
@@ -404,7 +507,7 @@ class LeRobotDataset:
         episodes, files = [], {}
         for row in range(table.num_rows):
             index = int(columns["episode_index"][row])
-            texts = tuple(str(t) for t in columns["tasks"][row])
+            texts = _task_list(columns["tasks"][row], meta / "episodes", index)
             missing = [t for t in texts if t not in by_text]
             if missing:
                 raise UserInputError(
@@ -487,7 +590,7 @@ class LeRobotDataset:
         """
         rows = self._episode_rows(episode)
         if columns is None:
-            columns = [c for c in rows.column_names if c not in self.cameras]
+            columns = [c for c in rows.column_names if c not in self.cameras and _is_numeric(rows.schema.field(c).type)]
         missing = [c for c in columns if c not in rows.column_names]
         if missing:
             raise UserInputError(
@@ -498,7 +601,26 @@ class LeRobotDataset:
         if images:
             raise UserInputError(f"column {images[0]!r} is a camera; read it with frames(), not table()")
         path = self._files[int(episode)].data
-        return {c: _column_to_numpy(rows.column(c), f"{path} column {c}") for c in columns}
+        out = {c: _column_to_numpy(rows.column(c), f"{path} column {c}") for c in columns}
+        for c, values in out.items():
+            declared = tuple(self.features[c]["shape"]) if c in self.features else None
+            held = tuple(values.shape[1:])
+            # A scalar column is declared [1] by LeRobot; its values come back as [T].
+            if declared is not None and held != declared and not (declared == (1,) and held == ()):
+                raise UserInputError(
+                    f"{path} column {c}: info.json declares shape {list(declared)}, the data holds "
+                    f"{list(values.shape[1:]) or [1]} per frame; the metadata does not describe this data, fix it or "
+                    "copy the dataset again"
+                )
+        if "task_index" in out:
+            info = self.episode(episode)
+            unknown = sorted({int(t) for t in out["task_index"].reshape(-1).tolist()} - set(self.tasks))
+            if unknown:
+                raise UserInputError(
+                    f"{path}: episode {info.episode_index} has frames of task_index {unknown[0]}, which names no task "
+                    f"(tasks: {', '.join(str(i) for i in sorted(self.tasks))}); the dataset is damaged, copy it again"
+                )
+        return out
 
     def action_chunk(self, episode: int, t: int, horizon: int) -> np.ndarray:
         """The actions a_{t:t+horizon} of one episode, shape [horizon, A]."""
@@ -609,6 +731,12 @@ def _decode_video_frames(span: _VideoSpan, ids: list[int], fps: float, cam: Came
             if not container.streams.video:
                 raise UserInputError(f"{span.path} holds no video stream; the file is damaged, copy the dataset again")
             stream = container.streams.video[0]
+            rate = float(stream.average_rate) if stream.average_rate else None
+            if rate is not None and abs(rate - fps) > 0.01 * fps:
+                raise UserInputError(
+                    f"{span.path} runs at {rate:g} frames/s, info.json says fps {fps:g}; frames would be read at the "
+                    "wrong times: fix fps in info.json or re-encode the video"
+                )
             time_base = float(stream.time_base)
             frames: Any = None  # the running decoder; continued while the next wanted frame is near
             position = -math.inf  # time of the last decoded frame

@@ -42,7 +42,7 @@ from copper_probe.io.features import (
     table_to_arrays,
 )
 from copper_probe.io.safetensors_io import save_safetensors
-from copper_probe.io.table import RepresentationTable
+from copper_probe.io.table import REP_NAMES, RepresentationTable
 
 EXPORT_FORMAT = "copper-probe-export"
 EXPORT_FORMAT_VERSION = 1
@@ -257,6 +257,41 @@ def shard_path(root: str | os.PathLike[str], entry: dict[str, Any]) -> Path:
     return root / name
 
 
+def check_shard_entry(root: Path, entry: Mapping[str, Any], arrays: Mapping[str, np.ndarray],
+                      meta: Mapping[str, str], manifest: Mapping[str, Any]) -> None:  # fmt: skip
+    """What the manifest says of a shard (rows, perturbed rows, episodes, representation shapes,
+    perturbation names) must be what the shard holds; a disagreement is an altered manifest."""
+    name = entry["file"]
+
+    def refuse(what: str, said: Any, held: Any) -> None:
+        raise UserInputError(
+            f"{root}: {MANIFEST} says shard {name} has {what} {said!r}, the shard holds {held!r}; the manifest "
+            "was altered or belongs to another export: rerun the extraction"
+        )
+
+    if "episode" not in arrays:
+        raise UserInputError(f"{root}: shard {name} has no 'episode' array; it is not a shard of an export")
+    rows = int(arrays["episode"].shape[0]) if arrays["episode"].ndim else 0
+    if "rows" in entry and entry["rows"] != rows:
+        refuse("rows", entry["rows"], rows)
+    p_rows = int(arrays["perturbed.row"].shape[0]) if "perturbed.row" in arrays else 0
+    if "perturbed_rows" in entry and entry["perturbed_rows"] != p_rows:
+        refuse("perturbed_rows", entry["perturbed_rows"], p_rows)
+    episodes = sorted({int(e) for e in np.asarray(arrays["episode"]).reshape(-1).tolist()})
+    if "episodes" in entry and entry["episodes"] != episodes:
+        refuse("episodes", entry["episodes"], episodes)
+    reps = manifest.get("reps")
+    if reps is not None:
+        held = {k: list(arrays[k].shape[1:]) for k in REP_NAMES if k in arrays}
+        if not isinstance(reps, dict) or {k: v for k, v in reps.items()} != held:
+            refuse("representations", reps, held)
+    names = manifest.get("perturbation_names")
+    if names is not None and "perturbed.names" in meta:
+        held_names = [s for s in meta["perturbed.names"].split(",") if s]
+        if list(names) != held_names:
+            refuse("perturbation names", names, held_names)
+
+
 def export_sha256(root: str | os.PathLike[str]) -> str:
     """Content hash of an export: the SHA-256 of its manifest (which holds every shard's hash)."""
     return hashlib.sha256((Path(root) / MANIFEST).read_bytes()).hexdigest()
@@ -287,6 +322,7 @@ def load_export(root: str | os.PathLike[str], *, verify: bool = True) -> Represe
                 "truncated); rerun the extraction"
             )
         arrays, meta = _read_safetensors(path)
+        check_shard_entry(root, entry, arrays, meta, manifest)
         if "perturbed.names" in meta:
             if names is not None and meta["perturbed.names"] != names:
                 raise UserInputError(
@@ -297,6 +333,13 @@ def load_export(root: str | os.PathLike[str], *, verify: bool = True) -> Represe
         parts.append(arrays)
     if not parts:
         raise UserInputError(f"{root}: the export lists no shards; rerun the extraction")
+    for key, field in (("rows", "episode"), ("perturbed_rows", "perturbed.row")):
+        total = sum(int(a[field].shape[0]) if field in a else 0 for a in parts)
+        if key in manifest and manifest[key] != total:
+            raise UserInputError(
+                f"{root}: {MANIFEST} says {key} = {manifest[key]!r}, its shards hold {total}; the manifest was "
+                "altered: rerun the extraction"
+            )
     keys = set(parts[0])
     for i, arrays in enumerate(parts[1:], start=1):
         if set(arrays) != keys:
