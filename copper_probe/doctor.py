@@ -51,7 +51,7 @@ from copper_probe.diagnostics import DIAGNOSTICS, unmet_needs
 from copper_probe.errors import UserInputError
 from copper_probe.extractors.cache import cache_root, cached_checkpoint_hash
 from copper_probe.extractors.copper import check_sizes, map_views
-from copper_probe.io.export import MANIFEST, read_manifest
+from copper_probe.io.export import check_export_structure, read_manifest
 from copper_probe.models.checkpoint import check_keys as strict_keys
 from copper_probe.models.checkpoint import read_checkpoint, resolve_config
 from copper_probe.models.pretrained import (
@@ -234,13 +234,9 @@ def check_export(export: str | os.PathLike[str], checkpoint: str | os.PathLike[s
 
     root = Path(export)
     try:
-        manifest = read_manifest(root)
+        manifest = check_export_structure(root)
     except _CAUGHT as exc:
         return Check("export", "error", _first_line(exc))
-    missing = [e["file"] for e in manifest.get("shards", []) if not (root / e["file"]).is_file()]
-    if missing:
-        return Check("export", "error", f"{root}: shard {missing[0]} listed in {MANIFEST} is missing; "
-                                        "rerun the extraction with the same arguments")  # fmt: skip
     made_by = ((manifest.get("provenance") or {}).get("checkpoint") or {}).get("content_hash")
     rows = f"{manifest.get('rows', 0)} rows, variant {manifest.get('variant')}"
     if checkpoint is None or not opened:

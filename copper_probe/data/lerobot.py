@@ -368,6 +368,28 @@ class LeRobotDataset:
         self.episodes: list[EpisodeInfo] = sorted(episodes, key=lambda e: e.episode_index)
         self._by_index = {e.episode_index: e for e in self.episodes}
         self._tables: dict[Path, Any] = {}
+        if self.episodes:
+            self._check_columns(self._files[self.episodes[0].episode_index].data)
+
+    def _check_columns(self, path: Path) -> None:
+        """A data file's columns are the features info.json declares (videos aside): read from its footer only."""
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        if not path.is_file():
+            return  # reading the episode names the missing file
+        try:
+            names = pq.read_schema(path).names
+        except (pa.ArrowException, OSError) as exc:
+            raise UserInputError(f"cannot read parquet {path} ({exc}); the file is damaged, copy the dataset again") from None
+        undeclared = [c for c in names if c not in self.features and not c.startswith("__")]
+        absent = [k for k, f in self.features.items() if f.get("dtype") != "video" and k not in names]
+        if undeclared or absent:
+            what = (f"has column {undeclared[0]!r}, which info.json's features do not declare" if undeclared
+                    else f"lacks the column of feature {absent[0]!r}, which info.json declares")  # fmt: skip
+            raise UserInputError(
+                f"{path} {what}; the metadata does not describe this data: fix it or copy the dataset again"
+            )
 
     def __repr__(self) -> str:
         return (
@@ -558,6 +580,7 @@ class LeRobotDataset:
         info = self.episode(episode)
         path = self._files[info.episode_index].data
         if path not in self._tables:
+            self._check_columns(path)
             self._tables = {path: read_parquet(path)}  # one file at a time bounds memory for big datasets
         table = self._tables[path]
         if "episode_index" not in table.column_names:

@@ -230,7 +230,68 @@ def read_manifest(root: str | os.PathLike[str]) -> dict[str, Any]:
         raise UserInputError(f"{path}: 'perturbation_names' must be a list of strings, got {_kind(names)}")
     if not isinstance(manifest.get("provenance", {}), dict):
         raise UserInputError(f"{path}: 'provenance' must be an object, got {_kind(manifest.get('provenance'))}")
+    _check_schema(path, "provenance", manifest.get("provenance", {}), PROVENANCE_SCHEMA)
     return manifest
+
+
+_NUMBER = (int, float)
+# The parts of an export's provenance the toolkit reads, with their JSON types; a part may be
+# absent or null, and anything else it holds is kept as given. (dict, {...}): an object of these
+# fields; [X]: a list of X; a tuple of types: the leaf's types.
+PROVENANCE_SCHEMA: dict[str, Any] = {
+    "checkpoint": (dict, {"path": (str,), "content_hash": (str,), "preset": (str,), "variant": (str,),
+                          "untrained": (bool,), "init_seed": (int,), "format": (str,)}),
+    "dataset": [(dict, {"path": (str,), "info_sha256": (str,), "files_sha256": (str,), "fps": _NUMBER,
+                        "episodes_total": (int,), "selection": (dict, {})})],
+    "extraction": (dict, {"checkpoint": (dict, {}), "datasets": [(dict, {})], "sampling": (dict, {}),
+                          "horizon": (int,), "perturbations": (dict, {}), "reps": [(str,)], "world_encoder": (dict, {}),
+                          "text": (dict, {}), "dtype": (str,), "device": (str,), "resize": (str,), "cameras": [(list,)],
+                          "variant": (str,), "fingerprint": (str,)}),
+    "layout": (dict, {"views": [(dict, {"key": (str,), "height": (int,), "width": (int,), "grid": [(int,)],
+                                        "origin": [(int,)], "patch_offset": (int,)})],
+                      "camera_keys": [(str,)], "world_patch_size": (int,), "dino_patch_size": (int,),
+                      "dino_image_sizes": [(list,)], "dino_grids": [(list,)], "canvas": [(int,)], "view_layout": (str,),
+                      "K": (int,), "N": (int,), "v_tokens": (int,), "resize": (str,), "extras": (dict, {})}),
+    "episodes": [(dict, {"id": (int,), "dataset": (int,), "episode": (int,), "task": (int,), "instruction": (str,),
+                         "length": (int,), "frames": (int,), "sampled": [(int,)]})],
+    "readings": (dict, {}),
+    "toolkit": (dict, {"name": (str,), "version": (str,)}),
+}  # fmt: skip
+
+
+def _type_name(spec: Any) -> str:
+    if isinstance(spec, list):
+        return "a list"
+    if isinstance(spec, tuple) and spec and spec[0] is dict:
+        return "an object"
+    return " or ".join("a number" if t in _NUMBER else {str: "a string", bool: "true/false", list: "a list",
+                                                        dict: "an object"}.get(t, t.__name__) for t in spec)  # fmt: skip
+
+
+def _check_schema(path: Path, where: str, value: Any, spec: Any) -> None:
+    """``value`` against a PROVENANCE_SCHEMA entry; null stands for absent."""
+    if value is None:
+        return
+    if isinstance(spec, dict):
+        spec = (dict, spec)
+    if isinstance(spec, list):
+        ok = isinstance(value, list)
+    elif spec[0] is dict and len(spec) == 2 and isinstance(spec[1], dict):
+        ok = isinstance(value, dict)
+    else:
+        ok = isinstance(value, spec) and not (isinstance(value, bool) and bool not in spec)
+    if not ok:
+        raise UserInputError(
+            f"{path}: {where} must be {_type_name(spec)}, got {_kind(value)}; the manifest was altered: rerun the "
+            "extraction"
+        )
+    if isinstance(spec, list):
+        for i, item in enumerate(value):
+            _check_schema(path, f"{where}[{i}]", item, spec[0])
+    elif spec[0] is dict and len(spec) == 2 and isinstance(spec[1], dict):
+        for key, sub in spec[1].items():
+            if key in value:
+                _check_schema(path, f"{where}.{key}", value[key], sub)
 
 
 _HEX64 = re.compile(r"[0-9a-f]{64}")
@@ -292,6 +353,57 @@ def check_shard_entry(root: Path, entry: Mapping[str, Any], arrays: Mapping[str,
             refuse("perturbation names", names, held_names)
 
 
+def _check_totals(root: Path, manifest: Mapping[str, Any], parts: Sequence[Mapping[str, Any]]) -> None:
+    for key, field in (("rows", "episode"), ("perturbed_rows", "perturbed.row")):
+        total = sum(int(a[field].shape[0]) if field in a else 0 for a in parts)
+        if key in manifest and manifest[key] != total:
+            raise UserInputError(
+                f"{root}: {MANIFEST} says {key} = {manifest[key]!r}, its shards hold {total}; the manifest was "
+                "altered: rerun the extraction"
+            )
+
+
+class _Header:
+    """A tensor's shape, from a safetensors header, without its data."""
+
+    def __init__(self, shape: Sequence[int]) -> None:
+        self.shape = tuple(shape)
+        self.ndim = len(self.shape)
+
+
+def check_export_structure(root: str | os.PathLike[str]) -> dict[str, Any]:
+    """The manifest, checked against its shards' headers and episode ids only (no representation is read).
+
+    What :func:`load_export` checks of the structure, at the cost of reading headers: for
+    ``doctor`` and other quick looks. Hashes are not checked (that needs every byte).
+    """
+    from safetensors import SafetensorError, safe_open
+
+    root = Path(root)
+    manifest = read_manifest(root)
+    parts = []
+    for entry in manifest["shards"]:
+        path = shard_path(root, entry)
+        if not path.is_file():
+            raise UserInputError(f"{root}: shard {entry['file']} listed in {MANIFEST} is missing; rerun the extraction")
+        try:
+            with safe_open(str(path), framework="np") as fh:
+                meta = dict(fh.metadata() or {})
+                arrays: dict[str, Any] = {k: _Header(fh.get_slice(k).get_shape()) for k in fh.keys()}  # noqa: SIM118
+                if "episode" in arrays and arrays["episode"].ndim == 1 and arrays["episode"].shape[0] <= 1 << 24:
+                    arrays["episode"] = fh.get_tensor("episode")
+                elif "episode" in arrays:
+                    raise UserInputError(f"{root}: shard {entry['file']} has an 'episode' array of shape "
+                                         f"{list(arrays['episode'].shape)}; expected one id per row: rerun the extraction")  # fmt: skip
+        except (SafetensorError, OSError, ValueError) as exc:
+            raise UserInputError(f"{root}: shard {entry['file']} is not a readable safetensors file ({exc}); "
+                                 "rerun the extraction") from None  # fmt: skip
+        check_shard_entry(root, entry, arrays, meta, manifest)
+        parts.append(arrays)
+    _check_totals(root, manifest, parts)
+    return manifest
+
+
 def export_sha256(root: str | os.PathLike[str]) -> str:
     """Content hash of an export: the SHA-256 of its manifest (which holds every shard's hash)."""
     return hashlib.sha256((Path(root) / MANIFEST).read_bytes()).hexdigest()
@@ -333,13 +445,7 @@ def load_export(root: str | os.PathLike[str], *, verify: bool = True) -> Represe
         parts.append(arrays)
     if not parts:
         raise UserInputError(f"{root}: the export lists no shards; rerun the extraction")
-    for key, field in (("rows", "episode"), ("perturbed_rows", "perturbed.row")):
-        total = sum(int(a[field].shape[0]) if field in a else 0 for a in parts)
-        if key in manifest and manifest[key] != total:
-            raise UserInputError(
-                f"{root}: {MANIFEST} says {key} = {manifest[key]!r}, its shards hold {total}; the manifest was "
-                "altered: rerun the extraction"
-            )
+    _check_totals(root, manifest, parts)
     keys = set(parts[0])
     for i, arrays in enumerate(parts[1:], start=1):
         if set(arrays) != keys:

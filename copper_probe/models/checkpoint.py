@@ -166,6 +166,8 @@ def read_toolkit(folder: str | Path) -> RawCheckpoint:
         meta = json.loads(cfg_path.read_text(encoding="utf-8"))
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise UserInputError(f"{cfg_path} is not valid JSON ({exc}); rewrite it with `copper-probe convert`") from None
+    except RecursionError:
+        raise UserInputError(f"{cfg_path} nests JSON too deeply to be a checkpoint config") from None
     if not isinstance(meta, dict) or meta.get("format") != FORMAT_NAME:
         raise UserInputError(f"{cfg_path} has format {meta.get('format') if isinstance(meta, dict) else None!r}; "
                              f"expected {FORMAT_NAME!r}")  # fmt: skip
@@ -180,6 +182,16 @@ def read_toolkit(folder: str | Path) -> RawCheckpoint:
     except (SafetensorError, OSError) as exc:
         raise UserInputError(f"{w_path} is not a readable safetensors file ({exc}); it may be truncated") from None
     released = meta.get("released") or {}
+    kinds = {"released": (released, dict), "released.model_config": (released.get("model_config") or {}, dict),
+             "released.config_overrides": (released.get("config_overrides") or {}, dict),
+             "released.dit_aliases": (released.get("dit_aliases", False), bool)} if isinstance(released, dict) else {
+             "released": (released, dict)}  # fmt: skip
+    for name, (value, kind) in kinds.items():
+        if not isinstance(value, kind):
+            raise UserInputError(
+                f"{cfg_path}: {name!r} must be {'an object' if kind is dict else 'true or false'}, got "
+                f"{type(value).__name__} {str(value)[:40]!r}; rewrite it with `copper-probe convert`"
+            )
     return RawCheckpoint(
         path=folder,
         format="toolkit",

@@ -40,6 +40,49 @@ WORLD_ENCODERS = ("vjepa2_1", "pixels", "module")
 _RELEASED_LAYOUTS = {"horizontal": "horizontal", "robotwin_tshape": "tshape"}
 
 
+def _shown(value: Any) -> str:
+    return f"{type(value).__name__} {str(value)[:40]!r}"
+
+
+_TYPE_CHECKS: dict[str, Any] = {
+    "int": lambda v: isinstance(v, int) and not isinstance(v, bool),
+    "float": lambda v: isinstance(v, (int, float)) and not isinstance(v, bool) and abs(v) <= 1e300,
+    "bool": lambda v: isinstance(v, bool),
+    "str": lambda v: isinstance(v, str),
+}
+
+
+def check_field_types(cls: type, data: Any, where: str) -> None:
+    """Each field of a config read from JSON has its declared type (int, float, bool, str, optional, nested object).
+
+    JSON gives no types beyond these; a value of another type (a list where a width belongs,
+    ``true`` for a count) is refused here by name, before anything is built from it.
+    """
+    if not isinstance(data, Mapping):
+        raise UserInputError(f"{where}: expected an object, got {_shown(data)}")
+    fields = {f.name: f.type for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        raise UserInputError(f"{where} has unknown fields {unknown}; expected only {', '.join(sorted(fields))}")
+    for name, value in data.items():
+        kinds = [k.strip() for k in str(fields[name]).split("|")]
+        if value is None and "None" in kinds:
+            continue
+        checks = [_TYPE_CHECKS[k] for k in kinds if k in _TYPE_CHECKS]
+        if not checks:
+            continue  # nested objects (views, dino) are checked by their own class
+        if not any(check(value) for check in checks):
+            raise UserInputError(
+                f"{where} field {name!r}: expected {' or '.join(kinds)}, got {_shown(value)}; fix the config"
+            )
+
+
+def _floats_as_floats(cls: type, data: Mapping[str, Any]) -> dict[str, Any]:
+    """``data`` with the integers JSON gives for float fields (``"eps": 0``) made floats."""
+    floats = {f.name for f in dataclasses.fields(cls) if str(f.type).split("|")[0].strip() == "float"}
+    return {k: float(v) if k in floats and isinstance(v, int) and not isinstance(v, bool) else v for k, v in data.items()}
+
+
 @dataclass(frozen=True)
 class ViewSpec:
     """One camera of the model, in the model's camera order."""
@@ -336,6 +379,8 @@ class PolicyConfig:
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> PolicyConfig:
         """Build from ``to_dict`` output; unknown keys are an error (a typo must not pass)."""
+        if not isinstance(data, Mapping):
+            raise UserInputError(f"model config: expected an object of PolicyConfig fields, got {_shown(data)}")
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(data) - names)
         if unknown:
@@ -343,11 +388,19 @@ class PolicyConfig:
                 f"model config has unknown fields {unknown}; expected only fields of PolicyConfig "
                 f"({', '.join(sorted(names))}); remove or rename them"
             )
-        kwargs = dict(data)
+        check_field_types(cls, data, "model config")
+        views = data.get("views", ())
+        if not isinstance(views, (list, tuple)) or not all(isinstance(v, Mapping) for v in views):
+            raise UserInputError(f"model config field 'views': expected a list of view objects, got {_shown(views)}")
+        for i, view in enumerate(views):
+            check_field_types(ViewSpec, view, f"model config views[{i}]")
+        if "dino" in data:
+            check_field_types(DinoConfig, data["dino"], "model config dino")
+        kwargs = _floats_as_floats(cls, data)
         try:
-            kwargs["views"] = tuple(ViewSpec(**v) for v in data.get("views", ()))
+            kwargs["views"] = tuple(ViewSpec(**v) for v in views)
             if isinstance(kwargs.get("dino"), Mapping):
-                kwargs["dino"] = DinoConfig(**kwargs["dino"])
+                kwargs["dino"] = DinoConfig(**_floats_as_floats(DinoConfig, kwargs["dino"]))
             return cls(**kwargs)
         except (TypeError, ValueError) as exc:
             raise UserInputError(f"model config is invalid: {exc}") from None

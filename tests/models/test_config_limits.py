@@ -30,7 +30,7 @@ def _write(tmp_path, **changes):
     ({"views": {"height": 1_000_000, "width": 1_000_000}}, "sides must be integers from 1 to 8192"),
     ({"hidden_dim": 10**9}, "hidden_dim=1000000000 exceeds the limit 65536"),
     ({"num_layers": 10**6}, "num_layers=1000000 exceeds the limit 256"),
-    ({"compact_dim": 12.5}, "must be a positive integer"),
+    ({"compact_dim": 12.5}, "model config field 'compact_dim': expected int, got float '12.5'"),
     ({"dino": {"hidden_size": 10**9}}, "DinoConfig.hidden_size=1000000000 must be an integer from 1 to 65536"),
 ])  # fmt: skip
 def test_absurd_sizes_are_refused_at_once(tmp_path, capsys, changes, message):
