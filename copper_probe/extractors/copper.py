@@ -50,7 +50,7 @@ from copper_probe.extractors.sampling import SamplingConfig, plan_datasets, shar
 from copper_probe.io.features import file_sha256
 from copper_probe.metrics.surgery import apply_surgery, load_bases
 from copper_probe.models.checkpoint import load_policy, read_checkpoint
-from copper_probe.models.compactor import Compactor, band_layout
+from copper_probe.models.compactor import LOW_PRECISION, Compactor, band_layout
 from copper_probe.models.flow import ActionDecoderParts, FlowActionDecoder, FlowConfig
 from copper_probe.models.policy import decoder_layout
 from copper_probe.models.pretrained import (
@@ -337,6 +337,13 @@ class CopperEncoder:
             self._text = self._load_text()
         return self._text
 
+    def _world_input(self, world: torch.Tensor | None) -> torch.Tensor | None:
+        """World tokens as the compactor takes them: float32 under low-precision weights (as the release's
+        autocast run feeds them), else in the model's dtype."""
+        if world is None:
+            return None
+        return world.float() if self.dtype in LOW_PRECISION else world.to(self.dtype)
+
     def _views(self, images: dict[str, np.ndarray]) -> list[torch.Tensor]:
         sizes = [(v.height, v.width) for v in self.cfg.views]
         views = preprocess_views(images, self.cameras, sizes, self.opts.resize)  # [B, 3, h, w] each
@@ -361,7 +368,7 @@ class CopperEncoder:
         self._block_out.clear()
         enc = self.policy.encode(
             [v.to(self.dtype) for v in views] if cfg.use_vision else None,
-            world.to(self.dtype) if world is not None else None, emb, mask, return_attn=want_attn,
+            self._world_input(world), emb, mask, return_attn=want_attn,
         )  # fmt: skip
         reps: dict[str, torch.Tensor] = {}
         extras: dict[str, torch.Tensor] = {}
@@ -369,7 +376,7 @@ class CopperEncoder:
         if cfg.use_world and "z" in opts.reps:
             z = enc.z
             if self.ema is not None:
-                z, _ = self.ema(self.policy.normalize_world(world.to(self.dtype)), emb, mask)
+                z, _ = self.ema(self.policy.normalize_world(self._world_input(world)), emb, mask)
             elif opts.read_block is not None:
                 z = self._block_out[-1]
             z = z.float()

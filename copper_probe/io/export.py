@@ -245,7 +245,7 @@ PROVENANCE_SCHEMA: dict[str, Any] = {
                         "episodes_total": (int,), "selection": (dict, {})})],
     "extraction": (dict, {"checkpoint": (dict, {}), "datasets": [(dict, {})], "sampling": (dict, {}),
                           "horizon": (int,), "perturbations": (dict, {}), "reps": [(str,)], "world_encoder": (dict, {}),
-                          "text": (dict, {}), "dtype": (str,), "device": (str,), "resize": (str,), "cameras": [(list,)],
+                          "text": (dict, {}), "dtype": (str,), "device": (str,), "resize": (str,), "cameras": [(list, str)],
                           "variant": (str,), "fingerprint": (str,)}),
     "layout": (dict, {"views": [(dict, {"key": (str,), "height": (int,), "width": (int,), "grid": [(int,)],
                                         "origin": [(int,)], "patch_offset": (int,)})],

@@ -34,6 +34,8 @@ from copper_probe.io.torch_files import safe_torch_load
 from copper_probe.models.config import (
     PRESETS,
     PolicyConfig,
+    check_compact_layout,
+    check_released_switches,
     get_preset,
     merge_released_config,
 )
@@ -225,6 +227,7 @@ def infer_preset(model_config: Mapping[str, Any]) -> str:
 
 def resolve_config(raw: RawCheckpoint, preset: str | None = None, variant: str | None = None) -> PolicyConfig:
     """The model config of a checkpoint: toolkit config as stored, or preset + released config."""
+    check_released_switches({**raw.model_config, **raw.config_overrides})
     own = raw.config_overrides.get(TOOLKIT_CONFIG_KEY)
     if raw.config is not None:
         if preset is not None and preset != raw.config.preset:
@@ -239,6 +242,7 @@ def resolve_config(raw: RawCheckpoint, preset: str | None = None, variant: str |
             raise UserInputError(f"unknown preset {preset!r}; expected one of {', '.join(PRESETS)}")
         name = preset or infer_preset({**raw.model_config, **raw.config_overrides})
         cfg = merge_released_config(get_preset(name), raw.model_config, raw.config_overrides)
+    check_compact_layout({**raw.model_config, **raw.config_overrides}, cfg.view_layout)
     mean = raw.tensors.get("_dino_spatial_mean")
     if mean is not None and mean.numel() != cfg.dino_spatial_mean_dim:
         try:

@@ -9,6 +9,7 @@ never materialises the probabilities), and both paths are tested equal.
 
 from __future__ import annotations
 
+import contextlib
 import math
 from dataclasses import dataclass
 
@@ -23,6 +24,27 @@ from copper_probe.models.config import PolicyConfig
 QUERY_TYPE_H = 0  # query_type_embed row of a horizontal-band query
 QUERY_TYPE_V = 1  # ... of a vertical-band query
 QUERY_TYPE_G = 2  # ... of a global query (the released layout has none)
+LOW_PRECISION = (torch.bfloat16, torch.float16)
+
+
+def layer_norm(norm: nn.LayerNorm, x: torch.Tensor) -> torch.Tensor:
+    """``norm(x)``, in float32 (and returning float32) when x or the norm's weights are low precision.
+
+    This is what CUDA autocast does to LayerNorm, and what the release's bf16 run gets; CPU
+    autocast does not, so the toolkit states it here and both devices agree.
+    """
+    if x.dtype not in LOW_PRECISION and norm.weight.dtype not in LOW_PRECISION:
+        return norm(x)
+    weight = norm.weight.float() if norm.weight is not None else None
+    bias = norm.bias.float() if norm.bias is not None else None
+    return F.layer_norm(x.float(), norm.normalized_shape, weight, bias, norm.eps)
+
+
+def low_precision_autocast(dtype: torch.dtype, device: torch.device) -> contextlib.AbstractContextManager[None]:
+    """Autocast to ``dtype`` for low-precision weights (linear layers and matmuls in it); else nothing."""
+    if dtype not in LOW_PRECISION:
+        return contextlib.nullcontext()
+    return torch.autocast(device_type=device.type, dtype=dtype)
 
 
 def _attend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, num_heads: int,
@@ -38,12 +60,17 @@ def _attend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, num_heads: int,
     qh = q.view(b, nq, num_heads, hd).transpose(1, 2)  # (B, H, Q, hd)
     kh = k.view(b, nk, num_heads, hd).transpose(1, 2)  # (B, H, N, hd)
     vh = v.view(b, nk, num_heads, hd).transpose(1, 2)  # (B, H, N, hd)
-    if return_attn:
+    low = q.dtype in LOW_PRECISION
+    if return_attn or low:
         logits = (qh @ kh.transpose(-2, -1)) * (hd**-0.5)  # (B, H, Q, N)
+        if low:  # the release's autocast runs the softmax in float32 on low-precision logits
+            logits = logits.float()
         if bias is not None:
             logits = logits + bias
         attn = logits.softmax(dim=-1)
-        out = attn @ vh  # (B, H, Q, hd)
+        out = attn.to(vh.dtype) @ vh  # (B, H, Q, hd)
+        if not return_attn:
+            attn = None
     else:
         attn = None
         out = F.scaled_dot_product_attention(qh, kh, vh, attn_mask=bias)
@@ -88,9 +115,9 @@ class ReadBlock(nn.Module):
     def forward(self, q: torch.Tensor, keys: torch.Tensor, values: torch.Tensor, bias: torch.Tensor,
                 return_attn: bool = False) -> tuple[torch.Tensor, torch.Tensor | None]:  # fmt: skip
         """q [B,K,d], keys/values [B,N,d], bias [1,1,K,N] -> (q [B,K,d], attn [B,H,K,N] | None)."""
-        delta, attn = self.read_attn(self.norm_q(q), keys, values, bias, return_attn)
+        delta, attn = self.read_attn(layer_norm(self.norm_q, q), keys, values, bias, return_attn)
         q = q + delta
-        q = q + self.ffn(self.norm_ffn(q))
+        q = q + self.ffn(layer_norm(self.norm_ffn, q))
         return q, attn
 
 
@@ -249,8 +276,19 @@ class Compactor(nn.Module):
                 f"bool [{b}, {text.shape[1]}]"
             )
         dtype = self.conditioning_patch_proj.weight.dtype
-        x = self.conditioning_patch_proj(source.to(dtype))  # (B, N, d)
-        m = self.conditioning_motivation_proj(text.to(dtype))  # (B, L, d)
+        if dtype in LOW_PRECISION:
+            # The release's low-precision run: bf16 weights under autocast, world tokens and text
+            # as they come (float32), LayerNorm, softmax and the query residual in float32.
+            with low_precision_autocast(dtype, source.device):
+                return self._forward(source.float(), text.float(), text_mask, torch.float32, return_attn)
+        return self._forward(source.to(dtype), text.to(dtype), text_mask, dtype, return_attn)
+
+    def _forward(self, source: torch.Tensor, text: torch.Tensor, text_mask: torch.Tensor, dtype: torch.dtype,
+                 return_attn: bool) -> tuple[torch.Tensor, torch.Tensor | None]:  # fmt: skip
+        """The forward pass; ``dtype`` is that of the query residual, the biases and the context gate."""
+        b = source.shape[0]
+        x = self.conditioning_patch_proj(source)  # (B, N, d)
+        m = self.conditioning_motivation_proj(text)  # (B, L, d)
         has_text = text_mask.any(dim=-1)  # (B,)
         # A sample without a single real token would make every logit -inf (NaN);
         # open its first slot and zero its context below, as the release does.
@@ -258,7 +296,7 @@ class Compactor(nn.Module):
         safe[~has_text, 0] = True
         text_bias = torch.zeros(safe.shape, dtype=dtype, device=x.device).masked_fill(~safe, float("-inf"))
         c, _ = self.conditioning_patch_to_motivation(x, m, m, text_bias[:, None, None, :])  # (B, N, d)
-        c = c * has_text.to(dtype)[:, None, None]
+        c = c * has_text.to(c.dtype)[:, None, None]
         keys = self.conditioning_key_mlp(torch.cat([x, c, x * c], dim=-1))  # (B, N, d)
         values = self.conditioning_value_proj(x)  # (B, N, d)
         q = self.queries(dtype, x.device).expand(b, -1, -1)  # (B, K, d)
@@ -267,4 +305,4 @@ class Compactor(nn.Module):
         last = len(self.conditioning_read_blocks) - 1
         for i, block in enumerate(self.conditioning_read_blocks):
             q, attn = block(q, keys, values, bias, return_attn=return_attn and i == last)
-        return self.norm_output(q), attn
+        return layer_norm(self.norm_output, q), attn

@@ -596,6 +596,54 @@ _RELEASED_FIELDS = {
 }
 
 
+# Released switches that change what the model computes, and the values the bundled code implements
+# (aliases the released config accepts included). A payload setting another value would run
+# differently here than in the release, so it is refused by name. None (unset) keeps the default.
+_IMPLEMENTED_SWITCHES: dict[str, tuple[frozenset[Any], str]] = {
+    "mot_structure_mode": (frozenset({"fastwam"}), "'fastwam'"),
+    "video_context_uses_proprio": (frozenset({False}), "false (proprio on the action side only)"),
+    "proprio_injection_mode": (frozenset({"context"}), "'context'"),
+    "compact_attention_mode": (frozenset({"standard", ""}), "'standard'"),
+    "compact_spatial_mode": (frozenset({"", "axis", "axis_spatial", "7v7h", "hv", "h_v"}), "'axis_spatial' (7v7h)"),
+    "compact_token_layout": (frozenset({"spatial_global", "spatial+global", "hv_global", "axis_global"}),
+                             "'spatial_global'"),
+    "compact_token_scope": (frozenset({"", "hybrid"}), "'hybrid'"),
+    "compact_conditioning_mode": (frozenset({"patch_motivation_key", "patch_motivation", "task_key"}),
+                                  "'patch_motivation_key'"),
+    "compact_conditioning_use_patch_logit_bias": (frozenset({False}), "false"),
+    "compact_use_attn_spatial_writeback": (frozenset({False}), "false"),
+    "future_video_attends_current_spatial": (frozenset({False}), "false"),
+    "enable_fp32_modules": (frozenset({False}), "false (bf16 weights under autocast, as the released runs)"),
+    "enable_custom_fp32_precision": (frozenset({False}), "false"),
+}  # fmt: skip
+
+
+def check_released_switches(merged: Mapping[str, Any]) -> None:
+    """Refuse a released config whose computing switches take values the bundled model does not implement."""
+    for name, (accepted, implemented) in _IMPLEMENTED_SWITCHES.items():
+        value = merged.get(name)
+        if value is None:
+            continue
+        key = value.strip().lower() if isinstance(value, str) else value
+        if isinstance(key, (dict, list)) or key not in accepted or (isinstance(key, int) and not isinstance(key, bool)
+                                                                    and False in accepted):  # fmt: skip
+            raise UserInputError(
+                f"checkpoint config {name}={value!r} is not implemented by the bundled model (it implements "
+                f"{implemented}); loading it would compute something else than the release does, so it is refused"
+            )
+
+
+def check_compact_layout(merged: Mapping[str, Any], view_layout: str) -> None:
+    """The compactor's view layout, when a payload sets it, must be the model's own (the bundled code has one)."""
+    compact_layout = merged.get("compact_view_rope_layout")
+    if compact_layout is not None and (not isinstance(compact_layout, str)
+                                       or _RELEASED_LAYOUTS.get(compact_layout) != view_layout):  # fmt: skip
+        raise UserInputError(
+            f"checkpoint config compact_view_rope_layout={compact_layout!r} differs from the model's view layout "
+            f"({view_layout!r}); the bundled compactor reads the views in the model's layout, so it is refused"
+        )
+
+
 def merge_released_config(preset: PolicyConfig, model_config: Mapping[str, Any],
                           overrides: Mapping[str, Any]) -> PolicyConfig:  # fmt: skip
     """Merge a released payload's ``model_config`` then ``config_overrides`` over ``preset``.
@@ -605,6 +653,7 @@ def merge_released_config(preset: PolicyConfig, model_config: Mapping[str, Any],
     value, as the released registry does.
     """
     merged = {**dict(model_config), **dict(overrides)}
+    check_released_switches(merged)
     changes: dict[str, Any] = {}
     for released, ours in _RELEASED_FIELDS.items():
         value = merged.get(released)
@@ -618,6 +667,11 @@ def merge_released_config(preset: PolicyConfig, model_config: Mapping[str, Any],
         changes[ours] = kind(value) if kind in (int, float, bool) else value
     if "obs_cam_keys" in merged or "per_view_image_sizes" in merged:
         changes["views"] = _released_views(preset, merged)
+    batched = merged.get("legacy_batched_view_dino_encoder")
+    if batched is not None:
+        if not isinstance(batched, bool):
+            raise UserInputError(f"checkpoint config legacy_batched_view_dino_encoder={batched!r} must be true or false")
+        changes["dino_batched_views"] = batched
     layout = merged.get("view_rope_layout")
     if layout is not None:
         if layout not in _RELEASED_LAYOUTS:
@@ -626,6 +680,7 @@ def merge_released_config(preset: PolicyConfig, model_config: Mapping[str, Any],
                 f"{sorted(_RELEASED_LAYOUTS)}"
             )
         changes["view_layout"] = _RELEASED_LAYOUTS[layout]
+    check_compact_layout(merged, changes.get("view_layout", preset.view_layout))
     use_future = merged.get("enable_compact_future", preset.use_future) is not False
     use_vision = merged.get("current_spatial_mode", "sampled" if preset.use_vision else "off") != "off"
     use_world = merged.get("compact_latent_enabled", preset.use_world) is not False

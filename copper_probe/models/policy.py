@@ -201,7 +201,8 @@ class CopperPolicy(nn.Module):
                 raise UserInputError("z_t extraction needs the world-encoder tokens S [B, N, D]; got none")
             s = self.normalize_world(world_tokens)
             z, attn = self.compactor(s, text, text_mask, return_attn=return_attn)
-            z_proj = self.compact_anchor_proj(z) + self.compact_hidden_query_embed.to(z.dtype)
+            proj_dtype = self.compact_anchor_proj.weight.dtype  # z is float32 after a low-precision compactor
+            z_proj = self.compact_anchor_proj(z.to(proj_dtype)) + self.compact_hidden_query_embed.to(proj_dtype)
         v = coords = keys = None
         if cfg.use_vision:
             self._need("current_spatial_dino_encoder", "abstract_grid_sampler", why="v_t extraction")

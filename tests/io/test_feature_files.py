@@ -207,5 +207,12 @@ def test_shards_with_different_perturbation_lists_are_refused(tmp_path):
         perturbed=PerturbedViews(reps=t.perturbed.reps, row=t.perturbed.row, kind=t.perturbed.kind,
                                  names=tuple(f"x{i}" for i in range(5))))
     root = write_export(tmp_path / "exp", [t, renamed])
+    with pytest.raises(UserInputError, match=r"shard shards/shard-00001.safetensors has perturbation names "
+                                             r"\['camera_shift'.*the shard holds \['x0', 'x1'"):  # fmt: skip
+        load_export(root)
+    # Without the manifest's list, the shards are compared with each other.
+    manifest = json.loads((root / "manifest.json").read_text())
+    del manifest["perturbation_names"]
+    (root / "manifest.json").write_text(json.dumps(manifest))
     with pytest.raises(UserInputError, match="every shard of an export must use the same perturbation list"):
         load_export(root)
