@@ -152,7 +152,7 @@ def _nearest_existing(target: Path) -> Path:
 
 def _probe(folder: Path, name: str, flag: str, target: Path) -> None:
     if not folder.is_dir():
-        raise UserInputError(f"{flag} {target}: {folder} is not a folder; choose a path inside a folder")
+        raise UserInputError(f"{flag} {target} cannot be written: {folder} is not a folder; choose a path inside a folder")
     try:
         fd, probe = tempfile.mkstemp(prefix=f".{name}.", suffix=".probe", dir=folder)
         os.close(fd)

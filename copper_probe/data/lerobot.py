@@ -593,6 +593,21 @@ class LeRobotDataset:
                 f"{path}: episode {info.episode_index} has {rows.num_rows} rows but the metadata says {info.length}; "
                 "the dataset is damaged, copy it again"
             )
+        if "task_index" in rows.column_names:
+            used = {int(t) for t in pc.unique(rows.column("task_index")).to_pylist() if t is not None}
+            unknown = sorted(used - set(self.tasks))
+            if unknown:
+                raise UserInputError(
+                    f"{path}: episode {info.episode_index} has frames of task_index {unknown[0]}, which names no task "
+                    f"(tasks: {', '.join(str(i) for i in sorted(self.tasks))}); the dataset is damaged, copy it again"
+                )
+            other = sorted(used - set(info.task_indices))
+            if other:
+                raise UserInputError(
+                    f"{path}: episode {info.episode_index} has frames of task {other[0]} ({self.tasks[other[0]]!r}), "
+                    f"but its metadata lists only {list(info.tasks)}; the data and metadata disagree, copy the "
+                    "dataset again"
+                )
         if "frame_index" in rows.column_names:
             frame_index = rows.column("frame_index").to_numpy()
             if not np.array_equal(frame_index, np.arange(info.length)):
@@ -634,14 +649,6 @@ class LeRobotDataset:
                     f"{path} column {c}: info.json declares shape {list(declared)}, the data holds "
                     f"{list(values.shape[1:]) or [1]} per frame; the metadata does not describe this data, fix it or "
                     "copy the dataset again"
-                )
-        if "task_index" in out:
-            info = self.episode(episode)
-            unknown = sorted({int(t) for t in out["task_index"].reshape(-1).tolist()} - set(self.tasks))
-            if unknown:
-                raise UserInputError(
-                    f"{path}: episode {info.episode_index} has frames of task_index {unknown[0]}, which names no task "
-                    f"(tasks: {', '.join(str(i) for i in sorted(self.tasks))}); the dataset is damaged, copy it again"
                 )
         return out
 

@@ -20,6 +20,7 @@ from copper_probe.errors import UserInputError
 from copper_probe.extractors.copper import map_views
 from copper_probe.models import pretrained
 from copper_probe.models.checkpoint import LoadedPolicy, load_policy
+from copper_probe.models.compactor import pure_low_precision
 from copper_probe.models.config import PolicyConfig
 from copper_probe.models.policy import CopperPolicy
 from copper_probe.models.processor import (
@@ -232,7 +233,9 @@ def _compare(compactor_cls: Any, sampler_cls: Any, cfg: PolicyConfig, ours: Copp
 
         last.forward = capture
         s, text = inputs.world.to(dtype), inputs.text.to(dtype)
-        with torch.no_grad():
+        # Code against code: both sides run every op in the chosen dtype (extraction's bf16 mirrors the
+        # release's autocast instead, which a CPU run of the released code cannot reproduce).
+        with torch.no_grad(), pure_low_precision():
             z_ref = ref_c(s, conditioning_context=text, conditioning_mask=inputs.text_mask)
             z, attn = ours.compactor(s, text, inputs.text_mask, return_attn=True)
         out["z_max_abs_diff"] = _max_abs_diff(z, z_ref, "z_t")

@@ -241,8 +241,8 @@ _NUMBER = (int, float)
 PROVENANCE_SCHEMA: dict[str, Any] = {
     "checkpoint": (dict, {"path": (str,), "content_hash": (str,), "preset": (str,), "variant": (str,),
                           "untrained": (bool,), "init_seed": (int,), "format": (str,)}),
-    "dataset": [(dict, {"path": (str,), "info_sha256": (str,), "files_sha256": (str,), "fps": _NUMBER,
-                        "episodes_total": (int,), "selection": (dict, {})})],
+    # One record per dataset as extraction writes it; older and hand-made exports give one record or a name.
+    "dataset": (list, dict, str),
     "extraction": (dict, {"checkpoint": (dict, {}), "datasets": [(dict, {})], "sampling": (dict, {}),
                           "horizon": (int,), "perturbations": (dict, {}), "reps": [(str,)], "world_encoder": (dict, {}),
                           "text": (dict, {}), "dtype": (str,), "device": (str,), "resize": (str,), "cameras": [(list, str)],

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import torch
@@ -25,6 +26,24 @@ QUERY_TYPE_H = 0  # query_type_embed row of a horizontal-band query
 QUERY_TYPE_V = 1  # ... of a vertical-band query
 QUERY_TYPE_G = 2  # ... of a global query (the released layout has none)
 LOW_PRECISION = (torch.bfloat16, torch.float16)
+_MIXED = {"on": True}  # False inside pure_low_precision()
+
+
+def _mixed(dtype: torch.dtype) -> bool:
+    """Whether ``dtype`` gets the release's mixed-precision rules (float32 norms, softmax and residual)."""
+    return _MIXED["on"] and dtype in LOW_PRECISION
+
+
+@contextlib.contextmanager
+def pure_low_precision() -> Iterator[None]:
+    """Every op in the weights' dtype, no float32 islands: for comparing code line by line with another
+    implementation run the same way (``verify --dtype bfloat16``), not for extraction."""
+    previous = _MIXED["on"]
+    _MIXED["on"] = False
+    try:
+        yield
+    finally:
+        _MIXED["on"] = previous
 
 
 def layer_norm(norm: nn.LayerNorm, x: torch.Tensor) -> torch.Tensor:
@@ -33,7 +52,7 @@ def layer_norm(norm: nn.LayerNorm, x: torch.Tensor) -> torch.Tensor:
     This is what CUDA autocast does to LayerNorm, and what the release's bf16 run gets; CPU
     autocast does not, so the toolkit states it here and both devices agree.
     """
-    if x.dtype not in LOW_PRECISION and norm.weight.dtype not in LOW_PRECISION:
+    if not (_mixed(x.dtype) or _mixed(norm.weight.dtype)):
         return norm(x)
     weight = norm.weight.float() if norm.weight is not None else None
     bias = norm.bias.float() if norm.bias is not None else None
@@ -42,7 +61,7 @@ def layer_norm(norm: nn.LayerNorm, x: torch.Tensor) -> torch.Tensor:
 
 def low_precision_autocast(dtype: torch.dtype, device: torch.device) -> contextlib.AbstractContextManager[None]:
     """Autocast to ``dtype`` for low-precision weights (linear layers and matmuls in it); else nothing."""
-    if dtype not in LOW_PRECISION:
+    if not _mixed(dtype):
         return contextlib.nullcontext()
     return torch.autocast(device_type=device.type, dtype=dtype)
 
@@ -60,7 +79,7 @@ def _attend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, num_heads: int,
     qh = q.view(b, nq, num_heads, hd).transpose(1, 2)  # (B, H, Q, hd)
     kh = k.view(b, nk, num_heads, hd).transpose(1, 2)  # (B, H, N, hd)
     vh = v.view(b, nk, num_heads, hd).transpose(1, 2)  # (B, H, N, hd)
-    low = q.dtype in LOW_PRECISION
+    low = _mixed(q.dtype)
     if return_attn or low:
         logits = (qh @ kh.transpose(-2, -1)) * (hd**-0.5)  # (B, H, Q, N)
         if low:  # the release's autocast runs the softmax in float32 on low-precision logits
@@ -276,7 +295,7 @@ class Compactor(nn.Module):
                 f"bool [{b}, {text.shape[1]}]"
             )
         dtype = self.conditioning_patch_proj.weight.dtype
-        if dtype in LOW_PRECISION:
+        if _mixed(dtype):
             # The release's low-precision run: bf16 weights under autocast, world tokens and text
             # as they come (float32), LayerNorm, softmax and the query residual in float32.
             with low_precision_autocast(dtype, source.device):

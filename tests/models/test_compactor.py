@@ -172,7 +172,7 @@ def test_bf16_within_stated_tolerance(odd_setup):
     dz = np.abs(z.double().numpy() - z_ref).max()
     da = np.abs(attn.double().numpy() - attn_ref).max()
     print(f"bf16 vs numpy: max |dz| = {dz:.3g}, max |dattn| = {da:.3g}")
-    assert z.dtype == torch.bfloat16
+    assert z.dtype == torch.float32  # bf16 weights run as the release's autocast: LayerNorm output in float32
     assert dz < BF16_TOL and da < BF16_TOL
 
 

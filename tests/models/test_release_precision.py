@@ -33,14 +33,15 @@ def released_width():
     return model, source, text, mask, ref
 
 
-def test_mixed_precision_halves_the_error_of_a_pure_bf16_cast(released_width, monkeypatch):
+def test_mixed_precision_halves_the_error_of_a_pure_bf16_cast(released_width):
     model, source, text, mask, (z_ref, attn_ref) = released_width
     bf16 = copy.deepcopy(model).to(torch.bfloat16)
     with torch.no_grad():
         z, attn = bf16(source, text, mask, return_attn=True)
-        # The previous behaviour, for the comparison: every op in bf16 (nothing treated as low precision).
-        monkeypatch.setattr(compactor_module, "LOW_PRECISION", ())
-        z_pure, _ = bf16(source.to(torch.bfloat16), text.to(torch.bfloat16), mask, return_attn=True)
+        # The previous behaviour, for the comparison: every op in bf16.
+        with compactor_module.pure_low_precision():
+            z_pure, _ = bf16(source.to(torch.bfloat16), text.to(torch.bfloat16), mask, return_attn=True)
+    assert z_pure.dtype == torch.bfloat16
     assert z.dtype == torch.float32 and attn.dtype == torch.float32  # LayerNorm / softmax outputs
     err, err_pure = _relative(z, z_ref), _relative(z_pure, z_ref)
     # Measured: 2.9e-3 against 8.0e-3 (the GPU figures: 4.0e-3 against 8.5e-3).
