@@ -30,6 +30,7 @@ import numpy as np
 import torch
 
 from copper_probe.errors import UserInputError
+from copper_probe.io.features import read_npz
 
 logger = logging.getLogger(__name__)
 
@@ -91,18 +92,18 @@ class MaskSet:
 
     def _read(self, path: Path, names: tuple[str, ...]) -> tuple[np.ndarray | None, str]:
         try:
-            with np.load(path, allow_pickle=False) as npz:
-                for name in names:
-                    if name in npz.files:
-                        array = npz[name]
-                        break
-                else:
-                    if len(names) > 1:  # a per-episode file without this camera
-                        return None, ""
-                    raise UserInputError(
-                        f"{path} holds arrays {', '.join(npz.files) or 'none'}; expected one named '{names[0]}' "
-                        "(uint8 [T, H, W]); rename the array"
-                    )
+            with zipfile.ZipFile(path) as zf:
+                held = [n[: -len(".npy")] for n in zf.namelist() if n.endswith(".npy")]
+            name = next((n for n in names if n in held), None)
+            if name is None:
+                if len(names) > 1:  # a per-episode file without this camera
+                    return None, ""
+                raise UserInputError(
+                    f"{path} holds arrays {', '.join(held) or 'none'}; expected one named '{names[0]}' "
+                    "(uint8 [T, H, W]); rename the array"
+                )
+            # Headers first: a declared size that the entry does not hold, or that exceeds memory, is refused unread.
+            array = read_npz(path, keys=(name,))[name]
         except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
             if isinstance(exc, UserInputError):
                 raise

@@ -30,7 +30,7 @@ from __future__ import annotations
 import hashlib
 import os
 import zipfile
-from collections.abc import Mapping
+from collections.abc import Collection, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -145,20 +145,24 @@ def _read_npz_entry(path: Path, zf: zipfile.ZipFile, info: zipfile.ZipInfo, head
     return flat.reshape(shape)
 
 
-def _read_npz(path: Path) -> tuple[dict[str, np.ndarray], dict[str, str]]:
-    """The arrays of an npz archive, read without pickle and only after every header checks out.
+def read_npz(path: Path, keys: Collection[str] | None = None, check_rows: bool = False) -> dict[str, np.ndarray]:
+    """The arrays of an npz archive (those named in ``keys``, else all but ``extra.*``), read without
+    pickle and only after every header checks out.
 
     Each entry's .npy header is read first; its declared size must equal the bytes the entry
     holds, the per-row keys must agree on N, and the total must fit in available memory, all
     before any data is read. So a header declaring terabytes, or a small deflated entry that
     would expand to gigabytes of mismatched rows, is refused without allocating or
-    decompressing it.
+    decompressing it. ``check_rows``: the feature-file keys must agree on their row count.
     """
     try:
         with zipfile.ZipFile(path) as zf:
             infos = [i for i in zf.infolist() if not i.is_dir()]
             names = [i.filename for i in infos]
-            infos = [i for i in infos if not i.filename.startswith("extra.")]  # ignored, never read
+            if keys is None:
+                infos = [i for i in infos if not i.filename.startswith("extra.")]  # ignored, never read
+            else:
+                infos = [i for i in infos if i.filename[: -len(".npy")] in keys]
             bad = [n for n in names if not n.endswith(".npy")]
             if bad:
                 raise UserInputError(
@@ -169,7 +173,8 @@ def _read_npz(path: Path) -> tuple[dict[str, np.ndarray], dict[str, str]]:
             if dup:
                 raise UserInputError(f"{path}: entry '{dup[0]}' appears twice; write the archive with numpy.savez")
             headers = {i.filename[: -len(".npy")]: (i, *_npz_entry_header(path, zf, i)) for i in infos}
-            check_row_counts(str(path), {k: h[1][0] for k, h in headers.items()})
+            if check_rows:
+                check_row_counts(str(path), {k: h[1][0] for k, h in headers.items()})
             total = sum(h[2] for h in headers.values())
             free = available_memory_bytes()
             if total > free:
@@ -192,6 +197,12 @@ def _read_npz(path: Path) -> tuple[dict[str, np.ndarray], dict[str, str]]:
         raise UserInputError(
             f"{path} is not a readable npz archive (truncated or corrupt: {exc}); rewrite it with numpy.savez"
         ) from exc
+    return arrays
+
+
+def _read_npz(path: Path) -> tuple[dict[str, np.ndarray], dict[str, str]]:
+    """A feature file's arrays (rows checked before reading) and its string metadata."""
+    arrays = read_npz(path, check_rows=True)
     meta: dict[str, str] = {}
     for key in ("variant", "perturbed.names"):
         if key in arrays:

@@ -100,3 +100,18 @@ def test_bad_folders(tmp_path):
     (tmp_path / "empty" / "info.json").write_text("{")
     with pytest.raises(UserInputError, match="is not valid JSON"):
         open_masks(tmp_path / "empty")
+
+
+def test_a_mask_header_declaring_more_than_it_holds_is_refused_unread(tmp_path):
+    """A forged header (10^12 pixels declared, 64 bytes present) is refused before anything is allocated."""
+    import io
+    import zipfile
+
+    root = _folder(tmp_path / "m")
+    buf = io.BytesIO()
+    np.lib.format.write_array_header_1_0(buf, {"descr": "|u1", "fortran_order": False, "shape": (10**6, 1000, 1000)})
+    with zipfile.ZipFile(root / "episode_000000.npz", "w", compression=zipfile.ZIP_DEFLATED) as zf:
+        zf.writestr("cam_high.npy", buf.getvalue() + b"\0" * 64)
+    with pytest.raises(UserInputError, match=r"key 'cam_high' declares shape \(1000000, 1000, 1000\) of \|u1 "
+                                             r"\(1,000,000,000,000 bytes\) but its entry holds 64 bytes"):  # fmt: skip
+        open_masks(root).load(0, KEY)
