@@ -19,6 +19,15 @@ def num(x: float | None, digits: int = 3) -> str:
     return MISSING if x is None else f"{x:.{digits}f}"
 
 
+def scale_format(*values: float | None) -> Any:
+    """One format for a number and its spread or interval, chosen by the largest magnitude among them:
+    four decimals, or three-decimal scientific notation when every value is below 1e-3 (so a tiny effect
+    does not print as ±0.0000). A statistic never mixes the two styles."""
+    present = [abs(v) for v in values if v is not None]
+    tiny = bool(present) and 0 < max(present) < 1e-3
+    return (lambda x: MISSING if x is None else f"{x:.3e}") if tiny else (lambda x: num(x, 4))
+
+
 def small(x: float | None) -> str:
     """Four decimals, or four significant digits where that would print ±0.0000 (differences, tiny effects)."""
     if x is None:
@@ -34,6 +43,8 @@ def pm(s: Mapping[str, Any] | None, digits: int = 3, spread: str = "sd", *, fmt:
     """
     if not s or s.get("mean") is None:
         return MISSING
+    if fmt is small:  # the mean and its spread in one style (see scale_format)
+        fmt = scale_format(s["mean"], s.get(spread))
     write = fmt if fmt is not None else (lambda x: num(x, digits))
     body = write(s["mean"]) if s.get(spread) is None else f"{write(s['mean'])} ± {write(s[spread])}"
     return f"{body} (n={s['n']})" if n and "n" in s else body
@@ -50,9 +61,11 @@ def signed_interval(s: Mapping[str, Any] | None) -> str:
     """A paired difference ``{"mean", "low", "high", "n", "unit"}`` as ``+m [+lo, +hi] (n = N unit)``."""
     if s is None:
         return "n/a"
+    present = [abs(v) for v in (s["mean"], s.get("low"), s.get("high")) if v is not None]
+    style = "+.3e" if present and 0 < max(present) < 1e-3 else "+.4f"  # the rule of scale_format, with signs
     if s.get("low") is None:
-        return f"{s['mean']:+.4f} (n = {s['n']})"
-    return f"{s['mean']:+.4f} [{s['low']:+.4f}, {s['high']:+.4f}] (n = {s['n']} {s.get('unit', '')})"
+        return f"{s['mean']:{style}} (n = {s['n']})"
+    return f"{s['mean']:{style}} [{s['low']:{style}}, {s['high']:{style}}] (n = {s['n']} {s.get('unit', '')})"
 
 
 def text_table(headers: Sequence[str], rows: Sequence[Sequence[str]], *, numbers_right: bool = True) -> str:

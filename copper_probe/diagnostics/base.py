@@ -27,7 +27,7 @@ from typing import Any, Protocol
 from copper_probe import __version__
 from copper_probe._atomic import atomic_write_text
 from copper_probe.errors import UserInputError
-from copper_probe.formatting import small
+from copper_probe.formatting import scale_format
 from copper_probe.io.table import POOLED_REPS, RepresentationTable
 from copper_probe.metrics.probes import parse_rep
 
@@ -265,9 +265,10 @@ def difference_cells(d: Mapping[str, Any] | None) -> list[str]:
     """n, mean, 95% interval, whether it excludes 0 (dashes when there is no difference)."""
     if not d:
         return ["—", "—", "—", "—"]
-    interval = "—" if d["low"] is None else f"[{small(d['low'])}, {small(d['high'])}]"
+    write = scale_format(d["mean"], d.get("low"), d.get("high"))  # one style for the mean and its interval
+    interval = "—" if d["low"] is None else f"[{write(d['low'])}, {write(d['high'])}]"
     excl = "—" if d["excludes_zero"] is None else ("yes" if d["excludes_zero"] else "no")
-    return [f"{d['n']} {d.get('unit', '')}".strip(), small(d["mean"]), interval, excl]
+    return [f"{d['n']} {d.get('unit', '')}".strip(), write(d["mean"]), interval, excl]
 
 
 def differences_of(comparison: Mapping[str, Any], key: str) -> list[tuple[str, str, Any]]:

@@ -472,6 +472,56 @@ def markdown(doc: Mapping[str, Any]) -> list[str]:
     return [*out, ""]
 
 
+MAP_NAMES = {"attention_z": "m^Z", "attention_v": "m^V"}
+
+
+def focus_differences(doc: Mapping[str, Any], baseline: str, region: str = TASK_RELEVANT) -> list[dict[str, Any]]:
+    """Per variant ≠ ``baseline``, view and map: the paired difference of the region's mass (variant − baseline,
+    over the episodes both hold), each side's mass and the uniform map's, and whether both sit at or below it."""
+    res = doc.get("results", {})
+    if baseline not in res:
+        return []
+    out = []
+    for name, views in res.items():
+        if name == baseline:
+            continue
+        for view, kinds in views.items():
+            for kind, regions in kinds.items():
+                mine, theirs = regions.get(region), res[baseline].get(view, {}).get(kind, {}).get(region)
+                if mine is None or theirs is None:
+                    continue
+                a = dict(zip(mine["per_episode"]["episode"], mine["per_episode"]["mass"], strict=True))
+                b = dict(zip(theirs["per_episode"]["episode"], theirs["per_episode"]["mass"], strict=True))
+                both = sorted(set(a) & set(b))
+                stats = mean_ci([a[e] - b[e] for e in both], difference=True, unit="episodes") if both else None
+                uniform = float(theirs["baseline"]["mass"]["mean"])
+                out.append({"comparison": f"{name} − {baseline}", "view": view, "map": MAP_NAMES.get(kind, kind),
+                            "difference": stats, "mass": float(mine["mass"]["mean"]),
+                            "baseline_mass": float(theirs["mass"]["mean"]), "uniform": uniform,
+                            "both_unfocused": float(mine["mass"]["mean"]) <= uniform
+                            and float(theirs["mass"]["mean"]) <= uniform})  # fmt: skip
+    return out
+
+
+def differences_markdown(doc: Mapping[str, Any], baseline: str) -> list[str]:
+    """The focus-differences table of a report: variant − baseline mass on the task-relevant pixels."""
+    from copper_probe.formatting import markdown_table, signed_interval
+
+    rows = focus_differences(doc, baseline)
+    if not rows:
+        return []
+    out = [f"## Attention-focus differences ({TASK_RELEVANT} mass, variant − {baseline})", "",
+           "Paired over the episodes both variants hold; beside each, both variants' mass and the uniform map's "
+           "(the region's share of the view's pixels). **Both unfocused**: neither map puts more mass on the region "
+           "than a uniform map would, so their difference says nothing about focus.", ""]  # fmt: skip
+    table = [[r["comparison"], r["map"], r["view"], signed_interval(r["difference"]).split(" (n")[0] if r["difference"]
+              else "n/a", str(r["difference"]["n"]) if r["difference"] else "0", f"{r['mass']:.4f}",
+              f"{r['baseline_mass']:.4f}", f"{r['uniform']:.4f}", "both unfocused" if r["both_unfocused"] else ""]
+             for r in rows]  # fmt: skip
+    return out + markdown_table(["comparison", "map", "view", "difference [95% CI]", "episodes", "variant mass",
+                                 f"{baseline} mass", "uniform mass", "note"], table) + [""]  # fmt: skip
+
+
 # ---------------------------------------------------------------------- the report's inputs
 def _export_path(table: RepresentationTable) -> Path | None:
     path = table.source.get("path")

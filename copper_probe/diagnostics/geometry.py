@@ -189,7 +189,12 @@ def report_markdown(documents: Mapping[str, Mapping[str, Any]], comparison: Mapp
                 rows.append([lb, rep, *(pm(by_k[k][stat], 4, n=True) if k in by_k else "—" for k in ranks)])
                 dims[res["dim"]] = None
         rows += [[f"random k/D (D = {dim})", "", *(num(k / dim, 4) for k in ranks)] for dim in dims]
-        out += markdown_table(["variant", "rep", *(f"k={k}" for k in ranks)], rows) + [""]
+        low_d = min(dims) if dims else None
+        marked = [f"k={k} †" if low_d and k / low_d >= 0.5 else f"k={k}" for k in ranks]
+        out += markdown_table(["variant", "rep", *marked], rows) + [""]
+        if any("†" in m for m in marked) and stat == "energy":
+            out += [f"† k/D ≥ 0.5 (D = {low_d}): overlap and energy approach 1 by construction as k nears D; these "
+                    "columns are kept for the sweep's shape, not read as results (the summary withholds them).", ""]
         dropped = {lb: res["dropped_ranks"] for lb, d in geom.items() for res in d["results"].values() if res["dropped_ranks"]}
         if dropped and stat == "energy":
             out += ["Ranks dropped as infeasible: " + "; ".join(f"{lb}: {v}" for lb, v in dropped.items()), ""]

@@ -12,6 +12,7 @@ from copper_probe.diagnostics import masking as masking_diag
 from copper_probe.diagnostics import similarity as similarity_diag
 from copper_probe.diagnostics.base import DIFFERENCE_HEAD, difference_cells
 from copper_probe.formatting import markdown_table, mean_pm, pm
+from copper_probe.reports.summary import MEANINGLESS_RANK, rank_ratio, summary_markdown
 
 
 def comparison_report(title: str, docs: Mapping[str, Mapping[str, Mapping[str, Any]]], preface: str = "") -> str:
@@ -46,6 +47,46 @@ def _code(x: Any) -> str:
     return "—" if x is None or x == "" else f"`{x}`"
 
 
+def _compact(value: Any) -> Any:
+    """``value`` with every long list of integers (episode ids) written as its count and range."""
+    if isinstance(value, Mapping):
+        return {k: _compact(v) for k, v in value.items()}
+    if isinstance(value, list):
+        if len(value) > 8 and all(isinstance(v, int) and not isinstance(v, bool) for v in value):
+            return f"{len(value)} ids, {min(value)}–{max(value)}"
+        return [_compact(v) for v in value]
+    return value
+
+
+def _merged_readings(documents: Mapping[str, Mapping[str, Any]]) -> list[str]:
+    """One line per (document, reading) across the variants: objects merged key by key (each variant
+    states the representations it has), differing plain values listed with the variants that give them."""
+    merged: dict[tuple[str, str], Any] = {}
+    givers: dict[tuple[str, str], dict[str, list[str]]] = {}
+    for label, docs in documents.items():
+        for command, doc in docs.items():
+            for k, v in doc.get("readings", {}).items():
+                key = (command, k)
+                if isinstance(v, dict) and isinstance(merged.get(key, {}), dict) and all(
+                        merged.get(key, {}).get(i, x) == x for i, x in v.items()):  # fmt: skip
+                    merged[key] = {**merged.get(key, {}), **v}
+                    continue
+                text = json.dumps(v, sort_keys=True) if isinstance(v, (dict, list)) else str(v)
+                givers.setdefault(key, {}).setdefault(text, []).append(label)
+                merged.setdefault(key, None)
+    lines = []
+    for (command, k), v in merged.items():
+        name = f"- {command} {k.replace('_', ' ')}: "
+        by_value = givers.get((command, k))
+        if by_value is None:
+            lines.append(name + (json.dumps(v, sort_keys=True) if isinstance(v, dict) else str(v)))
+        elif len(by_value) == 1:
+            lines.append(name + next(iter(by_value)))
+        else:
+            lines.append(name + "; ".join(f"{t} ({', '.join(lbs)})" for t, lbs in by_value.items()))
+    return lines
+
+
 def _provenance_section(comparison: Mapping[str, Any], documents: Mapping[str, Mapping[str, Any]]) -> list[str]:
     out = ["## Inputs and provenance", ""]
     rows = []
@@ -57,8 +98,8 @@ def _provenance_section(comparison: Mapping[str, Any], documents: Mapping[str, M
     out += markdown_table(["label", "variant", "path", "format", "sha256", "episodes", "tasks", "rows", "perturbed rows",
                    "representations", "actions"], rows) + [""]
     for rec in comparison["inputs"]:
-        ck = json.dumps(rec["checkpoint"], sort_keys=True) if rec["checkpoint"] is not None else "not recorded"
-        ds = json.dumps(rec["dataset"], sort_keys=True) if rec["dataset"] is not None else "not recorded"
+        ck = json.dumps(_compact(rec["checkpoint"]), sort_keys=True) if rec["checkpoint"] is not None else "not recorded"
+        ds = json.dumps(_compact(rec["dataset"]), sort_keys=True) if rec["dataset"] is not None else "not recorded"
         out.append(f"- **{rec['label']}**: checkpoint {_code(ck)}; dataset {_code(ds)}; "
                    f"documents in `{rec['documents']}/`")
     st = comparison["settings"]
@@ -71,14 +112,7 @@ def _provenance_section(comparison: Mapping[str, Any], documents: Mapping[str, M
             f"{', '.join(st['reps']) if st['reps'] else 'the defaults present in each input'}.", ""]
     out += ["Readings:", ""]
     out += [f"- {k.replace('_', ' ')}: {v}" for k, v in comparison["readings"].items()]
-    seen: set[str] = set()
-    for docs in documents.values():
-        for command, doc in docs.items():
-            for k, v in doc.get("readings", {}).items():
-                line = f"- {command} {k.replace('_', ' ')}: {json.dumps(v, sort_keys=True) if isinstance(v, dict) else v}"
-                if line not in seen:
-                    seen.add(line)
-                    out.append(line)
+    out += _merged_readings(documents)
     shared = comparison["shared_episodes"]
     counts = ", ".join(f"{r['label']} has {r['episodes']}" for r in comparison["inputs"])
     same = all(r["episodes"] == len(shared) for r in comparison["inputs"])
@@ -90,15 +124,38 @@ def _provenance_section(comparison: Mapping[str, Any], documents: Mapping[str, M
     return out + [""]
 
 
-def _task_section(comparison: Mapping[str, Any]) -> list[str]:
+DEGENERATE_R2 = -1.0  # a mean R² below this: held-out targets that barely vary (SS_tot near 0)
+
+
+def _withheld(entry: Mapping[str, Any], scope: str, documents: Mapping[str, Mapping[str, Any]],
+              baseline: str) -> str | None:  # fmt: skip
+    """Why an entry's values on ``scope`` are not ranked, or None when they can be."""
+    if entry["metric"].startswith("geometry"):
+        ratio = rank_ratio(documents, baseline, entry["rep"])
+        if ratio is not None and ratio[0] / ratio[1] >= MEANINGLESS_RANK:
+            return f"withheld: k/D = {ratio[0]}/{ratio[1]} ≥ {MEANINGLESS_RANK}"
+    if entry.get("statistic") == "r2":
+        low = [v[scope]["mean"] for v in entry["values"].values() if v.get(scope) is not None]
+        if any(m < DEGENERATE_R2 for m in low):
+            return f"withheld: R² < {DEGENERATE_R2:g} (held-out actions barely vary; SS_tot near 0)"
+    return None
+
+
+def _task_section(comparison: Mapping[str, Any], documents: Mapping[str, Mapping[str, Any]] | None = None) -> list[str]:
     per = comparison["per_task"]
+    documents = documents or {}
     if not per:
         return []
     scopes = ["all", *([] if comparison["tasks"] is None else list(comparison["tasks"]))]
     head = ["metric", "rep", "variant", *("shared episodes" if s == "all" else f"task {s}" for s in scopes)]
     out = ["## Per task", "",
            "Values on the shared episodes overall and within each task; temporal and paired values are mean ± 95% CI "
-           "over episodes, geometry and probe values mean ± sd over splits fitted within the task.", ""]
+           "over episodes, geometry and probe values mean ± sd over splits fitted within the task. Values whose "
+           f"denominator is degenerate (a probe R² below {DEGENERATE_R2:g}: the task's held-out actions barely vary) "
+           "or whose rank is at least half the dimension are marked and left out of the ordering.", ""]
+    names = comparison.get("task_names") or {}
+    if names:
+        out += ["Tasks: " + "; ".join(f"**task {t}**: {name}" for t, name in names.items()) + ".", ""]
     rows = []
     for entry in per.values():
         for lb, vals in entry["values"].items():
@@ -111,6 +168,11 @@ def _task_section(comparison: Mapping[str, Any]) -> list[str]:
                     cells.append(f"{mean_pm(v['mean'], v['ci95'])} (n={v['n']})")
                 else:
                     cells.append(pm(v, 4, n=True))
+                if v is not None and entry.get("statistic") == "r2" and v["mean"] < DEGENERATE_R2:
+                    cells[-1] += " (degenerate)"
+                elif v is not None and entry["metric"].startswith("geometry") and _withheld(entry, s, documents,
+                                                                                            comparison["baseline"]):
+                    cells[-1] += " (k/D ≥ 0.5)"
             rows.append([entry["metric"], entry["rep"], lb, *cells])
     out += markdown_table(head, rows) + [""]
     errors = [(entry["metric"], entry["rep"], s, msg) for entry in per.values() for s, msg in entry["errors"].items()]
@@ -132,7 +194,8 @@ def _task_section(comparison: Mapping[str, Any]) -> list[str]:
     rows = []
     for entry in per.values():
         overall = entry["ordering"].get("all")
-        cells = [entry["ordering"][s]["text"] if s in entry["ordering"] else "n/a" for s in scopes]
+        cells = [(_withheld(entry, s, documents, comparison["baseline"]) or entry["ordering"][s]["text"])
+                 if s in entry["ordering"] else "n/a" for s in scopes]  # fmt: skip
         h = entry["holds_on_tasks"]
         if h is None:
             verdict = "n/a"
@@ -168,19 +231,21 @@ def report_markdown(documents: Mapping[str, Mapping[str, Mapping[str, Any]]], co
            f"{len(labels)} variant{'s' if len(labels) != 1 else ''} compared: " + ", ".join(f"**{lb}**" for lb in labels)
            + f"; differences are variant − {comparison['baseline']}.", ""]
     plots = comparison.get("files", {}).get("plots", {})
-    out += _provenance_section(comparison, documents)
+    extras = extras or {}
+    out += summary_markdown(comparison, documents, extras.get("focus"))
     for diag in TABLE_DIAGNOSTICS:
         lines = diag.report_markdown(documents, comparison)
         out += lines
         if lines and diag.report_plot is not None and diag.report_plot[0] in plots:
             out += [f"![{diag.report_plot[1]}]({plots[diag.report_plot[0]]})", ""]
     out += similarity_diag.comparison_markdown(comparison.get("similarity"))
-    extras = extras or {}
     if extras.get("focus") is not None:
+        out += focus_diag.differences_markdown(extras["focus"], comparison["baseline"])
         out += focus_diag.markdown(extras["focus"])
     if extras.get("masking") is not None:
         out += masking_diag.markdown(extras["masking"])
-    out += _task_section(comparison)
+    out += _task_section(comparison, documents)
+    out += _provenance_section(comparison, documents)
     files = comparison.get("files", {})
     out += ["## Files", ""]
     if files.get("temporal_metrics_csv"):

@@ -7,12 +7,14 @@ nothing touches the global backend of a caller's session. PNG metadata is fixed
 
 from __future__ import annotations
 
+import math
 import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 from copper_probe._atomic import atomic_path
+from copper_probe.metrics.stats import student_t_ppf
 
 DPI = 100
 # Figure sizes in inches at DPI; the temporal plot keeps the paper's 1120 × 338 aspect.
@@ -26,11 +28,21 @@ PAPER_STYLES: dict[str, dict[str, Any]] = {
     "full": {"color": "#1976bc", "marker": "o", "linestyle": "-", "name": "Copper-Policy"},
     "no_future": {"color": "#e46432", "marker": "s", "linestyle": (0, (6, 4)), "name": "w/o JE Pred."},
     "no_vision": {"color": "#18a66b", "marker": "^", "linestyle": "-", "name": "w/o Current-Frame Visual"},
-    "no_future_no_vision": {"color": "#df9400", "marker": "D", "linestyle": (0, (6, 4)), "name": "w/o both"},
+    # Dashed like no_future, so a hue far from its orange.
+    "no_future_no_vision": {"color": "#7b1fa2", "marker": "D", "linestyle": (0, (6, 4)), "name": "w/o both"},
 }
 # Other variants, in order of appearance: colours none of the paper's uses.
-OTHER_COLOURS = ("#7b3fa0", "#c2185b", "#00838f", "#5d4037", "#616161", "#9e9d24", "#283593", "#ad1457")
+OTHER_COLOURS = ("#00838f", "#c2185b", "#5d4037", "#616161", "#9e9d24", "#283593", "#ad1457", "#455a64")
 OTHER_MARKERS = ("v", "P", "X", "h", "*", "<", ">", "p")
+
+
+def ci95(stat: Mapping[str, Any]) -> float:
+    """The Student-t 95% half-width of a ``{"mean", "sd", "n"}`` summary (0 without a spread): every plot's
+    error bar, as the temporal plot's ``cosine_ci95``."""
+    sd, n = stat.get("sd"), int(stat.get("n") or 0)
+    if sd is None or n < 2:
+        return 0.0
+    return float(student_t_ppf(0.975, n - 1) * float(sd) / math.sqrt(n))
 
 
 def variant_styles(labels: Sequence[str]) -> dict[str, dict[str, Any]]:
@@ -109,7 +121,7 @@ def temporal_plot(documents: Mapping[str, Mapping[str, Any]], path: str | os.Pat
 def geometry_plot(documents: Mapping[str, Mapping[str, Any]], path: str | os.PathLike[str]) -> Path | None:
     """Overlap and energy of the first geometry representation against rank.
 
-    Ranks sit on an evenly spaced axis; error bars are ± sd over splits; the dotted
+    Ranks sit on an evenly spaced axis; error bars are 95% CIs over splits; the dotted
     line is the random-subspace expectation k/D.
     """
     geom = {lb: d["geometry"] for lb, d in documents.items() if "geometry" in d}
@@ -127,7 +139,7 @@ def geometry_plot(documents: Mapping[str, Mapping[str, Any]], path: str | os.Pat
             sweep = doc["results"][rep]["sweep"]
             st = styles[lb]
             ax.errorbar([pos[int(s["rank"])] for s in sweep], [_y(s[stat]["mean"]) for s in sweep],
-                        yerr=[0.0 if s[stat]["sd"] is None else float(s[stat]["sd"]) for s in sweep],
+                        yerr=[ci95(s[stat]) for s in sweep],
                         color=st["color"], marker=st["marker"], linestyle=st["linestyle"], capsize=3,
                         markersize=5, linewidth=1.6, label=lb)
         for dim in dims:
@@ -138,15 +150,28 @@ def geometry_plot(documents: Mapping[str, Mapping[str, Any]], path: str | os.Pat
         ax.set_xlabel("rank k")
         ax.set_ylabel(stat)
         ax.set_ylim(-0.02, 1.02)
-        ax.set_title(f"{stat} of {rep} against rank (± sd over splits)", fontsize=10)
+        ax.set_title(f"{stat} of {rep} against rank (95% CI over splits)", fontsize=10)
         ax.grid(True, alpha=0.3)
         ax.legend(fontsize=8, loc="upper left")
     fig.tight_layout()
     return _save(fig, Path(path))
 
 
+def bar_positions(reps: Sequence[str], held: Mapping[str, Sequence[str]]) -> tuple[dict[str, list[float]], float]:
+    """x of each variant's bars (in ``reps`` order) and the bar width: each representation's group holds only
+    the variants that have it, centred on its tick, every bar of one width."""
+    width = 0.8 / max(1, max(sum(r in h for h in held.values()) for r in reps))
+    xs: dict[str, list[float]] = {lb: [] for lb in held}
+    for j, rep in enumerate(reps):
+        holders = [lb for lb, h in held.items() if rep in h]
+        for i, lb in enumerate(holders):
+            xs[lb].append(j + width * (i - (len(holders) - 1) / 2))
+    return xs, width
+
+
 def probe_plot(documents: Mapping[str, Mapping[str, Any]], path: str | os.PathLike[str]) -> Path | None:
-    """Action-probe R² (uniform) per representation, one bar per variant, ± sd over splits."""
+    """Action-probe R² (uniform) per representation, one bar per variant that has it (each group centred on
+    its representation, bars of one width), 95% CI over splits."""
     probes = {lb: d["probe_action"] for lb, d in documents.items() if "probe_action" in d}
     if not probes:
         return None
@@ -156,17 +181,16 @@ def probe_plot(documents: Mapping[str, Mapping[str, Any]], path: str | os.PathLi
     styles = variant_styles(list(probes))
     fig, axes = _figure("probe_r2", 1)
     ax = axes[0]
-    width = 0.8 / len(probes)
-    for i, (lb, doc) in enumerate(probes.items()):
-        xs = [j - 0.4 + width * (i + 0.5) for j, r in enumerate(reps) if r in doc["results"]]
+    xs, width = bar_positions(reps, {lb: list(doc["results"]) for lb, doc in probes.items()})
+    for lb, doc in probes.items():
         res = [doc["results"][r]["r2"] for r in reps if r in doc["results"]]
-        ax.bar(xs, [_y(s["mean"]) for s in res], width=width * 0.92, color=styles[lb]["color"],
-               yerr=[0.0 if s["sd"] is None else float(s["sd"]) for s in res], capsize=3, label=lb)
+        ax.bar(xs[lb], [_y(s["mean"]) for s in res], width=width * 0.92, color=styles[lb]["color"],
+               yerr=[ci95(s) for s in res], capsize=3, label=lb)
     ax.set_xticks(range(len(reps)))
     ax.set_xticklabels(reps)
     ax.set_xlabel("representation")
     ax.set_ylabel("R² on held-out episodes")
-    ax.set_title("action-probe R² (uniform over outputs; ± sd over splits)", fontsize=10)
+    ax.set_title("action-probe R² (uniform over outputs; 95% CI over splits)", fontsize=10)
     ax.axhline(0.0, color="#444444", linewidth=0.8)
     ax.grid(True, axis="y", alpha=0.3)
     ax.legend(fontsize=8)

@@ -274,6 +274,25 @@ def _task_map(variants: Sequence[Variant], shared: Sequence[int]) -> dict[int, i
     return out
 
 
+def task_names(variants: Sequence[Variant], tasks: Mapping[int, int] | None) -> dict[str, str]:
+    """Task id -> instruction, from the first export whose provenance lists its episodes' instructions."""
+    if tasks is None:
+        return {}
+    for v in variants:
+        episodes = (v.table.source.get("provenance") or {}).get("episodes")
+        if not isinstance(episodes, list):
+            continue
+        names: dict[str, str] = {}
+        for rec in episodes:
+            if isinstance(rec, Mapping) and isinstance(rec.get("id"), int) and isinstance(rec.get("instruction"), str):
+                task = tasks.get(rec["id"])
+                if task is not None:
+                    names.setdefault(str(task), rec["instruction"])
+        if names:
+            return dict(sorted(names.items(), key=lambda kv: int(kv[0])))
+    return {}
+
+
 def subset_table(table: RepresentationTable, episodes: Sequence[int], tasks: Mapping[int, int] | None = None) -> RepresentationTable:
     """The rows (and perturbed views) of ``episodes``; ``tasks`` overrides the task ids.
 
@@ -582,6 +601,7 @@ def compare(variants: Sequence[Variant], cfg: ReportConfig) -> dict[str, Any]:
         "variants": labels,
         "shared_episodes": shared,
         "tasks": None if tasks is None else {str(t): eps for t, eps in sorted(by_task.items())},
+        "task_names": task_names(variants, tasks),
         "differences": differences,
         "per_task": per_task,
         "similarity": similarity,

@@ -64,7 +64,7 @@ def test_temporal_plot_puts_horizons_on_an_even_axis_with_paper_styles(documents
     assert variant_styles(["full", "no_future", "mine", "theirs"]) == {
         "full": {"color": "#1976bc", "marker": "o", "linestyle": "-"},
         "no_future": {"color": "#e46432", "marker": "s", "linestyle": (0, (6, 4))},
-        "mine": {"color": "#7b3fa0", "marker": "v", "linestyle": "-"},
+        "mine": {"color": "#00838f", "marker": "v", "linestyle": "-"},
         "theirs": {"color": "#c2185b", "marker": "P", "linestyle": "-"},
     }
     assert PAPER_STYLES["no_vision"]["color"] == "#18a66b" and PAPER_STYLES["no_future_no_vision"]["marker"] == "D"
@@ -76,3 +76,24 @@ def test_write_plots_skips_what_the_documents_lack(documents, tmp_path):
     only_temporal = {v: {"temporal": d["temporal"]} for v, d in documents.items()}
     assert list(write_plots(only_temporal, tmp_path)) == ["temporal_cosine"]
     assert write_plots({"x": {}}, tmp_path / "none") == {}
+
+
+def test_error_bars_are_95_percent_intervals_and_dashed_variants_differ_in_hue():
+    import colorsys
+
+    from copper_probe.reports.plots import ci95
+
+    assert ci95({"mean": 0.0, "sd": 1.0, "n": 5}) == pytest.approx(2.7764451 / 5**0.5, rel=1e-6)  # t(0.975, 4)
+    assert ci95({"mean": 0.0, "sd": None, "n": 5}) == 0.0 and ci95({"mean": 0.0, "sd": 1.0, "n": 1}) == 0.0
+    dashed = [s["color"] for s in PAPER_STYLES.values() if s["linestyle"] != "-"]
+    hues = [colorsys.rgb_to_hsv(*(int(c[i:i + 2], 16) / 255 for i in (1, 3, 5)))[0] for c in dashed]
+    assert len(hues) == 2 and min(abs(hues[0] - hues[1]), 1 - abs(hues[0] - hues[1])) > 0.25
+
+
+def test_probe_bars_are_centred_groups_of_the_variants_that_have_each_representation():
+    from copper_probe.reports.plots import bar_positions
+
+    xs, width = bar_positions(["z", "v"], {"a": ["z", "v"], "b": ["z"], "c": ["z", "v"]})
+    assert width == pytest.approx(0.8 / 3)
+    assert xs["a"] == pytest.approx([-width, -width / 2 + 1]) and xs["b"] == pytest.approx([0.0])
+    assert xs["c"] == pytest.approx([width, 1 + width / 2])  # two bars on v, centred on its tick
