@@ -42,7 +42,7 @@ from copper_probe.extractors.attention import (
     _datasets_from_provenance,
     load_attention_export,
 )
-from copper_probe.formatting import pm, text_table
+from copper_probe.formatting import markdown_table, pm, signed_interval, text_table
 from copper_probe.io.episode_ids import split_episode_id
 from copper_probe.io.export import read_manifest
 from copper_probe.io.layout import ViewLayout
@@ -505,8 +505,6 @@ def focus_differences(doc: Mapping[str, Any], baseline: str, region: str = TASK_
 
 def differences_markdown(doc: Mapping[str, Any], baseline: str) -> list[str]:
     """The focus-differences table of a report: variant − baseline mass on the task-relevant pixels."""
-    from copper_probe.formatting import markdown_table, signed_interval
-
     rows = focus_differences(doc, baseline)
     if not rows:
         return []

@@ -17,6 +17,7 @@ from typing import Any
 
 from copper_probe.diagnostics import COMPARED
 from copper_probe.formatting import markdown_table, signed_interval
+from copper_probe.reports.findings import paper_orderings, verdict
 
 # The headline statistics of each compared document, in the order shown.
 HEADLINE: dict[str, tuple[str, ...]] = {
@@ -103,8 +104,6 @@ def summary_markdown(comparison: Mapping[str, Any], documents: Mapping[str, Mapp
     out += markdown_table(["comparison", "measure", "rep", "difference [95% CI]", "n", "k/D", "verdict"], table) + [""]
     labels = set(comparison["variants"])
     if comparison["baseline"] == "full" and "no_future" in labels:
-        from copper_probe.reports.findings import paper_orderings, verdict
-
         checks = paper_orderings(dict(comparison), dict(documents), dict(focus) if focus else None)
         claim_rows = []
         for c in checks:
