@@ -625,8 +625,8 @@ def check_released_switches(merged: Mapping[str, Any]) -> None:
         if value is None:
             continue
         key = value.strip().lower() if isinstance(value, str) else value
-        if isinstance(key, (dict, list)) or key not in accepted or (isinstance(key, int) and not isinstance(key, bool)
-                                                                    and False in accepted):  # fmt: skip
+        # Same type and value: 0 is not false, and a list or object never matches.
+        if not any(type(key) is type(a) and key == a for a in accepted):
             raise UserInputError(
                 f"checkpoint config {name}={value!r} is not implemented by the bundled model (it implements "
                 f"{implemented}); loading it would compute something else than the release does, so it is refused"

@@ -36,7 +36,7 @@ def _rewrite(path: Path, column: str, values) -> None:
     table = pq.read_table(path)
     i = table.column_names.index(column)
     field = table.schema.field(i)
-    table = table.set_column(i, field.name, pa.array(values, type=field.type if values is not None else None))
+    table = table.set_column(i, field.name, pa.array(values, type=field.type))
     pq.write_table(table, path)
 
 
