@@ -26,6 +26,7 @@ from copper_probe.viz.recording import (
     check_writable,
     open_viewer,
     stop_viewer,
+    viewer_url,
     write_attention_recording,
 )
 
@@ -148,7 +149,8 @@ def run_attention(args: argparse.Namespace) -> int:
     if args.spawn or args.serve:
         proc = open_viewer(args.out, serve=args.serve, bind=args.bind, port=args.port, grpc_port=args.grpc_port)
         if args.serve:
-            print(f"serving on http://{args.bind}:{args.port} (Ctrl-C stops)")
+            first = summary["steps"][str(cfg.episodes[0])][0]
+            print(f"serving on {viewer_url(args.port, args.grpc_port, args.bind, first)} (Ctrl-C stops)")
             try:
                 return int(proc.wait())
             except KeyboardInterrupt:

@@ -131,6 +131,24 @@ def minmax(x: torch.Tensor) -> torch.Tensor:
     return (x - lo) / span
 
 
+def peak_over_uniform(grid: torch.Tensor) -> float | None:
+    """How far one view's raw map is from flat: its largest patch value over its mean (1 = uniform).
+
+    A min–max normalised figure always shows a bright spot; this number says whether the
+    spot means anything (a map with all its mass on one of n patches gives n). None when
+    the view holds no mass (its patches sum to zero or less), which has no shape to measure.
+    """
+    x = grid.to(torch.float64).reshape(-1)
+    if x.numel() == 0:
+        raise UserInputError("peak_over_uniform needs a view with at least one patch, got an empty grid")
+    total = x.sum()
+    if not bool(torch.isfinite(total)):
+        raise UserInputError("an attention map holds NaN or inf values; the export is damaged, extract it again")
+    if total <= 0:
+        return None
+    return float(x.max() * x.numel() / total)
+
+
 # A map whose range is below this fraction of its magnitude is constant up to rounding
 # (bicubic weights sum to 1 only up to float error), so min–max must not blow it up.
 _CONSTANT_RTOL = 1e-9

@@ -25,13 +25,18 @@ The recording holds one entity per episode (``episode_<id>``), with timelines
 it logs, at each drawn step, ``attention_z/overlay`` and ``attention_v/overlay``
 (coloured, blended images), ``attention_z/map`` and ``attention_v/map`` (the
 normalised float maps as depth images, so the viewer can recolour them),
-``attention_z/patches`` / ``attention_v/patches`` (the raw patch grids) and
-``attention_v/points`` (the sampler's points); ``episode_<id>/<source>/attention_z_figure``
+``attention_z/patches`` / ``attention_v/patches`` (the raw patch grids),
+``attention_z/scale/peak_over_uniform`` / ``attention_v/scale/peak_over_uniform`` (the raw
+view map's largest patch over its mean: 1 for a flat map, so a figure whose min–max
+normalisation shows a bright spot on a flat map reads as unfocused; no series for a view
+without mass) and ``attention_v/points`` (the sampler's points); ``episode_<id>/<source>/attention_z_figure``
 and ``attention_v_figure`` are the views' overlays on one canvas (the paper's figure
 panel); ``episode_<id>/camera/<view>/rgb`` holds the RGB frame, ``episode_<id>/action`` and ``episode_<id>/state`` the scalars of
 every frame (one ``send_columns`` call each) and ``episode_<id>/instruction`` the
 task text. The blueprint draws each map kind as the paper does (a T for three
-views, wrists above the front view), one column per source.
+views, wrists above the front view), one column per source, with the series in tabs
+under them (each series named in its plot's legend) and the viewer paused on the
+``frame`` timeline, which opens it on the first frame.
 
 With segmentation masks (``--masks DIR``, :mod:`copper_probe.data.masks`), each drawn
 step also logs ``episode_<id>/camera/<view>/mask`` (a segmentation image, class names
@@ -83,7 +88,8 @@ from copper_probe.errors import UserInputError
 from copper_probe.extractors.attention import MAP_KINDS, AttentionExport
 from copper_probe.io.episode_ids import split_episode_id
 from copper_probe.io.layout import ViewLayout
-from copper_probe.metrics.focus import mask_regions
+from copper_probe.metrics.focus import TASK_RELEVANT, mask_regions
+from copper_probe.metrics.maps import peak_over_uniform
 from copper_probe.viz.attention import (
     CMAP_V,
     CMAP_Z,
@@ -164,11 +170,36 @@ def _short_view(view: str) -> str:
     return view.removeprefix("observation.images.").removeprefix("cam_").replace("_image", "").replace("_", " ")
 
 
-def build_blueprint(layout: ViewLayout, sources: Sequence[str], episodes: Sequence[int], masks: bool = False) -> Any:
-    """One tab per episode: per source a column with the m^Z and m^V figures, then the scalars and text.
+def _series_colour(kind: str | None, v: int) -> list[int]:
+    """A series' colour: m^Z in magma's hues, m^V in viridis', the uniform baselines in greys, by view."""
+    table = _SERIES_COLOURS.get(kind, _BASELINE_COLOURS)
+    return list(table[v % len(table)])
 
-    With ``masks`` each figure view also draws the view's segmentation mask over the
-    overlay, and the scalar row gains one attention-focus plot per source.
+
+_SERIES_COLOURS = {"attention_z": ((183, 55, 121), (240, 96, 93), (252, 166, 54)),
+                   "attention_v": ((49, 104, 142), (31, 158, 137), (142, 203, 57))}  # fmt: skip
+_BASELINE_COLOURS = ((150, 150, 150), (110, 110, 110), (190, 190, 190))
+
+
+def series_name(kind: str | None, view: str) -> str:
+    """The legend name of a view's series: ``m^Z high``, ``m^V left wrist``, ``uniform high`` (baselines)."""
+    return f"{MAP_TITLES[kind] if kind else 'uniform'} {_short_view(view)}"
+
+
+def build_blueprint(layout: ViewLayout, sources: Sequence[str], episodes: Sequence[int], masks: bool = False,
+                    focus_regions: Sequence[str] = (TASK_RELEVANT,)) -> Any:  # fmt: skip
+    """One tab per episode: per source a column with the m^Z and m^V figures, then the series and text.
+
+    The series sit in tabs under the figures, each as wide as the window, so that their
+    legends leave the data readable: per source the peak / uniform ratio of each view's
+    raw map (1 = flat, so a bright spot on a flat map reads as flat), then the action and
+    the state (legend hidden: their channels are named on hover). With ``masks`` each
+    figure view also draws the view's segmentation mask over the overlay, and focus tabs
+    come first, one per source and map: the map's mass on ``focus_regions`` (the
+    task-relevant union by default) in each view, beside the uniform baseline (the
+    region's area share in the view).
+    The viewer opens paused on the ``frame`` timeline; see :func:`viewer_url` for the
+    first-frame cursor.
     """
     import rerun.blueprint as rrb
 
@@ -191,17 +222,47 @@ def build_blueprint(layout: ViewLayout, sources: Sequence[str], episodes: Sequen
                     views.append(rrb.Spatial2DView(origin=origin, contents=contents, name=title))
                 kinds.append(_view_tree(views, layout, f"{src} {MAP_TITLES[kind]}"))
             columns.append(rrb.Vertical(*kinds, name=src))
-        plots = [
-            rrb.TimeSeriesView(origin=f"{base}/action", name="action"),
-            rrb.TimeSeriesView(origin=f"{base}/state", name="state"),
-        ]
-        if masks:
+        legend = rrb.PlotLegend(corner="LeftTop", visible=True)
+        plots = []
+        if masks:  # one tab per source and map: few enough series that the legend names them all
             for src in sources:
-                focus = [f"$origin/{view}/{kind}/focus/**" for view in layout.view_names for kind in MAP_KINDS]
-                plots.append(rrb.TimeSeriesView(origin=f"{base}/{src}", contents=focus, name=f"{src} focus"))
-        scalars = rrb.Horizontal(*plots, rrb.TextDocumentView(origin=f"{base}/instruction", name="instruction"))
-        tabs.append(rrb.Vertical(rrb.Horizontal(*columns), scalars, row_shares=[4, 1], name=base))
-    return rrb.Blueprint(rrb.Tabs(*tabs), collapse_panels=False)
+                for kind in MAP_KINDS:
+                    focus = [f"$origin/{src}/{view}/{kind}/focus/{region}/mass" for region in focus_regions
+                             for view in layout.view_names]  # fmt: skip
+                    focus += [f"$origin/camera/{view}/focus/{region}/baseline_mass" for region in focus_regions
+                              for view in layout.view_names]  # fmt: skip
+                    plots.append(rrb.TimeSeriesView(origin=base, contents=focus, name=f"{src} {MAP_TITLES[kind]} focus",
+                                                    plot_legend=legend))  # fmt: skip
+        for src in sources:
+            scale = [f"$origin/{view}/{kind}/scale/peak_over_uniform"
+                     for kind in MAP_KINDS for view in layout.view_names]  # fmt: skip
+            plots.append(rrb.TimeSeriesView(origin=f"{base}/{src}", contents=scale, name=f"{src} peak/uniform",
+                                            plot_legend=legend))  # fmt: skip
+        hidden = rrb.PlotLegend(visible=False)
+        plots += [
+            rrb.TimeSeriesView(origin=f"{base}/action", name="action", plot_legend=hidden),
+            rrb.TimeSeriesView(origin=f"{base}/state", name="state", plot_legend=hidden),
+        ]
+        scalars = rrb.Horizontal(rrb.Tabs(*plots, name="series"),
+                                 rrb.TextDocumentView(origin=f"{base}/instruction", name="instruction"),
+                                 column_shares=[5, 1])  # fmt: skip
+        tabs.append(rrb.Vertical(rrb.Horizontal(*columns), scalars, row_shares=[5, 2], name=base))
+    return rrb.Blueprint(rrb.Tabs(*tabs), rrb.TimePanel(timeline="frame", play_state="paused", state="collapsed"),
+                         rrb.BlueprintPanel(state="collapsed"), rrb.SelectionPanel(state="collapsed"),
+                         collapse_panels=False)  # fmt: skip
+
+
+def viewer_url(web_port: int, grpc_port: int, host: str = "127.0.0.1", frame: int | None = 0) -> str:
+    """The web viewer's address for a served recording, its time cursor on ``frame`` (``#when=frame@N``).
+
+    A blueprint cannot place the time cursor (Rerun's time panel has no field for it) and a
+    recording opens on its last time; the Viewer URL's ``#when`` fragment puts it on the
+    first drawn frame instead.
+    """
+    from urllib.parse import quote
+
+    rec = f"rerun+http://{host}:{grpc_port}/proxy" + ("" if frame is None else f"#when=frame@{int(frame)}")
+    return f"http://{host}:{web_port}/?url={quote(rec, safe='')}"
 
 
 def _recording_id(sources: Sequence[AttentionExport], cfg: AttentionRecordingConfig,
@@ -223,6 +284,7 @@ class EpisodeMasks:
     classes: Sequence[str]  # class names, index = class id
     regions: Mapping[str, Sequence[int]]  # region name -> class ids (copper_probe.metrics.focus.mask_regions)
     focus: Any  # the copper_probe.diagnostics.focus.FocusConfig of the series
+    plotted: Sequence[str] = (TASK_RELEVANT,)  # regions the blueprint's focus plot draws
 
 
 # Colours of the mask classes in the viewer, by class id (cycled); a class named "background" is transparent.
@@ -239,24 +301,39 @@ def _log_masks(rec: Any, base: str, layout: ViewLayout, masks: EpisodeMasks, f: 
 
 
 def _log_focus(rec: Any, base: str, name: str, kind: str, layout: ViewLayout, patch_map: torch.Tensor,
-               masks: EpisodeMasks, f: int, baseline_done: set[str]) -> None:  # fmt: skip
+               masks: EpisodeMasks, f: int, baseline_done: set[str], named: set[str]) -> None:  # fmt: skip
     """Mass and IoU of one map per view and region (present regions only); the baselines once per view."""
     import rerun as rr
 
-
     focus = frame_views_focus(patch_map, layout, [m[f] for m in masks.masks], masks.views, masks.regions, masks.focus)
-    for view, ff in zip(layout.view_names, focus, strict=True):
+    several = len(masks.plotted) > 1
+    for v, (view, ff) in enumerate(zip(layout.view_names, focus, strict=True)):
         if ff is None:
             continue
         for r, region in enumerate(masks.regions):
             if not bool(ff.present[r]):
                 continue
-            rec.log(f"{base}/{name}/{view}/{kind}/focus/{region}/mass", rr.Scalars(float(ff.mass[r])))
+            suffix = f" {region}" if several else ""
+            mass = f"{base}/{name}/{view}/{kind}/focus/{region}/mass"
+            _name_series(rec, named, mass, series_name(kind, view) + suffix, _series_colour(kind, v))
+            rec.log(mass, rr.Scalars(float(ff.mass[r])))
             rec.log(f"{base}/{name}/{view}/{kind}/focus/{region}/iou", rr.Scalars(float(ff.iou[r])))
             if view not in baseline_done:
-                rec.log(f"{base}/camera/{view}/focus/{region}/baseline_mass", rr.Scalars(float(ff.area[r])))
+                area = f"{base}/camera/{view}/focus/{region}/baseline_mass"
+                _name_series(rec, named, area, series_name(None, view) + suffix, _series_colour(None, v))
+                rec.log(area, rr.Scalars(float(ff.area[r])))
                 rec.log(f"{base}/camera/{view}/focus/{region}/baseline_iou", rr.Scalars(float(ff.random_iou[r])))
         baseline_done.add(view)
+
+
+def _name_series(rec: Any, named: set[str], entity: str, name: str, colour: list[int], width: float = 2.0) -> None:
+    """Give a scalar series its legend name and colour (static, once per entity)."""
+    import rerun as rr
+
+    if entity in named:
+        return
+    rec.log(entity, rr.SeriesLines(names=[name], colors=[colour], widths=[width]), static=True)
+    named.add(entity)
 
 
 def _log_episode(rec: Any, ds: Any, index: int, sources: Sequence[AttentionExport], layout: ViewLayout,
@@ -289,6 +366,7 @@ def _log_episode(rec: Any, ds: Any, index: int, sources: Sequence[AttentionExpor
         )  # fmt: skip
     rec.log(f"{base}/instruction", rr.TextDocument(info.task), static=True)
     decoded = ds.frames(index, steps, cams)
+    named: set[str] = set()  # series that have their legend name
     for n, f in enumerate(tqdm(steps, desc=f"episode {episode}", unit="step", disable=None)):
         rec.set_time("frame", sequence=int(f))
         rec.set_time("time", duration=float(times[f]))
@@ -305,10 +383,15 @@ def _log_episode(rec: Any, ds: Any, index: int, sources: Sequence[AttentionExpor
                 if patch_map is None:
                     continue
                 if masks is not None:
-                    _log_focus(rec, base, name, kind, layout, patch_map, masks, f, baseline_done)
+                    _log_focus(rec, base, name, kind, layout, patch_map, masks, f, baseline_done, named)
                 rendered = render_maps(patch_map, rgb, layout, _CMAPS[kind], smooth)
-                for view, vm in zip(layout.view_names, rendered, strict=True):
+                for v, (view, vm) in enumerate(zip(layout.view_names, rendered, strict=True)):
                     path = f"{base}/{name}/{view}/{kind}"
+                    ratio = peak_over_uniform(torch.from_numpy(vm.patches))
+                    if ratio is not None:  # a view without mass has no shape (and no focus series either)
+                        _name_series(rec, named, f"{path}/scale/peak_over_uniform", series_name(kind, view),
+                                     _series_colour(kind, v))  # fmt: skip
+                        rec.log(f"{path}/scale/peak_over_uniform", rr.Scalars(ratio))
                     rec.log(f"{path}/overlay", rr.Image(vm.overlay))
                     rec.log(
                         f"{path}/map", rr.DepthImage(vm.map01, meter=1.0, colormap=_CMAPS[kind], depth_range=[0.0, 1.0])
@@ -396,7 +479,9 @@ def write_attention_recording(
                 d, index = split_episode_id(e)
                 ep_masks = None if focus_setup is None else focus_setup["episode"](e, steps)
                 _log_episode(rec, opened[d], index, sources, layout, e, steps, cfg.smooth, names, ep_masks)
-            rec.send_blueprint(build_blueprint(layout, names, list(plan), masks=focus_setup is not None))
+            plotted = (TASK_RELEVANT,) if focus_setup is None else focus_setup["plotted"]
+            rec.send_blueprint(build_blueprint(layout, names, list(plan), masks=focus_setup is not None,
+                                               focus_regions=plotted))  # fmt: skip
         finally:
             rec.flush()
             rec.disconnect()
@@ -428,6 +513,8 @@ def _focus_setup(source: AttentionExport, roots: Sequence[Path], plan: Mapping[i
                 "one class list for every folder; make the info.json files agree"
             )
     regions = mask_regions(classes, cfg.relevant)
+    # The focus plot draws the task-relevant union; without one, every class but the background.
+    plotted = (TASK_RELEVANT,) if TASK_RELEVANT in regions else tuple(r for r in regions if r != "background")
     for e in plan:
         d, _ = split_episode_id(e)
         if d >= len(sets):
@@ -443,11 +530,11 @@ def _focus_setup(source: AttentionExport, roots: Sequence[Path], plan: Mapping[i
             frames[d] = dataset_frames(source, roots[d] if d < len(roots) else None)
         views = frames[d].views
         return EpisodeMasks(masks=episode_masks(sets[d], frames[d], index, steps), views=views, classes=classes,
-                            regions=regions, focus=cfg)  # fmt: skip
+                            regions=regions, focus=cfg, plotted=plotted)  # fmt: skip
 
     key = {"q": float(cfg.q), "smooth": cfg.smooth, "regions": {r: list(ids) for r, ids in regions.items()},
            "mask_folders": [{"path": str(m.root), "info_sha256": m.info_sha256} for m in sets]}  # fmt: skip
-    return {"masks": sets, "key": key, "episode": episode}
+    return {"masks": sets, "key": key, "episode": episode, "plotted": plotted}
 
 
 # ---------------------------------------------------------------------- viewers

@@ -99,3 +99,18 @@ def test_mv_of_tokens_equal_to_one_patch_key_peaks_there():
     assert torch.equal(batch[1], mv)
 
 
+
+
+def test_peak_over_uniform_is_one_for_a_flat_map_and_n_for_a_one_hot_one():
+    from copper_probe.metrics.maps import peak_over_uniform
+
+    assert peak_over_uniform(torch.full((3, 4), 0.25)) == pytest.approx(1.0, abs=1e-15)
+    one_hot = torch.zeros(3, 4)
+    one_hot[1, 2] = 0.7
+    assert peak_over_uniform(one_hot) == pytest.approx(12.0, abs=1e-12)
+    assert peak_over_uniform(torch.tensor([[1.0, 3.0]])) == pytest.approx(1.5, abs=1e-15)
+    assert peak_over_uniform(torch.zeros(2, 2)) is None  # no mass, no shape
+    with pytest.raises(UserInputError, match="NaN or inf"):
+        peak_over_uniform(torch.tensor([[float("nan"), 1.0]]))
+    with pytest.raises(UserInputError, match="at least one patch"):
+        peak_over_uniform(torch.zeros(0, 3))

@@ -373,3 +373,21 @@ def _walk(bp):
 
     visit(bp.root_container)
     return names
+
+
+def test_the_viewer_opens_paused_on_the_first_frame(world):
+    from urllib.parse import unquote
+
+    from copper_probe.viz.recording import build_blueprint, viewer_url
+
+    bp = build_blueprint(tiny_layout(), ["full"], [0])
+    # Paused on the frame timeline the viewer starts at the timeline's first frame (checked in the
+    # web viewer); a served recording's address also carries the cursor.
+    assert (bp.time_panel.timeline, bp.time_panel.play_state) == ("frame", "paused")
+    url = viewer_url(9090, 9876, "127.0.0.1", 3)
+    assert url.startswith("http://127.0.0.1:9090/?url=")
+    assert unquote(url.split("url=", 1)[1]) == "rerun+http://127.0.0.1:9876/proxy#when=frame@3"
+    # The action and state legends (one entry per channel) are hidden, so they cover no data.
+    series = bp.root_container.contents[0].contents[1].contents[0]
+    action = next(v for v in series.contents if v.name == "action")
+    assert action.properties["PlotLegend"].visible.as_arrow_array().to_pylist() == [False]

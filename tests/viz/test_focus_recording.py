@@ -133,10 +133,48 @@ def test_the_blueprint_adds_the_masks_and_a_focus_plot():
     from copper_probe.viz.recording import build_blueprint
 
     tab = build_blueprint(tiny_layout(), ["full"], [0], masks=True).root_container.contents[0]
-    scalars = tab.contents[1]
-    assert [v.name for v in scalars.contents] == ["action", "state", "full focus", "instruction"]
-    assert "$origin/cam_high/attention_z/focus/**" in scalars.contents[2].contents
+    series, text = tab.contents[1].contents
+    assert [v.name for v in series.contents] == ["full m^Z focus", "full m^V focus", "full peak/uniform", "action",
+                                                 "state"]  # fmt: skip
+    assert text.name == "instruction"
+    z_focus = series.contents[0]
+    assert "$origin/full/cam_high/attention_z/focus/task_relevant/mass" in z_focus.contents
+    assert "$origin/camera/cam_high/focus/task_relevant/baseline_mass" in z_focus.contents
+    assert not any("attention_v" in c for c in z_focus.contents)  # one map per tab: six series, all named
+    assert len(z_focus.contents) == 6
     front = tab.contents[0].contents[0].contents[0].contents[1]  # the m^Z figure's front view
     assert front.contents == ["$origin/attention_z/overlay", "/episode_0/camera/cam_high/mask"]
-    plain = build_blueprint(tiny_layout(), ["full"], [0]).root_container.contents[0]
-    assert [v.name for v in plain.contents[1].contents] == ["action", "state", "instruction"]
+
+
+def _static(path, column: str) -> dict[str, list]:
+    """Entity -> the values of a static ``column`` (e.g. the legend names of its series)."""
+    out: dict[str, list] = {}
+    for ch in RrdReader(path).store().stream().to_chunks():
+        rb = ch.to_record_batch()
+        if column in rb.schema.names and "frame" not in rb.schema.names:
+            out[ch.entity_path] = rb.column(column).to_pylist()[-1]
+    return out
+
+
+def test_each_view_has_its_map_scale_and_every_series_a_legend_name(world, tmp_path):
+    out = tmp_path / "scale.rrd"
+    src = load_attention_export(world["full"])
+    write_attention_recording([src], out, AttentionRecordingConfig(episodes=(0,), steps=None),
+                              masks=[open_masks(world["masks"])])  # fmt: skip
+    rows = _rows(out)
+    # m^Z is one-hot on patch 0 of the front view's 4 x 4 patches: its peak is 16 times a flat map's.
+    scale = rows["/episode_0/full/cam_high/attention_z/scale/peak_over_uniform"]
+    assert [f for f, _ in scale] == list(range(7))
+    assert [v[0] for _, v in scale] == pytest.approx([16.0] * 7, abs=1e-9)
+    # The wrists hold none of m^Z's mass: no scale (as no focus) for them.
+    assert not any("wrist/attention_z/scale" in e for e in rows)
+    for view in VIEWS:
+        values = [v[0] for _, v in rows[f"/episode_0/full/{view}/attention_v/scale/peak_over_uniform"]]
+        assert len(values) == 7 and all(v >= 1.0 for v in values), view
+    names = _static(out, "SeriesLines:names")
+    assert names["/episode_0/full/cam_high/attention_z/scale/peak_over_uniform"] == ["m^Z high"]
+    assert names["/episode_0/full/cam_left_wrist/attention_v/focus/task_relevant/mass"] == ["m^V left wrist"]
+    assert names["/episode_0/camera/cam_right_wrist/focus/task_relevant/baseline_mass"] == ["uniform right wrist"]
+    plotted = [e for e in rows if e.endswith(("/task_relevant/mass", "/task_relevant/baseline_mass",
+                                              "/peak_over_uniform"))]  # fmt: skip
+    assert plotted and all(e in names for e in plotted)  # every plotted series is named in its legend
