@@ -169,7 +169,15 @@ def _screenshot(cmd: list[str], tries: int = 2, timeout: float = 90.0) -> None:
                     reason="Debian's chromium is not installed (apt-get install chromium)")
 def test_page_renders_in_headless_chromium(explorer, tmp_path):
     connected = threading.Event()
-    explorer.server.on_client_connect(lambda client: connected.set())
+    dialogs = []
+
+    def on_connect(client):
+        dialog = explorer.open_enlarged(client)  # the enlarged frame opens on a real page's client, and closes
+        dialogs.append(dialog)
+        dialog.close()
+        connected.set()
+
+    explorer.server.on_client_connect(on_connect)
     shot = tmp_path / "shot.png"
     cmd = [
         "chromium", "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
@@ -178,6 +186,7 @@ def test_page_renders_in_headless_chromium(explorer, tmp_path):
     ]  # fmt: skip
     _screenshot(cmd)
     assert connected.is_set()  # the page opened the viser websocket
+    assert len(dialogs) == 1 and dialogs[0].closed
     import cv2
 
     image = cv2.cvtColor(cv2.imread(str(shot)), cv2.COLOR_BGR2RGB)
@@ -207,3 +216,97 @@ def test_frames_of_an_unreachable_dataset_give_a_note(exports, tmp_path):
         assert image is None and note.startswith("the export's provenance has no camera layout")
     finally:
         ex.stop()
+
+
+def test_camera_framing_sees_a_sphere_of_points_whole():
+    from copper_probe.viz.explorer import camera_framing
+
+    rng = np.random.default_rng(0)
+    d = rng.normal(size=(500, 3))
+    centre = np.array([0.3, -0.2, 0.1])
+    pts = centre + 0.4 * d / np.linalg.norm(d, axis=1, keepdims=True)
+    pts = np.concatenate([pts, centre + 0.4 * np.eye(3), centre - 0.4 * np.eye(3)])  # the box is exactly +-0.4
+    fov = np.pi / 3
+    look_at, position, radius = camera_framing(pts, fov, direction=(0.0, -2.0, 0.0), margin=1.0)
+    np.testing.assert_allclose(look_at, centre, atol=1e-12)
+    assert radius == pytest.approx(0.4, abs=1e-12)
+    # At distance r / sin(fov / 2) the sphere touches the view's top and bottom.
+    np.testing.assert_allclose(position, centre + np.array([0.0, -0.8, 0.0]), atol=1e-12)
+    # One point still gives a usable view; no points is refused.
+    _, _, r1 = camera_framing(np.zeros((1, 3)), fov)
+    assert r1 == 0.05
+    with pytest.raises(UserInputError, match=r"points \[n >= 1, 3\]"):
+        camera_framing(np.zeros((0, 3)), fov)
+
+
+def test_the_camera_slides_clear_of_the_panel():
+    from copper_probe.viz.explorer import PANEL_SHARE, _clear_of_panel
+
+    at, pos = _clear_of_panel(np.zeros(3), np.array([0.0, -2.0, 0.0]), np.pi / 2, 1.5)
+    # Looking along +y with +z up, right is +x; half the page's width at distance 2 is 2 * tan(45°) * 1.5.
+    np.testing.assert_allclose(at, [3.0 * PANEL_SHARE, 0.0, 0.0], atol=1e-12)
+    np.testing.assert_allclose(pos - at, [0.0, -2.0, 0.0], atol=1e-12)
+
+
+def test_legend_fade_point_size_axes_and_the_episode_toggle(explorer):
+    from copper_probe.viz.explorer import _KIND_COLOURS, faded
+
+    ex = explorer
+    names = ex.variants["full"].table.perturbed.names
+    assert names and all(n in ex.legend.content for n in names) and "faded" in ex.legend.content
+    assert "first frame" in ex.legend.content and "last frame" in ex.legend.content
+    points = next(n for n in ex._nodes if n.name.endswith("/perturbed/points"))
+    kinds = ex.variants["full"].table.perturbed.kind.numpy()
+    np.testing.assert_array_equal(points.colors, faded(_KIND_COLOURS[kinds % len(_KIND_COLOURS)]))
+    ex.fade_perturbed.value = False
+    points = next(n for n in ex._nodes if n.name.endswith("/perturbed/points"))
+    np.testing.assert_array_equal(points.colors, _KIND_COLOURS[kinds % len(_KIND_COLOURS)])
+    assert "faded" not in ex.legend.content
+    ex.show_perturbed.value = False
+    assert not any(n in ex.legend.content for n in names)  # no perturbed states drawn, none named
+
+    states = [n for n in ex._nodes if n.name.endswith("/states")]
+    before = states[0].point_size
+    ex.point_size.value = 2.0
+    assert [n for n in ex._nodes if n.name.endswith("/states")][0].point_size == pytest.approx(2 * before)
+
+    labels = [n.text for n in ex._axis_nodes if hasattr(n, "text")]
+    shares = ex.projection("full", "z").explained
+    assert labels == [f"PC{i + 1} ({100 * shares[i]:.0f}%)" for i in range(3)]
+
+    ex.show_all(False)
+    assert ex.shown_episodes() == [] and ex._nodes == []
+    ex.show_all(True)
+    assert ex.shown_episodes() == [0, 1] and len(ex._nodes) == 4
+
+
+def test_the_camera_frames_the_drawn_states(explorer):
+    from copper_probe.viz.explorer import PAGE_ASPECT, _clear_of_panel, camera_framing
+
+    ex = explorer
+    ex.frame_camera()
+    look_at, position, _ = camera_framing(ex._drawn_points(), ex.server.initial_camera.fov)
+    at, pos = _clear_of_panel(look_at, position, ex.server.initial_camera.fov, PAGE_ASPECT)
+    np.testing.assert_allclose(ex.server.initial_camera.look_at, at, atol=1e-9)
+    np.testing.assert_allclose(ex.server.initial_camera.position, pos, atol=1e-9)
+
+
+def test_slider_marks_name_the_frames_with_maps_and_the_frame_enlarges(explorer, exports):
+    from copper_probe.viz.explorer import attention_marks
+
+    assert attention_marks([0, 1, 2, 3, 4, 5], {0, 5}) == ((0, "0"), (5, "5"))
+    assert attention_marks([3, 4], set()) is None
+    ex = explorer
+    assert "attention maps at frames 0, 5, 11" in ex.info.content
+    ex.focus.value = "1"
+    assert "attention maps at frames 2 (the slider's marks)" in ex.info.content
+    ex.focus.value = "0"
+    ex.frame.value = 5
+    image, note = ex.enlarged_image(scale=2)
+    panels, _ = ex.frame_panels("full", 0, 5)
+    assert note == "m^Z and m^V overlays (top to bottom)" and len(panels) == 2
+    h, w = panels[0].shape[:2]
+    assert image.shape == (2 * (2 * h + 4), 2 * w, 3)
+    np.testing.assert_array_equal(image[: 2 * h : 2, ::2], panels[0])
+    np.testing.assert_array_equal(image[2 * (h + 4) :: 2, ::2], panels[1])
+    np.testing.assert_array_equal(np.asarray(ex.image.image), np.concatenate(panels, axis=1))
