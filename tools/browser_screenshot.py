@@ -52,7 +52,7 @@ def _wait_http(url: str, timeout: float) -> None:
 
 
 async def _capture(ws_url: str, url: str, out: Path, wait_s: float, width: int, height: int,
-                   script: str | None) -> str | None:  # fmt: skip
+                   script: str | None, clicks: tuple[tuple[int, int], ...] = ()) -> str | None:  # fmt: skip
     async with websockets.connect(ws_url, max_size=2**28) as ws:
         counter = 0
 
@@ -77,13 +77,17 @@ async def _capture(ws_url: str, url: str, out: Path, wait_s: float, width: int, 
             value = await call("Runtime.evaluate", expression=script, returnByValue=True, awaitPromise=True)
             result = json.dumps(value.get("result", {}).get("value"))
             await asyncio.sleep(2.0)
+        for x, y in clicks:  # a canvas app (the Rerun viewer) is driven by mouse events, not the DOM
+            for kind in ("mouseMoved", "mousePressed", "mouseReleased"):
+                await call("Input.dispatchMouseEvent", type=kind, x=x, y=y, button="left", clickCount=1)
+            await asyncio.sleep(3.0)
         shot = await call("Page.captureScreenshot", format="png")
         out.write_bytes(base64.b64decode(shot["data"]))
         return result
 
 
 def screenshot(url: str, out: Path, wait_s: float = 25.0, size: tuple[int, int] = (1600, 1000),
-               script: str | None = None) -> str | None:  # fmt: skip
+               script: str | None = None, clicks: tuple[tuple[int, int], ...] = ()) -> str | None:  # fmt: skip
     """Open ``url`` in headless Chromium, wait ``wait_s`` real seconds, save the viewport to ``out``."""
     exe = shutil.which("chromium") or shutil.which("chromium-browser") or shutil.which("google-chrome")
     if exe is None:
@@ -100,7 +104,8 @@ def screenshot(url: str, out: Path, wait_s: float = 25.0, size: tuple[int, int] 
         _wait_http(f"http://127.0.0.1:{port}/json/version", 30)
         with urllib.request.urlopen(f"http://127.0.0.1:{port}/json/list", timeout=5) as r:
             pages = [t for t in json.load(r) if t.get("type") == "page"]
-        return asyncio.run(_capture(pages[0]["webSocketDebuggerUrl"], url, out, wait_s, size[0], size[1], script))
+        return asyncio.run(_capture(pages[0]["webSocketDebuggerUrl"], url, out, wait_s, size[0], size[1], script,
+                                    clicks))  # fmt: skip
     finally:
         os.killpg(proc.pid, signal.SIGTERM)
         proc.wait(timeout=10)
@@ -118,6 +123,8 @@ def main() -> int:
     p.add_argument("--port", type=int, default=9090)
     p.add_argument("--grpc-port", type=int, default=9876)
     p.add_argument("--script", help="JavaScript evaluated after the wait (its value is printed)")
+    p.add_argument("--click", action="append", default=[], metavar="X,Y",
+                   help="click at page pixel X,Y after the wait (repeatable, in order; 3 s after each)")
     a = p.parse_args()
     w, h = (int(x) for x in a.size.lower().split("x"))
     server = None
@@ -133,7 +140,8 @@ def main() -> int:
     if url is None:
         p.error("give a URL or --serve-rrd")
     try:
-        value = screenshot(url, a.out, a.wait, (w, h), a.script)
+        clicks = tuple(tuple(int(v) for v in c.split(",")) for c in a.click)
+        value = screenshot(url, a.out, a.wait, (w, h), a.script, clicks)
         if value is not None:
             print(value)
     finally:
