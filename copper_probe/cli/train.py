@@ -41,6 +41,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of the init, batches and noise (default 0)")
     p.add_argument("--checkpoint-every", type=int, default=500, help="steps between checkpoints (default 500)")
     p.add_argument("--log-every", type=int, default=50, help="steps between loss log entries (default 50)")
+    p.add_argument("--augment-shift", type=int, default=0, metavar="PX",
+                   help="shift each view by a random offset of up to PX pixels per sample, edges replicated "
+                        "(default 0: none); the world tokens are recomputed from the shifted views")
     p.add_argument("--threads", type=int, default=1, help="torch threads (default 1; results depend on it)")
     p.add_argument("--overwrite", action="store_true", help="start afresh even if OUT holds a run")
     p.add_argument("--no-resume", action="store_true", help="refuse to continue a run found in OUT")
@@ -91,7 +94,8 @@ def run_train(args: argparse.Namespace) -> int:
     tcfg = TrainConfig(variant=args.variant, steps=args.steps, batch_size=args.batch_size, lr=args.lr,
                        ema_decay=args.ema_decay, future_weight=args.future_weight,
                        holdout_per_task=args.holdout_per_task, seed=args.seed,
-                       checkpoint_every=args.checkpoint_every, log_every=args.log_every)  # fmt: skip
+                       checkpoint_every=args.checkpoint_every, log_every=args.log_every,
+                       augment_shift=args.augment_shift)  # fmt: skip
     record = train(args.dataset, args.out, tcfg, resume=not args.no_resume, overwrite=args.overwrite,
                    stop_after=args.stop_after, show_progress=sys.stderr.isatty())  # fmt: skip
     last = record["log"][-1] if record["log"] else {}

@@ -102,6 +102,7 @@ class TrainConfig:
     hidden_dim: int = 64  # MoT width d_v (num_heads x 16)
     dino_dim: int = 32  # current-frame encoder width
     ffn_mult: int = 2  # MoT FFN width / hidden_dim
+    augment_shift: int = 0  # random shift of each view by up to this many pixels per sample (0: none)
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
@@ -119,6 +120,8 @@ class TrainConfig:
         for name in ("compact_dim", "hidden_dim", "dino_dim"):
             if getattr(self, name) % 16:
                 raise UserInputError(f"--{name.replace('_', '-')} must be a multiple of 16, got {getattr(self, name)}")
+        if not isinstance(self.augment_shift, int) or isinstance(self.augment_shift, bool) or self.augment_shift < 0:
+            raise UserInputError(f"--augment-shift must be an integer >= 0 (pixels), got {self.augment_shift!r}")
         if self.holdout_per_task < 0 or self.warmup < 0 or self.seed < 0 or self.future_weight < 0:
             raise UserInputError("--holdout-per-task, --warmup, --seed and --future-weight must be >= 0")
 
@@ -236,18 +239,56 @@ def shifted(u: torch.Tensor, shift: float) -> torch.Tensor:
     return shift * u / (1 + (shift - 1) * u)
 
 
+def shifted_views(views: list[torch.Tensor], shift: int, gen: torch.Generator) -> list[torch.Tensor]:
+    """Each view of each sample moved by a random whole-pixel offset in [-shift, shift]², edges replicated.
+
+    Args:
+        views: uint8 [B, 3, h, w] per view, as ``TrainingData.views`` holds them.
+        shift: the largest offset in pixels (0 returns the views unchanged, drawing nothing).
+        gen: the run's generator (offsets drawn per sample and view, in that order).
+
+    Returns:
+        float32 [B, 3, h, w] per view in [-1, 1], as ``TrainingData.model_views`` gives them.
+    """
+    out = []
+    for v in views:
+        x = v.to(torch.float32)
+        if shift:
+            b, _, h, w = x.shape
+            padded = torch.nn.functional.pad(x, (shift, shift, shift, shift), mode="replicate")
+            offsets = torch.randint(0, 2 * shift + 1, (b, 2), generator=gen).tolist()
+            x = torch.stack([padded[i, :, dy : dy + h, dx : dx + w] for i, (dy, dx) in enumerate(offsets)])
+        out.append(x * (2.0 / 255.0) - 1.0)
+    return out
+
+
 def training_loss(policy: Any, decoder: Any, data: Any, rows: torch.Tensor, text: tuple[torch.Tensor, torch.Tensor],
-                  tcfg: TrainConfig, gen: torch.Generator) -> tuple[torch.Tensor, dict[str, float]]:  # fmt: skip
-    """The joint loss on the frames ``rows`` [B] of ``data``; returns (loss, {name: value})."""
+                  tcfg: TrainConfig, gen: torch.Generator,
+                  world_encoder: Any | None = None) -> tuple[torch.Tensor, dict[str, float]]:  # fmt: skip
+    """The joint loss on the frames ``rows`` [B] of ``data``; returns (loss, {name: value}).
+
+    With ``tcfg.augment_shift`` the views are shifted (:func:`shifted_views`) and the world
+    tokens of the current frame are recomputed from the shifted views by ``world_encoder``
+    (the frozen source that made ``data.world``); the prediction targets stay unshifted.
+    """
 
     cfg = policy.cfg
     b = rows.shape[0]
     emb, mask = text[0][data.task[rows]], text[1][data.task[rows]]  # (B, L, D), (B, L)
     z = v = None
+    views = None
+    if tcfg.augment_shift and (cfg.use_world or cfg.use_vision):
+        views = shifted_views([x[rows] for x in data.views], tcfg.augment_shift, gen)
     if cfg.use_world:
-        z, _ = policy.compactor(policy.normalize_world(data.world[rows]), emb, mask)  # (B, K, d)
+        source = data.world[rows]
+        if views is not None:
+            if world_encoder is None:
+                raise UserInputError("--augment-shift with world input needs the frozen world encoder")
+            with torch.no_grad():
+                source = world_encoder([x.unsqueeze(2) for x in views])
+        z, _ = policy.compactor(policy.normalize_world(source), emb, mask)  # (B, K, d)
     if cfg.use_vision:
-        views = data.model_views(rows)
+        views = views if views is not None else data.model_views(rows)
         if tcfg.variant in BLIND_VARIANTS:
             views = [torch.zeros_like(x) for x in views]
         v = policy.abstract_grid_sampler(policy.current_spatial_dino_encoder(views)).tokens
@@ -422,7 +463,7 @@ def train(dataset: str | Path, out: str | Path, tcfg: TrainConfig, *, resume: bo
         for g in opt.param_groups:
             g["lr"] = lr_at(step, tcfg)
         rows = torch.randint(n, (tcfg.batch_size,), generator=gen)
-        loss, parts = training_loss(policy, decoder, data, rows, text, tcfg, gen)
+        loss, parts = training_loss(policy, decoder, data, rows, text, tcfg, gen, world)
         if not math.isfinite(parts["total"]):
             raise UserInputError(f"training diverged at step {step} (loss {parts['total']}); lower --lr")
         opt.zero_grad(set_to_none=True)

@@ -239,3 +239,61 @@ def test_extraction_finds_the_text_embeddings_beside_the_checkpoint(sim_ds, tmp_
     manifest = read_manifest(tmp_path / "e")
     text = json.dumps(manifest)
     assert "text_embeddings.safetensors" in text and "word-table (seed 0)" in text
+
+
+def test_shifted_views_are_crops_of_the_edge_padded_frame():
+    from copper_probe.training.trainer import shifted_views
+
+    gen = torch.Generator().manual_seed(0)
+    v = torch.randint(0, 256, (5, 3, 16, 20), dtype=torch.uint8, generator=gen)
+    # No shift draws nothing and gives exactly the model's [-1, 1] views.
+    before = gen.get_state()
+    (same,) = shifted_views([v], 0, gen)
+    assert torch.equal(gen.get_state(), before)
+    torch.testing.assert_close(same, v.float() * (2.0 / 255.0) - 1.0, rtol=0, atol=0)
+    # A shift of s: every sample is some window of the frame padded by s with its edge pixels.
+    s = 3
+    (moved,) = shifted_views([v], s, torch.Generator().manual_seed(1))
+    padded = torch.nn.functional.pad(v.float(), (s, s, s, s), mode="replicate") * (2.0 / 255.0) - 1.0
+    found = []
+    for i in range(5):
+        hits = [(dy, dx) for dy in range(2 * s + 1) for dx in range(2 * s + 1)
+                if torch.equal(padded[i, :, dy : dy + 16, dx : dx + 20], moved[i])]  # fmt: skip
+        assert hits, i
+        found.append(hits[0])
+    assert len(set(found)) > 1  # the offsets differ between samples
+    # The same generator state gives the same shifts (runs stay reproducible).
+    (again,) = shifted_views([v], s, torch.Generator().manual_seed(1))
+    assert torch.equal(again, moved)
+
+
+def test_augmented_runs_are_reproducible_and_recorded(sim_ds, tmp_path):
+    a = train(sim_ds, tmp_path / "a", _cfg(augment_shift=4, steps=4))
+    train(sim_ds, tmp_path / "b", _cfg(augment_shift=4, steps=4))
+    assert _files(tmp_path / "a") == _files(tmp_path / "b")
+    assert a["train_config"]["augment_shift"] == 4
+    plain = train(sim_ds, tmp_path / "c", _cfg(steps=4))
+    assert plain["train_config"]["augment_shift"] == 0 and plain["log"] != a["log"]
+    with pytest.raises(UserInputError, match=r"--augment-shift must be an integer >= 0 \(pixels\), got -1"):
+        TrainConfig(augment_shift=-1)
+
+
+def test_unshifted_world_tokens_are_the_precomputed_ones(sim_ds):
+    from copper_probe.data.lerobot import open_dataset
+    from copper_probe.training.data import load_training_data
+    from copper_probe.training.trainer import (
+        dataset_cameras,
+        model_config,
+        pixel_world_encoder,
+        shifted_views,
+    )
+
+    ds = open_dataset(sim_ds)
+    cfg = model_config(ds, dataset_cameras(ds), TrainConfig())
+    world = pixel_world_encoder(cfg)
+    data = load_training_data(ds, cfg, [v.key for v in cfg.views], [0], world)
+    rows = torch.tensor([0, 3, 7])
+    views = shifted_views([x[rows] for x in data.views], 0, torch.Generator())
+    with torch.no_grad():
+        again = world([x.unsqueeze(2) for x in views])
+    torch.testing.assert_close(again, data.world[rows], rtol=0, atol=1e-6)
