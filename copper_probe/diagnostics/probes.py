@@ -27,6 +27,9 @@ from copper_probe.formatting import markdown_table, num, pm, text_table
 from copper_probe.io.table import RepresentationTable
 from copper_probe.metrics.probes import (
     DEFAULT_ALPHAS,
+    LOGISTIC_PATH_MAX_ITER,
+    LOGISTIC_SOLVERS,
+    PATH_PATIENCE,
     ProbeConfig,
     action_probe,
     nuisance_probe,
@@ -53,13 +56,18 @@ class ProbeOptions:
     rep: tuple[str, ...] | None = option(None, "--rep", parse=str_list,
                                           help="representations, '+' joins (default: z,v,z+v where present)")
     cv_folds: int = option(_D.cv_folds, "--cv-folds", help="grouped folds for the strength (default {default})")
+    solver: str = option(_D.solver, "--solver", choices=LOGISTIC_SOLVERS,
+                         help="logistic fits of --target perturbation: path (preconditioned L-BFGS to a gradient "
+                              "tolerance, the strength path stopped past the CV minimum) or full (every strength, "
+                              "plain L-BFGS for a fixed iteration count) (default {default})")
 
     def __post_init__(self) -> None:
         self.config()  # the metrics' checks, before any input is read
 
     def config(self) -> ProbeConfig:
         """The metrics' settings."""
-        return ProbeConfig(n_splits=self.n_splits, test_fraction=self.test_fraction, seed=self.seed, cv_folds=self.cv_folds)
+        return ProbeConfig(n_splits=self.n_splits, test_fraction=self.test_fraction, seed=self.seed, cv_folds=self.cv_folds,
+                           solver=self.solver)
 
 
 def run(table: RepresentationTable, options: ProbeOptions = ProbeOptions(), variant: str | None = None) -> dict[str, Any]:
@@ -81,6 +89,13 @@ def document(table: RepresentationTable, target: str, cfg: ProbeConfig, reps: An
         "standardisation": "training statistics of each fit",
         "strength": "grouped cross-validation inside the training episodes",
     }
+    if target == "perturbation":
+        doc["readings"]["logistic"] = (
+            f"preconditioned L-BFGS to a gradient tolerance of {cfg.tol:g} (at most {LOGISTIC_PATH_MAX_ITER} "
+            f"iterations), warm-started from the next stronger strength, the path stopped {PATH_PATIENCE} strengths "
+            "past the cross-validation minimum (per split: strengths_fitted, weakest_fitted, fits_short_of_tol)"
+            if cfg.solver == "path" else f"plain L-BFGS, {cfg.max_iter} iterations at most, every strength"
+        )
     fn = action_probe if target == "action" else nuisance_probe
     doc["results"] = {rep: fn(table, rep, cfg) for rep in names}
     return doc
@@ -132,7 +147,11 @@ def settings_markdown(doc: Mapping[str, Any]) -> list[str]:
     protocol = len(alphas) == len(DEFAULT_ALPHAS) and st.get("cv_folds") == 5
     grid = f"{len(alphas)} strengths ({alphas[0]:g} … {alphas[-1]:g})" if alphas else "default strengths"
     line = f"Settings: {grid}, {st.get('cv_folds')} grouped folds"
-    if st.get("target") == "perturbation" and st.get("max_iter") is not None:
+    if st.get("target") == "perturbation" and st.get("solver", "full") == "path":
+        line += (f"; logistic fits to a preconditioned gradient tolerance of {st.get('tol', 1e-6):g} (at most "
+                 f"{LOGISTIC_PATH_MAX_ITER} L-BFGS iterations), strengths fitted from the strongest down to "
+                 f"{PATH_PATIENCE} past the cross-validation minimum")
+    elif st.get("target") == "perturbation" and st.get("max_iter") is not None:
         line += f", at most {st['max_iter']} L-BFGS iterations per fit"
     line += ": PROTOCOL.md's grid." if protocol else ": **reduced** from PROTOCOL.md's 19 strengths and 5 folds."
     return [line, ""]

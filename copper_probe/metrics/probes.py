@@ -37,6 +37,9 @@ from copper_probe.metrics.stats import summarize
 logger = logging.getLogger(__name__)
 
 DEFAULT_ALPHAS: tuple[float, ...] = tuple(float(a) for a in torch.logspace(-3, 6, 19, dtype=torch.float64))
+LOGISTIC_SOLVERS = ("path", "full")
+LOGISTIC_PATH_MAX_ITER = 1000  # "path": iterations a fit may take to reach the tolerance
+PATH_PATIENCE = 3  # "path": strengths fitted past the CV minimum before the path stops
 
 
 @dataclasses.dataclass(frozen=True)
@@ -48,9 +51,16 @@ class ProbeConfig:
     seed: int = 0  # split j uses seed + j; its CV folds use the same seed
     alphas: tuple[float, ...] = DEFAULT_ALPHAS  # L2 strengths searched
     cv_folds: int = 5  # grouped folds inside the training episodes
-    max_iter: int = 100  # L-BFGS iterations per logistic fit
+    max_iter: int = 100  # L-BFGS iterations per logistic fit ("full"); "path" allows LOGISTIC_PATH_MAX_ITER
+    solver: str = "path"  # logistic fits: "path" (preconditioned, to ``tol``, path stopped past the CV minimum)
+    #                       or "full" (every strength, plain L-BFGS for max_iter iterations)
+    tol: float = 1e-4  # "path": largest preconditioned gradient component at which a fit stops
 
     def __post_init__(self) -> None:
+        if self.solver not in LOGISTIC_SOLVERS:
+            raise UserInputError(f"probe solver must be one of {', '.join(LOGISTIC_SOLVERS)}, got {self.solver!r}")
+        if not self.tol > 0:
+            raise UserInputError(f"probe tolerance must be > 0, got {self.tol!r}")
         if not self.alphas or any(not a > 0 for a in self.alphas):
             raise UserInputError(f"probe strengths must be positive, got {list(self.alphas)}")
         if self.cv_folds < 2:
@@ -251,6 +261,89 @@ def _logistic_path(
     return [out[i] for i in range(len(alphas))]
 
 
+@dataclasses.dataclass
+class _Fold:
+    """One cross-validation fold of the logistic path: eigen coordinates and the running warm start."""
+
+    lam: torch.Tensor  # [r] eigenvalues of the standardised training Gram
+    z_fit: torch.Tensor  # [n, r] training coordinates (Zᵀ Z = diag(λ))
+    z_val: torch.Tensor  # [m, r] validation coordinates
+    y_fit: torch.Tensor
+    y_val: torch.Tensor
+    init: tuple[torch.Tensor, torch.Tensor] | None = None
+
+
+def logistic_fit_preconditioned(
+    z: torch.Tensor, lam: torch.Tensor, y: torch.Tensor, n_classes: int, alpha: float, *, tol: float = 1e-4,
+    max_iter: int = LOGISTIC_PATH_MAX_ITER, init: tuple[torch.Tensor, torch.Tensor] | None = None,
+) -> tuple[torch.Tensor, torch.Tensor, bool, int]:
+    """The L2 multinomial logistic fit of :func:`_logistic_fit`, solved in curvature-scaled coordinates.
+
+    In the eigen coordinates (Zᵀ Z = diag(λ)) the objective's Hessian at the start is
+    about diag(λ / C + α) / n per class; with w_i = v_i / h_i, h_i = sqrt((λ_i / C + α) / n),
+    L-BFGS starts on a problem of condition about 1 instead of λ_max / α. The optimum
+    is the same (a change of variables); the fit stops when every component of the
+    gradient in v is at most ``tol`` (a stated distance to the optimum in
+    curvature units) or after ``max_iter`` iterations.
+
+    Returns:
+        (W [r, C], b [C], converged, iterations) in the original coordinates.
+    """
+    n, r = z.shape
+    h = torch.sqrt((lam.to(torch.float64) / n_classes + alpha) / n)  # (r,)
+    zp = z / h  # coordinates of v
+    pen = alpha / (h * h)  # penalty of each v coordinate: α/2 Σ pen_i v_i² equals α/2 ||w||²
+    v = torch.zeros(r, n_classes, dtype=torch.float64) if init is None else init[0] * h[:, None]
+    b = torch.zeros(n_classes, dtype=torch.float64) if init is None else init[1].clone()
+    onehot = torch.nn.functional.one_hot(y, n_classes).to(torch.float64)
+    opt = torch.optim.LBFGS([v, b], lr=1.0, max_iter=max_iter, history_size=20, tolerance_grad=tol,
+                            tolerance_change=1e-14, line_search_fn="strong_wolfe")  # fmt: skip
+
+    def closure() -> torch.Tensor:
+        logp = torch.log_softmax(zp @ v + b, dim=1)
+        loss = (-(onehot * logp).sum() + 0.5 * (pen[:, None] * v * v).sum()) / n
+        resid = (logp.exp() - onehot) / n
+        v.grad = zp.T @ resid + (pen[:, None] / n) * v
+        b.grad = resid.sum(dim=0)
+        return loss
+
+    opt.step(closure)
+    iters = int(opt.state[opt._params[0]].get("n_iter", 0))
+    closure()
+    converged = bool(torch.cat([v.grad.flatten(), b.grad]).abs().max() <= tol)
+    return v / h[:, None], b.detach().clone(), converged, iters
+
+
+def _cv_path(folds: list[_Fold], n_classes: int, alphas: Sequence[float], tol: float,
+             max_iter: int) -> tuple[torch.Tensor, dict[str, Any]]:  # fmt: skip
+    """Validation log-loss summed over folds for each strength, strongest first, each fold warm-started
+    from its previous strength; stops once the sum has not improved for PATH_PATIENCE strengths.
+
+    Returns:
+        (loss [len(alphas)], inf where not fitted; what was done: fitted strengths, fits short of ``tol``).
+    """
+    loss = torch.full((len(alphas),), float("inf"), dtype=torch.float64)
+    best, since, fitted, short = float("inf"), 0, [], 0
+    for i in sorted(range(len(alphas)), key=lambda i: -alphas[i]):
+        total = 0.0
+        for f in folds:
+            w, b, ok, _ = logistic_fit_preconditioned(f.z_fit, f.lam, f.y_fit, n_classes, alphas[i], tol=tol,
+                                                      max_iter=max_iter, init=f.init)  # fmt: skip
+            f.init = (w, b)
+            short += not ok
+            logp = torch.log_softmax(f.z_val @ w + b, dim=1)
+            total += float(-logp[torch.arange(f.y_val.numel()), f.y_val].sum())
+        loss[i] = total
+        fitted.append(alphas[i])
+        if total < best:
+            best, since = total, 0
+        else:
+            since += 1
+            if since >= PATH_PATIENCE:
+                break
+    return loss, {"strengths_fitted": len(fitted), "weakest_fitted": min(fitted), "fits_short_of_tol": short}
+
+
 def balanced_accuracy(y: torch.Tensor, pred: torch.Tensor) -> float:
     """Mean per-class recall over the classes present in ``y``."""
     recalls = [float((pred[y == c] == c).to(torch.float64).mean()) for c in torch.unique(y).tolist()]
@@ -277,18 +370,33 @@ def nuisance_probe(table: RepresentationTable, rep: str = "z", cfg: ProbeConfig 
     for s in tqdm(splits, desc=f"nuisance probe {rep}{busy_note()}", unit="split", disable=None, leave=False):
         tr = _rows_of(episode, s.train)
         te = _rows_of(episode, s.test)
-        loss = torch.zeros(len(cfg.alphas), dtype=torch.float64)
-        for fold in grouped_folds(s.train, cfg.cv_folds, s.seed):
-            val = tr & _rows_of(episode, fold)
-            fit = tr & ~val
-            for i, logp in enumerate(_logistic_path(x[fit], y[fit], x[val], n_classes, cfg.alphas, cfg.max_iter)):
-                loss[i] += -logp[torch.arange(int(val.sum())), y[val]].sum()
-        best = int(torch.argmin(loss))
-        logp = _logistic_path(x[tr], y[tr], x[te], n_classes, [cfg.alphas[best]], cfg.max_iter)[0]
+        path: dict[str, Any] = {}
+        if cfg.solver == "full":
+            loss = torch.zeros(len(cfg.alphas), dtype=torch.float64)
+            for fold in grouped_folds(s.train, cfg.cv_folds, s.seed):
+                val = tr & _rows_of(episode, fold)
+                fit = tr & ~val
+                for i, logp in enumerate(_logistic_path(x[fit], y[fit], x[val], n_classes, cfg.alphas, cfg.max_iter)):
+                    loss[i] += -logp[torch.arange(int(val.sum())), y[val]].sum()
+            best = int(torch.argmin(loss))
+            logp = _logistic_path(x[tr], y[tr], x[te], n_classes, [cfg.alphas[best]], cfg.max_iter)[0]
+        else:
+            folds = []
+            for fold in grouped_folds(s.train, cfg.cv_folds, s.seed):
+                val = tr & _rows_of(episode, fold)
+                fit = tr & ~val
+                lam, (z_fit, z_val) = eigen_coordinates(*standardize(x[fit], x[val]))
+                folds.append(_Fold(lam, z_fit, z_val, y[fit], y[val]))
+            loss, path = _cv_path(folds, n_classes, cfg.alphas, cfg.tol, LOGISTIC_PATH_MAX_ITER)
+            best = int(torch.argmin(loss))
+            lam, (z_tr, z_te) = eigen_coordinates(*standardize(x[tr], x[te]))
+            w, b, ok, _ = logistic_fit_preconditioned(z_tr, lam, y[tr], n_classes, cfg.alphas[best], tol=cfg.tol)
+            path["fits_short_of_tol"] += not ok
+            logp = torch.log_softmax(z_te @ w + b, dim=1)
         acc = balanced_accuracy(y[te], logp.argmax(dim=1))
         accs.append(acc)
         detail.append({"split": s.index, "alpha": cfg.alphas[best], "balanced_accuracy": acc,
-                       "train_rows": int(tr.sum()), "test_rows": int(te.sum())})
+                       "train_rows": int(tr.sum()), "test_rows": int(te.sum()), **path})
     return {
         "balanced_accuracy": summarize(accs),
         "classes": ["clean", *pert.names],

@@ -107,8 +107,9 @@ def findings_markdown(checks: list[dict[str, Any]], evaluation: dict[str, Any] |
              f"{training_seed}). Differences are paired over the same episodes (temporal) or the same "
              "deterministic splits (geometry, probe), with Student-t 95% intervals. A claim *reproduces* only "
              "when its whole interval has the paper's sign; a negative or unresolved result is reported as such. "
-             f"(The demo's probes search {probe_grid[0]} strengths with {probe_grid[1]} folds, as its "
-             "probe tables state; `copper-probe report` uses PROTOCOL.md's 19 and 5.)",
+             + ("(The demo's probes search PROTOCOL.md's 19 strengths with 5 grouped folds.)" if tuple(probe_grid) == (19, 5)
+              else f"(The demo's probes search {probe_grid[0]} strengths with {probe_grid[1]} folds, as its "
+                   "probe tables state; `copper-probe report` uses PROTOCOL.md's 19 and 5.)"),
              "", "| claim | difference | mean [95% CI] | verdict |", "|---|---|---|---|"]  # fmt: skip
     for c in checks:
         lines.append(f"| {c['claim']} | {c['difference']} (paper: {c['expect']} 0) | {signed_interval(c['stats'])} | "

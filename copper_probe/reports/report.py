@@ -126,7 +126,8 @@ class ReportConfig:
     probes: bool = True  # run the action and nuisance probes (the slow part)
     probe_alphas: tuple[float, ...] = DEFAULT_ALPHAS  # probe L2 strengths searched
     probe_cv_folds: int = 5  # grouped folds choosing a probe's strength
-    probe_max_iter: int = 100  # L-BFGS iterations per logistic fit of the nuisance probe
+    probe_max_iter: int = 100  # L-BFGS iterations per logistic fit of the nuisance probe (solver "full")
+    probe_solver: str = "path"  # the nuisance probe's logistic solver (copper_probe.metrics.probes.LOGISTIC_SOLVERS)
     allow_mixed: bool = False  # accept inputs whose provenance names different datasets
     overwrite: bool = False  # replace an existing report folder
     similarity: bool = True  # CKA and Procrustes of each variant's z and v against the baseline's (shared frames)
@@ -158,7 +159,8 @@ class ReportConfig:
         if self.n_splits < 1:
             raise UserInputError(f"--splits must be >= 1, got {self.n_splits}")
         return ProbeConfig(n_splits=self.n_splits, test_fraction=self.test_fraction, seed=self.seed,
-                           alphas=self.probe_alphas, cv_folds=self.probe_cv_folds, max_iter=self.probe_max_iter)
+                           alphas=self.probe_alphas, cv_folds=self.probe_cv_folds, max_iter=self.probe_max_iter,
+                           solver=self.probe_solver)  # fmt: skip
 
     @property
     def main_horizon(self) -> int:

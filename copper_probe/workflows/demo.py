@@ -50,11 +50,6 @@ logger = logging.getLogger(__name__)
 VARIANT_ORDER = ("full", "no_future", "no_vision", "no_future_no_vision", "no_world")  # state_only sees no image: not analysed
 DEMO_MARKER = "demo.json"
 TRAINING_SCENE_SEED = 7  # base seed of the shipped variants' training dataset (BUILD.md)
-# The probes' strength grid and folds in the demo: PROTOCOL.md's 19 strengths and 5 folds cost about 10x more
-# (the nuisance probe's logistic fits); the report's probe tables say when the grid is reduced.
-DEMO_PROBE_ALPHAS = (1e-2, 1e-1, 1.0, 10.0, 100.0, 1e3, 1e4)
-DEMO_PROBE_FOLDS = 3
-DEMO_PROBE_MAX_ITER = 50
 
 
 def variants_root() -> Path:
@@ -147,9 +142,8 @@ def run_demo(out: str | os.PathLike[str], cfg: DemoConfig = DemoConfig(), *, var
     report_dir = root / "report"
     eval_file = Path(found["full"]).parent / "evaluation.json"
     evaluation = json.loads(eval_file.read_text(encoding="utf-8")) if eval_file.is_file() else None
-    rcfg = ReportConfig(baseline="full", seed=cfg.seed, overwrite=True, probe_alphas=DEMO_PROBE_ALPHAS,
-                        probe_cv_folds=DEMO_PROBE_FOLDS, probe_max_iter=DEMO_PROBE_MAX_ITER,
-                        patch_masking=cfg.patch_masking,
+    # The probes use PROTOCOL.md's grid (19 strengths, 5 folds): the nuisance probe's path solver makes it affordable.
+    rcfg = ReportConfig(baseline="full", seed=cfg.seed, overwrite=True, patch_masking=cfg.patch_masking,
                         evaluation=str(eval_file) if evaluation and evaluation.get("conditions") else None)  # fmt: skip
     report = run_report([str(p) for p in exports.values()], report_dir, rcfg)
     recording = None
@@ -184,7 +178,7 @@ def run_demo(out: str | os.PathLike[str], cfg: DemoConfig = DemoConfig(), *, var
     if evaluation is not None and evaluation.get("conditions"):
         closed_loop_plot(evaluation, root / "closed_loop.png")
     atomic_write_text(findings, findings_markdown(checks, evaluation, summary, training_seed=TRAINING_SCENE_SEED,
-                                                  probe_grid=(len(DEMO_PROBE_ALPHAS), DEMO_PROBE_FOLDS)))
+                                                  probe_grid=(len(rcfg.probe_alphas), rcfg.probe_cv_folds)))
     summary["findings"] = str(findings)
     atomic_write_text(root / DEMO_MARKER, json.dumps(summary, indent=2, sort_keys=True) + "\n")
     return summary

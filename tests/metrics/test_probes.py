@@ -128,3 +128,72 @@ def test_probe_errors():
         ProbeConfig(alphas=(0.0,))
     with pytest.raises(UserInputError, match="needs >= 2 folds"):
         ProbeConfig(cv_folds=1)
+
+
+def _logistic_problem(n: int = 300, d: int = 40, classes: int = 4, seed: int = 0):
+    from copper_probe.metrics.probes import eigen_coordinates, standardize
+
+    g = torch.Generator().manual_seed(seed)
+    scales = torch.logspace(0, 2, d, dtype=torch.float64)  # an ill-conditioned design: λ spans 10^4
+    x = torch.randn(n, d, generator=g, dtype=torch.float64) * scales
+    w_true = torch.randn(d, classes, generator=g, dtype=torch.float64)
+    y = torch.argmax(x / scales @ w_true + 0.5 * torch.randn(n, classes, generator=g, dtype=torch.float64), dim=1)
+    lam, (z,) = eigen_coordinates(*standardize(x))
+    return z, lam, y
+
+
+def test_preconditioned_fit_reaches_the_optimum_of_the_plain_objective():
+    from copper_probe.metrics.probes import _logistic_fit, logistic_fit_preconditioned
+
+    z, lam, y = _logistic_problem()
+    for alpha in (1e-1, 10.0, 1e3):
+        w, b, ok, iters = logistic_fit_preconditioned(z, lam, y, 4, alpha, tol=1e-7, max_iter=5000)
+        assert ok and iters > 0
+        # The optimum's stationarity condition in the original coordinates: Zᵀ(P − Y) + α W = 0, Σ(P − Y) = 0.
+        p = torch.softmax(z @ w + b, dim=1)
+        resid = p - torch.nn.functional.one_hot(y, 4).to(torch.float64)
+        assert float((z.T @ resid + alpha * w).abs().max()) < 1e-6 * z.shape[0]
+        assert float(resid.sum(dim=0).abs().max()) < 1e-6 * z.shape[0]
+        # The plain L-BFGS stops at its own tolerance near the same point, and no closer to it.
+        w0, b0 = _logistic_fit(z, y, 4, alpha, max_iter=20000)
+        centred = lambda w, b: (z @ w + b) - (z @ w + b).mean(1, keepdim=True)  # noqa: E731
+        torch.testing.assert_close(centred(w, b), centred(w0, b0), rtol=0, atol=1e-2)
+        p0 = torch.softmax(z @ w0 + b0, dim=1) - torch.nn.functional.one_hot(y, 4).to(torch.float64)
+        assert float((z.T @ resid + alpha * w).abs().max()) <= float((z.T @ p0 + alpha * w0).abs().max())
+
+
+def test_the_cv_path_stops_past_its_minimum_and_says_so():
+    from copper_probe.metrics.probes import PATH_PATIENCE, _cv_path, _Fold
+
+    z, lam, y = _logistic_problem(n=400)
+    folds = [_Fold(lam, z[i::2][:100], z[i::2][100:], y[i::2][:100], y[i::2][100:]) for i in range(2)]
+    alphas = tuple(float(a) for a in torch.logspace(-3, 6, 19, dtype=torch.float64))
+    loss, path = _cv_path(folds, 4, alphas, 1e-6, 1000)
+    fitted = torch.isfinite(loss)
+    best = int(torch.argmin(loss))
+    # Fitted: from the strongest down to PATH_PATIENCE strengths weaker than the minimum, and no others.
+    assert fitted.tolist() == [i >= best - PATH_PATIENCE for i in range(19)]
+    assert path["strengths_fitted"] == int(fitted.sum()) and path["weakest_fitted"] == alphas[best - PATH_PATIENCE]
+    assert path["fits_short_of_tol"] == 0
+    # The loss rises over those weaker strengths (the stop is a reading of the data, not a guess).
+    assert all(loss[i] >= loss[best] for i in range(best - PATH_PATIENCE, best))
+
+
+def test_path_and_full_solvers_agree_on_separable_and_random_classes():
+    cfg_full = ProbeConfig(n_splits=2, alphas=(1e-3, 1e-1, 10.0, 1e3), max_iter=50, solver="full")
+    cfg_path = ProbeConfig(n_splits=2, alphas=(1e-3, 1e-1, 10.0, 1e3), solver="path")
+    sep = nuisance_probe(_nuisance_table(True), "z", cfg_path)
+    assert sep["balanced_accuracy"]["mean"] == 1.0
+    assert sep["balanced_accuracy"] == nuisance_probe(_nuisance_table(True), "z", cfg_full)["balanced_accuracy"]
+    rnd = nuisance_probe(_nuisance_table(False, n_eps=10), "z", cfg_path)
+    assert abs(rnd["balanced_accuracy"]["mean"] - rnd["chance"]) < 0.15
+    assert nuisance_probe(_nuisance_table(True), "z", cfg_path) == sep  # deterministic
+    for d in sep["splits"]:
+        assert {"strengths_fitted", "weakest_fitted", "fits_short_of_tol"} <= set(d)
+
+
+def test_probe_solver_settings_are_checked():
+    with pytest.raises(UserInputError, match="probe solver must be one of path, full, got 'newton'"):
+        ProbeConfig(solver="newton")
+    with pytest.raises(UserInputError, match="probe tolerance must be > 0, got 0"):
+        ProbeConfig(tol=0)

@@ -62,3 +62,13 @@ def test_the_focus_check_pairs_episodes():
     checks = paper_orderings({"settings": {"main_horizon": 8, "rank": 8}, "differences": {}}, {}, focus)
     assert len(checks) == 5 and checks[4]["verdict"] == "reproduces"
     assert _focus_check({"results": {"full": doc([0.5] * 4)}})["stats"] is None
+
+
+def test_findings_state_the_probe_grid():
+    from copper_probe.reports.findings import findings_markdown
+
+    summary = {"training": "8000 steps each", "episodes": 40, "seed": 0}
+    protocol = findings_markdown([], None, summary, training_seed=7, probe_grid=(19, 5))
+    assert "The demo's probes search PROTOCOL.md's 19 strengths with 5 grouped folds." in protocol
+    reduced = findings_markdown([], None, summary, training_seed=7, probe_grid=(7, 3))
+    assert "search 7 strengths with 3 folds" in reduced and "uses PROTOCOL.md's 19 and 5" in reduced
