@@ -1,0 +1,102 @@
+"""Benchmark: the nuisance probe's path solver against the previous full route, and a numpy yardstick.
+
+Not part of CI. On one export (``--export DIR``, e.g. a demo export; default a seeded
+synthetic table at the demo's scale: 40 episodes × 16 sampled frames × 6 classes, z of
+16 × 64 = 1,024 features), in this process and on one thread by default:
+
+* the yardstick: one numpy thin SVD of split 0's training feature matrix (the probe's
+  rows of the training episodes, standardised), the cost of one exact factorization
+  of the data the probe fits;
+* ``nuisance_probe`` with PROTOCOL.md's grid (19 strengths, 5 grouped folds, 5 splits)
+  with ``solver="path"`` and with ``solver="full"``;
+
+and prints each time as a ratio to the yardstick, the ratio full / path, and the
+accuracy of the path route against the full one (largest |Δ balanced accuracy| over
+splits, whether every split chose the same strength). The full route stops each fit
+after 100 L-BFGS iterations, so it is the reference for speed, not for the optimum:
+the path route converges to its tolerance.
+
+Usage: python bench/bench_nuisance.py [--export DIR] [--rep z] [--json FILE] [--threads N]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import finish, fix_threads, machine_line, print_table, rss_mb, timed
+
+THREADS = fix_threads(sys.argv)
+
+import numpy as np
+import torch
+
+from copper_probe.io.export import load_export
+from copper_probe.io.synthetic import SyntheticSpec, synthetic_table
+from copper_probe.metrics.probes import (
+    ProbeConfig,
+    nuisance_probe,
+    probe_features,
+    standardize,
+)
+from copper_probe.metrics.splits import episode_splits, episode_tasks
+
+ACCURACY_TOL = 0.01  # largest accepted |Δ balanced accuracy| between the routes on a split
+
+DEMO_SCALE = SyntheticSpec(tasks=4, episodes_per_task=10, frames=64, tokens=16, dim=64, v_tokens=8, v_dim=64,
+                           frames_per_episode=16, horizon=8, action_dim=5, noise=0.3)  # fmt: skip
+
+
+def yardstick(table, rep: str) -> float:
+    """Seconds of one numpy thin SVD of split 0's standardised training rows (clean + perturbed)."""
+    pert = table.require_perturbed(rep.split("+")[0])
+    clean_rows = torch.unique(pert.row)
+    x = torch.cat([probe_features(table, rep, False)[clean_rows], probe_features(table, rep, True)])
+    episode = torch.cat([table.episode[clean_rows], table.episode[pert.row]])
+    task = None if table.task is None else torch.cat([table.task[clean_rows], table.task[pert.row]])
+    split = episode_splits(episode_tasks(episode, task), 5, 0.2, 0)[0]
+    train = torch.isin(episode, torch.tensor(list(split.train), dtype=torch.int64))
+    (xs,) = standardize(x[train])
+    a = xs.numpy()
+    _, secs = timed(lambda: np.linalg.svd(a, full_matrices=False))
+    return secs
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--export", type=Path, help="an export directory (default: a synthetic table at the demo's scale)")
+    p.add_argument("--rep", default="z")
+    p.add_argument("--json", type=Path, default=None)
+    p.add_argument("--threads", type=int, default=THREADS)
+    args = p.parse_args()
+    torch.set_num_threads(THREADS)
+    results: dict = {"machine_start": machine_line("start"), "input": str(args.export or "synthetic demo scale"),
+                     "rep": args.rep}  # fmt: skip
+    table = load_export(args.export) if args.export else synthetic_table(DEMO_SCALE)
+    base = yardstick(table, args.rep)
+    runs = {}
+    for solver in ("path", "full"):
+        doc, secs = timed(lambda s=solver: nuisance_probe(table, args.rep, ProbeConfig(solver=s)))
+        runs[solver] = {"s": secs, "balanced_accuracy": doc["balanced_accuracy"], "features": doc["features"],
+                        "splits": doc["splits"]}  # fmt: skip
+    path, full = runs["path"], runs["full"]
+    d_acc = max(abs(a["balanced_accuracy"] - b["balanced_accuracy"]) for a, b in zip(path["splits"], full["splits"]))
+    same_alpha = all(a["alpha"] == b["alpha"] for a, b in zip(path["splits"], full["splits"]))
+    results.update(yardstick_s=base, runs=runs, max_abs_delta_balanced_accuracy=d_acc, same_strengths=same_alpha,
+                   ratio_path=path["s"] / base, ratio_full=full["s"] / base, speedup_full_over_path=full["s"] / path["s"],
+                   peak_rss_mb=rss_mb())  # fmt: skip
+    print_table("nuisance probe, PROTOCOL.md's grid (19 strengths x 5 folds x 5 splits)",
+                ["route", "seconds", "/ yardstick", "balanced accuracy"],
+                [["numpy thin SVD (yardstick)", base, 1.0, "-"],
+                 ["path", path["s"], path["s"] / base, path["balanced_accuracy"]["mean"]],
+                 ["full", full["s"], full["s"] / base, full["balanced_accuracy"]["mean"]]])  # fmt: skip
+    print(f"full / path = {full['s'] / path['s']:.2f}x; max |Δ balanced accuracy| over splits = {d_acc:.2e}; "
+          f"same strength on every split: {same_alpha}")
+    failures = [] if d_acc <= ACCURACY_TOL else [f"|Δ balanced accuracy| {d_acc:.3g} > {ACCURACY_TOL}"]
+    return finish(results, failures, args.json)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
