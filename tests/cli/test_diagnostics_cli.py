@@ -91,7 +91,18 @@ def test_paired_and_probe_outputs(features, tmp_path, capsys):
     assert doc["results"]["z"]["r2"]["n"] == 2
     rc, out, err = _run(capsys, "probe", features, "--target", "perturbation", "--rep", "z", "--splits", "2", "--json", js)
     assert rc == 0, err
-    assert json.loads(js.read_text())["results"]["z"]["balanced_accuracy"]["mean"] > 0.9
+    doc = json.loads(js.read_text())
+    assert doc["results"]["z"]["balanced_accuracy"]["mean"] > 0.9
+    assert doc["settings"]["solver"] == "path" and "preconditioned L-BFGS" in doc["readings"]["logistic"]
+    assert all(s["fits_short_of_tol"] == 0 for s in doc["results"]["z"]["splits"])
+    rc, out, err = _run(capsys, "probe", features, "--target", "perturbation", "--rep", "z", "--splits", "2",
+                        "--solver", "full", "--json", js)  # fmt: skip
+    assert rc == 0, err
+    full = json.loads(js.read_text())
+    assert full["settings"]["solver"] == "full" and "plain L-BFGS" in full["readings"]["logistic"]
+    assert abs(full["results"]["z"]["balanced_accuracy"]["mean"] - doc["results"]["z"]["balanced_accuracy"]["mean"]) < 0.05
+    rc, out, err = _run(capsys, "probe", features, "--target", "perturbation", "--solver", "newton")
+    assert rc == 2 and "invalid choice: 'newton'" in err and err.count("\n") == 1
 
 
 def test_export_directory_gives_the_same_numbers(features, tmp_path, capsys):
