@@ -206,10 +206,16 @@ def legend_html(kinds: Sequence[str], fade: bool) -> str:
     return "".join(parts)
 
 
-def attention_marks(frames: Sequence[int], with_maps: set[int]) -> tuple[tuple[int, str], ...] | None:
-    """Slider marks (index into the episode's frames, label) at the frames that hold attention maps."""
-    marks = tuple((i, str(f)) for i, f in enumerate(frames) if f in with_maps)
-    return marks or None
+MAX_LABELLED_MARKS = 12  # above this many frames with maps, the slider's marks go unlabelled (they would overlap)
+
+
+def attention_marks(frames: Sequence[int], with_maps: set[int]) -> tuple[Any, ...] | None:
+    """Slider marks at the frames that hold attention maps: (index into the episode's frames, frame label),
+    or bare indices when there are more than MAX_LABELLED_MARKS; None when no frame has maps."""
+    marks = [(i, str(f)) for i, f in enumerate(frames) if f in with_maps]
+    if len(marks) > MAX_LABELLED_MARKS:
+        return tuple(i for i, _ in marks)
+    return tuple(marks) or None
 
 
 def load_variants(paths: Sequence[str | os.PathLike[str]],

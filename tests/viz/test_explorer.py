@@ -296,6 +296,7 @@ def test_slider_marks_name_the_frames_with_maps_and_the_frame_enlarges(explorer,
 
     assert attention_marks([0, 1, 2, 3, 4, 5], {0, 5}) == ((0, "0"), (5, "5"))
     assert attention_marks([3, 4], set()) is None
+    assert attention_marks(list(range(64)), set(range(64))) == tuple(range(64))  # too many to label
     ex = explorer
     assert "attention maps at frames 0, 5, 11" in ex.info.content
     ex.focus.value = "1"
