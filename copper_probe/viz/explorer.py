@@ -416,10 +416,15 @@ class Explorer:
         shifted = _clear_of_panel(look_at, position, fov, PAGE_ASPECT)
         cam.look_at, cam.position = (tuple(x.tolist()) for x in shifted)
         for client in self.server.get_clients().values():
-            at, pos = _clear_of_panel(look_at, position, fov, float(client.camera.aspect or PAGE_ASPECT))
+            try:
+                aspect = float(client.camera.aspect)
+            except (AssertionError, ZeroDivisionError):  # the page has not reported its canvas yet
+                aspect = PAGE_ASPECT
+            at, pos = _clear_of_panel(look_at, position, fov, aspect)
             with client.atomic():
-                client.camera.look_at = tuple(at.tolist())
+                # viser moves look_at with the position: the position first, then the point to look at.
                 client.camera.position = tuple(pos.tolist())
+                client.camera.look_at = tuple(at.tolist())
 
     def _drawn_points(self) -> np.ndarray:
         v, rep = self.current, self.rep.value

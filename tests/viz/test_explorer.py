@@ -311,3 +311,42 @@ def test_slider_marks_name_the_frames_with_maps_and_the_frame_enlarges(explorer,
     np.testing.assert_array_equal(image[: 2 * h : 2, ::2], panels[0])
     np.testing.assert_array_equal(image[2 * (h + 4) :: 2, ::2], panels[1])
     np.testing.assert_array_equal(np.asarray(ex.image.image), np.concatenate(panels, axis=1))
+
+
+def test_connected_pages_get_the_framed_camera(explorer, monkeypatch):
+    import contextlib
+
+    from copper_probe.viz.explorer import _clear_of_panel, camera_framing
+
+    class Camera:
+        def __init__(self, aspect):
+            self._aspect, self.calls = aspect, []
+
+        @property
+        def aspect(self):
+            assert self._aspect is not None  # as viser's, before the page has reported its canvas
+            return self._aspect
+
+        def __setattr__(self, name, value):
+            if name in ("position", "look_at"):
+                self.calls.append((name, value))
+            object.__setattr__(self, name, value)
+
+    class Client:
+        def __init__(self, aspect):
+            self.camera = Camera(aspect)
+
+        def atomic(self):
+            return contextlib.nullcontext()
+
+    clients = {1: Client(2.0), 2: Client(None)}
+    monkeypatch.setattr(explorer.server, "get_clients", lambda: clients)
+    explorer.frame_camera()
+    fov = explorer.server.initial_camera.fov
+    look_at, position, _ = camera_framing(explorer._drawn_points(), fov)
+    for client, aspect in ((clients[1], 2.0), (clients[2], 1.6)):
+        at, pos = _clear_of_panel(look_at, position, fov, aspect)
+        # The position is set before the point to look at (viser moves look_at along with a new position).
+        assert [c[0] for c in client.camera.calls] == ["position", "look_at"]
+        np.testing.assert_allclose(client.camera.calls[0][1], pos, atol=1e-9)
+        np.testing.assert_allclose(client.camera.calls[1][1], at, atol=1e-9)
