@@ -69,6 +69,12 @@ def shipped_variants(root: str | os.PathLike[str] | None = None) -> dict[str, Pa
     return found
 
 
+# The demo's probes search PROTOCOL.md's 19 strengths but with 3 grouped folds, not 5: with the nuisance probe's
+# path solver that costs what the former 7-strength, 3-fold grid did (28 s against 29 s for full's z at the demo's
+# scale), while 5 folds cost 1.8x more and take the demo past its 10 minutes. The probe tables say so.
+DEMO_PROBE_FOLDS = 3
+
+
 @dataclass(frozen=True)
 class DemoConfig:
     """What the demo makes."""
@@ -142,8 +148,8 @@ def run_demo(out: str | os.PathLike[str], cfg: DemoConfig = DemoConfig(), *, var
     report_dir = root / "report"
     eval_file = Path(found["full"]).parent / "evaluation.json"
     evaluation = json.loads(eval_file.read_text(encoding="utf-8")) if eval_file.is_file() else None
-    # The probes use PROTOCOL.md's grid (19 strengths, 5 folds): the nuisance probe's path solver makes it affordable.
     rcfg = ReportConfig(baseline="full", seed=cfg.seed, overwrite=True, patch_masking=cfg.patch_masking,
+                        probe_cv_folds=DEMO_PROBE_FOLDS,
                         evaluation=str(eval_file) if evaluation and evaluation.get("conditions") else None)  # fmt: skip
     report = run_report([str(p) for p in exports.values()], report_dir, rcfg)
     recording = None
