@@ -27,7 +27,6 @@ from copper_probe.formatting import markdown_table, num, pm, text_table
 from copper_probe.io.table import RepresentationTable
 from copper_probe.metrics.probes import (
     DEFAULT_ALPHAS,
-    LOGISTIC_PATH_MAX_ITER,
     LOGISTIC_SOLVERS,
     PATH_PATIENCE,
     ProbeConfig,
@@ -91,7 +90,7 @@ def document(table: RepresentationTable, target: str, cfg: ProbeConfig, reps: An
     }
     if target == "perturbation":
         doc["readings"]["logistic"] = (
-            f"preconditioned L-BFGS to a gradient tolerance of {cfg.tol:g} (at most {LOGISTIC_PATH_MAX_ITER} "
+            f"preconditioned L-BFGS to a gradient tolerance of {cfg.tol:g} (at most {cfg.max_iter} "
             f"iterations), warm-started from the next stronger strength, the path stopped {PATH_PATIENCE} strengths "
             "past the cross-validation minimum (per split: strengths_fitted, weakest_fitted, fits_short_of_tol)"
             if cfg.solver == "path" else f"plain L-BFGS, {cfg.max_iter} iterations at most, every strength"
@@ -148,8 +147,8 @@ def settings_markdown(doc: Mapping[str, Any]) -> list[str]:
     grid = f"{len(alphas)} strengths ({alphas[0]:g} … {alphas[-1]:g})" if alphas else "default strengths"
     line = f"Settings: {grid}, {st.get('cv_folds')} grouped folds"
     if st.get("target") == "perturbation" and st.get("solver", "full") == "path":
-        line += (f"; logistic fits to a preconditioned gradient tolerance of {st.get('tol', 1e-6):g} (at most "
-                 f"{LOGISTIC_PATH_MAX_ITER} L-BFGS iterations), strengths fitted from the strongest down to "
+        line += (f"; logistic fits to a preconditioned gradient tolerance of {st.get('tol', 1e-4):g} (at most "
+                 f"{st.get('max_iter')} L-BFGS iterations), strengths fitted from the strongest down to "
                  f"{PATH_PATIENCE} past the cross-validation minimum")
     elif st.get("target") == "perturbation" and st.get("max_iter") is not None:
         line += f", at most {st['max_iter']} L-BFGS iterations per fit"

@@ -38,7 +38,6 @@ logger = logging.getLogger(__name__)
 
 DEFAULT_ALPHAS: tuple[float, ...] = tuple(float(a) for a in torch.logspace(-3, 6, 19, dtype=torch.float64))
 LOGISTIC_SOLVERS = ("path", "full")
-LOGISTIC_PATH_MAX_ITER = 1000  # "path": iterations a fit may take to reach the tolerance
 PATH_PATIENCE = 3  # "path": strengths fitted past the CV minimum before the path stops
 
 
@@ -51,7 +50,7 @@ class ProbeConfig:
     seed: int = 0  # split j uses seed + j; its CV folds use the same seed
     alphas: tuple[float, ...] = DEFAULT_ALPHAS  # L2 strengths searched
     cv_folds: int = 5  # grouped folds inside the training episodes
-    max_iter: int = 100  # L-BFGS iterations per logistic fit ("full"); "path" allows LOGISTIC_PATH_MAX_ITER
+    max_iter: int = 100  # L-BFGS iterations at most per logistic fit (both solvers: "path" is never slower per fit)
     solver: str = "path"  # logistic fits: "path" (preconditioned, to ``tol``, path stopped past the CV minimum)
     #                       or "full" (every strength, plain L-BFGS for max_iter iterations)
     tol: float = 1e-4  # "path": largest preconditioned gradient component at which a fit stops
@@ -275,7 +274,7 @@ class _Fold:
 
 def logistic_fit_preconditioned(
     z: torch.Tensor, lam: torch.Tensor, y: torch.Tensor, n_classes: int, alpha: float, *, tol: float = 1e-4,
-    max_iter: int = LOGISTIC_PATH_MAX_ITER, init: tuple[torch.Tensor, torch.Tensor] | None = None,
+    max_iter: int = 100, init: tuple[torch.Tensor, torch.Tensor] | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, bool, int]:
     """The L2 multinomial logistic fit of :func:`_logistic_fit`, solved in curvature-scaled coordinates.
 
@@ -387,10 +386,11 @@ def nuisance_probe(table: RepresentationTable, rep: str = "z", cfg: ProbeConfig 
                 fit = tr & ~val
                 lam, (z_fit, z_val) = eigen_coordinates(*standardize(x[fit], x[val]))
                 folds.append(_Fold(lam, z_fit, z_val, y[fit], y[val]))
-            loss, path = _cv_path(folds, n_classes, cfg.alphas, cfg.tol, LOGISTIC_PATH_MAX_ITER)
+            loss, path = _cv_path(folds, n_classes, cfg.alphas, cfg.tol, cfg.max_iter)
             best = int(torch.argmin(loss))
             lam, (z_tr, z_te) = eigen_coordinates(*standardize(x[tr], x[te]))
-            w, b, ok, _ = logistic_fit_preconditioned(z_tr, lam, y[tr], n_classes, cfg.alphas[best], tol=cfg.tol)
+            w, b, ok, _ = logistic_fit_preconditioned(z_tr, lam, y[tr], n_classes, cfg.alphas[best], tol=cfg.tol,
+                                                      max_iter=cfg.max_iter)  # fmt: skip
             path["fits_short_of_tol"] += not ok
             logp = torch.log_softmax(z_te @ w + b, dim=1)
         acc = balanced_accuracy(y[te], logp.argmax(dim=1))
