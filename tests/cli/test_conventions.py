@@ -95,6 +95,7 @@ def test_an_internal_failure_exits_1_with_one_line(capsys, features, monkeypatch
 
 # Flags that several commands share with a different default or kind, and why that is still one meaning.
 SHARED_FLAG_EXCEPTIONS = {
+    "--solver": "how a command fits: geometry's subspaces (fast | exact), the nuisance probe's logistic models (path | full)",
     "--threads": "train and evaluate pin 1 thread (their numbers depend on the thread count); the rest take torch's",
     "--batch-size": "train's batch is frames per optimizer step, the others' rows per model call: both the batch of one call",
     "--port": "each server has its own default port",
