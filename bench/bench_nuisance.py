@@ -64,6 +64,11 @@ def yardstick(table, rep: str) -> float:
     return secs
 
 
+def _describe(export: Path | None) -> str:
+    """The input as the results may name it: the export's folder name, never a machine's path."""
+    return f"export folder {export.resolve().name!r}" if export else "synthetic demo scale"
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--export", type=Path, help="an export directory (default: a synthetic table at the demo's scale)")
@@ -72,7 +77,7 @@ def main() -> int:
     p.add_argument("--threads", type=int, default=THREADS)
     args = p.parse_args()
     torch.set_num_threads(THREADS)
-    results: dict = {"machine_start": machine_line("start"), "input": str(args.export or "synthetic demo scale"),
+    results: dict = {"machine_start": machine_line("start"), "input": _describe(args.export),
                      "rep": args.rep}  # fmt: skip
     table = load_export(args.export) if args.export else synthetic_table(DEMO_SCALE)
     base = yardstick(table, args.rep)
