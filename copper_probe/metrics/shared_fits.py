@@ -9,8 +9,11 @@ eigendecomposition. Here the sums are taken once, in one pass over the vectors, 
 float64:
 
 * **moments** (D small, the channel space): per episode and kind the D × D matrix
-  Σ δ δᵀ, added into each split's training or held-out sum of every group; a fit
-  is the eigendecomposition of its group's sum (exact, D × D);
+  Σ δ δᵀ (its blocks on and above the diagonal only), added into the run's total
+  and into the held-out sums of the splits that hold the episode out; a training sum
+  is the total less the held-out one, and the unit sums Σ δδᵀ/||δ||² that energies
+  read are formed for held-out groups only; a fit is the eigendecomposition of its
+  group's sum (exact, D × D);
 * **Gram** (D large, the flat space): the inner products of every pair of change
   vectors (δ_N and δ_T); a fit is the top of its rows' sub-block, found by block
   Krylov (:func:`~copper_probe.metrics.subspace.top_eigenpairs`), and its basis
@@ -35,6 +38,7 @@ from copper_probe.metrics.subspace import (
     ANGLE_TOLERANCE,
     KRYLOV_TOLERANCE,
     EigenFit,
+    _two_precisions,
     dense_eigenpairs,
     top_eigenpairs,
     top_singular_subspace,
@@ -45,8 +49,14 @@ logger = logging.getLogger(__name__)
 # The moments route holds (1 + 2·kinds) D × D float64 sums per split; the Gram route (nN + nT)² inner products.
 MOMENTS_MAX_BYTES = 1 << 30
 GRAM_MAX_BYTES = 3 << 30
+# The Gram route's block Krylov fits: relative residual at which they stop, and 1 (float64) or 2 (float32, then
+# float64) precisions.
+GRAM_TOLERANCE = KRYLOV_TOLERANCE
+GRAM_PRECISIONS = 1
 # Rows per block when projecting onto the random bases.
 _ROW_BLOCK = 8192
+# Columns per block of a moment: blocks on and above the diagonal only (``_moment``).
+_MOMENT_BLOCK = 64
 # Float64 elements per column block when accumulating the Gram (~256 MiB).
 _BLOCK_ELEMENTS = 1 << 25
 
@@ -127,57 +137,72 @@ class SharedStatistics:
 
     def _moments(self, splits: Sequence[Any]) -> None:
         """One pass over the change vectors, sorted by (episode, kind): each segment's D × D moment, added into
-        every split's training or held-out sums, with each δ_N's squared norm and random projections."""
+        the run's total and into the held-out sums of the splits that hold its episode out (a training sum is the
+        total less the held-out one), with, for the held-out sums only, δδᵀ/||δ||² and the count of non-zero δ."""
         cv, d = self.cv, self.cv.dim
         self.sums: dict[Group, torch.Tensor] = {}
+        outside: dict[Group, torch.Tensor] = {}  # per split: the sums of the episodes not in its training part
+        t_total = torch.zeros(d, d, dtype=torch.float64)
         t_order = torch.argsort(cv.temporal_episode, stable=True)
         t_eps = cv.temporal_episode[t_order]
         for e, count in zip(*(x.tolist() for x in torch.unique_consecutive(t_eps, return_counts=True))):
             lo = int(torch.searchsorted(t_eps, e))
-            xt = cv.temporal[t_order[lo : lo + count]].to(torch.float64)
-            m_t = xt.T @ xt
+            m_t = _moment(cv.temporal[t_order[lo : lo + count]].to(torch.float64))
+            t_total += m_t
             for split, parts in self._episode_part.items():
-                if parts.get(int(e)) == "train":
-                    self._add(Group("T", split, "train"), m_t, d)
+                if parts.get(int(e)) != "train":
+                    self._add(Group("T", split, "train"), m_t, d, outside)
+        for split in self._episode_part:
+            g = Group("T", split, "train")
+            self.sums[g] = t_total - outside[g] if g in outside else t_total.clone()
         kinds = max(1, self.kinds)
         key = cv.nuisance_episode * kinds + cv.nuisance_kind
         n_order = torch.argsort(key, stable=True)
         keys = key[n_order]
-        # Besides Σ δδᵀ, the sum of δδᵀ/||δ||² over the non-zero δ and their counts: the mean energy fraction of
-        # any basis U is then trace(Uᵀ M̂ U) / n, with no projection of a single vector.
+        # Besides Σ δδᵀ, the held-out sums of δδᵀ/||δ||² over the non-zero δ and their counts: the mean energy
+        # fraction of any basis U over a held-out group is then trace(Uᵀ M̂ U) / n, with no projection of a vector.
         self.unit_sums: dict[Group, torch.Tensor] = {}
-        self.counts: dict[Group, list[int]] = {}  # [non-zero, zero]
+        self.counts: dict[Group, list[int]] = {}  # held-out groups: [non-zero, zero]
+        totals: dict[int, torch.Tensor] = {}
         lo = 0
         for k, count in zip(*(x.tolist() for x in torch.unique_consecutive(keys, return_counts=True))):
             e, kind = divmod(int(k), kinds)
+            held_in = [split for split, parts in self._episode_part.items() if parts.get(e) == "test"]
+            away = [split for split, parts in self._episode_part.items() if parts.get(e) != "train"]
             for start in range(lo, lo + count, _ROW_BLOCK):
                 rows = n_order[start : min(start + _ROW_BLOCK, lo + count)]
                 xn = cv.nuisance[rows].to(torch.float64)
-                m = xn.T @ xn
+                m = _moment(xn)
+                self._add(kind, m, d, totals)
+                for split in away:
+                    self._add(Group("N", split, "train", kind), m, d, outside)
+                if not held_in:
+                    continue
                 norms = (xn * xn).sum(dim=1)
                 keep = norms > 0
-                xu = xn[keep] / norms[keep].sqrt()[:, None]
-                mu = xu.T @ xu
+                mu = _moment(xn[keep] / norms[keep].sqrt()[:, None])
                 counts = [int(keep.sum()), int((~keep).sum())]
-                for split, parts in self._episode_part.items():
-                    part = parts.get(e)
-                    if part is None:
-                        continue
-                    g = Group("N", split, part, kind)
+                for split in held_in:
+                    g = Group("N", split, "test", kind)
                     self._add(g, m, d)
                     self._add(g, mu, d, self.unit_sums)
                     c = self.counts.setdefault(g, [0, 0])
                     c[0] += counts[0]
                     c[1] += counts[1]
             lo += count
+        for split in self._episode_part:
+            for kind, total in totals.items():
+                g = Group("N", split, "train", kind)
+                self.sums[g] = total - outside[g] if g in outside else total.clone()
         # Every kind together: the sum of the kinds' sums.
         for g in [g for g in self.sums if g.space == "N" and g.kind is not None]:
             whole = Group("N", g.split, g.part)
             self._add(whole, self.sums[g], d)
-            self._add(whole, self.unit_sums[g], d, self.unit_sums)
-            c = self.counts.setdefault(whole, [0, 0])
-            c[0] += self.counts[g][0]
-            c[1] += self.counts[g][1]
+            if g.part == "test":
+                self._add(whole, self.unit_sums[g], d, self.unit_sums)
+                c = self.counts.setdefault(whole, [0, 0])
+                c[0] += self.counts[g][0]
+                c[1] += self.counts[g][1]
 
     def _cumulative(self, p: torch.Tensor) -> torch.Tensor:
         """[m, draws·r_max] projections onto the random bases -> [m, draws, len(ranks)] energies at each swept rank."""
@@ -187,7 +212,7 @@ class SharedStatistics:
         upto = (torch.arange(self.r_max)[:, None] < torch.tensor(self.ranks)[None, :]).to(torch.float64)  # (r_max, R)
         return (p @ upto).reshape(-1, draws, len(self.ranks))
 
-    def _add(self, g: Group, m: torch.Tensor, d: int, into: dict[Group, torch.Tensor] | None = None) -> None:
+    def _add(self, g: Any, m: torch.Tensor, d: int, into: dict[Any, torch.Tensor] | None = None) -> None:
         sums = self.sums if into is None else into
         acc = sums.get(g)
         if acc is None:
@@ -262,8 +287,14 @@ class SharedStatistics:
             if float(torch.trace(sub)) <= 0:
                 return self._explicit(g) if required else None
             # Past 3n products (~6 n³ operations) a full eigendecomposition (~11 n³) is the cheaper way on.
-            eig = top_eigenpairs(lambda q: sub @ q, rows.numel(), self.r_max, seed, dense=lambda: sub,
-                                 budget=3 * rows.numel())  # fmt: skip
+            n = rows.numel()
+            if GRAM_PRECISIONS == 2:
+                sub32 = sub.to(torch.float32)
+                eig = _two_precisions(lambda q: sub @ q, lambda q: (sub32 @ q.to(torch.float32)).to(torch.float64),
+                                      n, self.r_max, seed, GRAM_TOLERANCE, dense=lambda: sub, budget=3 * n)  # fmt: skip
+            else:
+                eig = top_eigenpairs(lambda q: sub @ q, n, self.r_max, seed, GRAM_TOLERANCE, dense=lambda: sub,
+                                     budget=3 * n)  # fmt: skip
             theta = eig.values[: self.r_max]
             if bool((theta <= theta[0] * 1e-20).any()):
                 # Fewer independent vectors than the rank: complete the basis as the exact route does.
@@ -296,6 +327,7 @@ class SharedStatistics:
     def energies(self, f: Fit, g: Group) -> tuple[dict[int, float], dict[int, float], int]:
         """Energy fractions of the δ_N of ``g`` in span(U_f[:, :k]) per swept rank (as ``energy_sweep``)."""
         if self.route == "moments":
+            _held_out_only(g)
             n, skipped = self.counts.get(g, [0, 0])
             if n == 0:
                 zero = {k: 0.0 for k in self.ranks}
@@ -313,6 +345,7 @@ class SharedStatistics:
         """Per random draw, the mean energy fraction of the δ_N of ``g`` in span(U_R[:, :k]) per swept rank."""
         draws = self.randoms.shape[0]
         if self.route == "moments":
+            _held_out_only(g)
             n, _ = self.counts.get(g, [0, 0])
             if n == 0:
                 return [{k: 0.0 for k in self.ranks} for _ in range(draws)]
@@ -378,6 +411,25 @@ def certificate_of(fits: Sequence[EigenFit], ranks: Sequence[int]) -> dict[str, 
         "ill_determined_ranks": [r["rank"] for r in rows if r["angle_bound"] is not None
                                  and r["angle_bound"] > ANGLE_TOLERANCE],  # fmt: skip
     }
+
+
+def _held_out_only(g: Group) -> None:
+    if g.part != "test":
+        raise ValueError(f"energies are taken on held-out groups only (the moments route keeps no unit sums of {g})")
+
+
+def _moment(x: torch.Tensor, block: int = _MOMENT_BLOCK) -> torch.Tensor:
+    """xᵀx of x [n, D]: only the column blocks on and above the diagonal are multiplied (about half the work
+    for D of a few blocks), the rest is their transpose, so the result is exactly symmetric."""
+    d = x.shape[1]
+    out = torch.empty(d, d, dtype=x.dtype)
+    for i in range(0, d, block):
+        r = x[:, i : i + block].T @ x[:, i:]  # [b, D - i]
+        j = min(block, d - i)
+        out[i : i + block, i:] = r
+        out[i:, i : i + block] = r.T
+        out[i : i + j, i : i + j] = (r[:, :j] + r[:, :j].T) / 2  # the diagonal block, symmetric too
+    return out
 
 
 def _energies(cum: torch.Tensor, norms: torch.Tensor, ranks: Sequence[int]) -> tuple[dict[int, float], dict[int, float], int]:

@@ -383,10 +383,13 @@ def fast_singular_subspace(x: torch.Tensor, k: int, seed: int = 0,
     else:
         rows = max(1, _BLOCK_ELEMENTS // d)
 
+        last: dict[str, torch.Tensor] = {}
+
         def apply(q: torch.Tensor) -> torch.Tensor:  # X (Xᵀ q), q [n, b], in contiguous row blocks
             xtq = torch.zeros(d, q.shape[1], dtype=torch.float64)
             for i in range(0, n, rows):
                 xtq += x[i : i + rows].to(torch.float64).T @ q[i : i + rows]
+            last.update(q=q, xtq=xtq)  # the certificate's last product holds Xᵀ V: U = Xᵀ V Σ⁻¹ comes free
             out = torch.empty_like(q)
             for i in range(0, n, rows):
                 out[i : i + rows] = x[i : i + rows].to(torch.float64) @ xtq
@@ -404,10 +407,14 @@ def fast_singular_subspace(x: torch.Tensor, k: int, seed: int = 0,
         if bool((theta <= theta[0] * 1e-20).any()):
             u, s = top_singular_subspace(x, k)  # rank-deficient: complete the basis as the exact route does
             return u, s, fit
-        coef = fit.vectors / theta.sqrt()
-        u = torch.zeros(d, k, dtype=torch.float64)
-        for i in range(0, n, rows):
-            u += x[i : i + rows].to(torch.float64).T @ coef[i : i + rows]
+        q = last.get("q")
+        if q is not None and q.shape[1] >= k and torch.equal(q[:, :k], fit.vectors):
+            u = last["xtq"][:, :k] / theta.sqrt()
+        else:
+            coef = fit.vectors / theta.sqrt()
+            u = torch.zeros(d, k, dtype=torch.float64)
+            for i in range(0, n, rows):
+                u += x[i : i + rows].to(torch.float64).T @ coef[i : i + rows]
     return _fix_signs(u), fit.values[:k].clamp_min(0).sqrt(), fit
 
 
@@ -440,13 +447,15 @@ def _dense_fast(x: torch.Tensor, k: int, seed: int, tol: float) -> tuple[torch.T
 
 
 def _two_precisions(apply: Callable[[torch.Tensor], torch.Tensor], apply32: Callable[[torch.Tensor], torch.Tensor] | None,
-                    n: int, k: int, seed: int, tol: float) -> EigenFit:  # fmt: skip
+                    n: int, k: int, seed: int, tol: float, dense: Callable[[], torch.Tensor] | None = None,
+                    budget: int | None = None) -> EigenFit:  # fmt: skip
     """Block Krylov first with float32 products (to 1e-5, about where their rounding stops it), then in float64 from
-    those Ritz vectors to ``tol``: most products avoid converting the data, and the certificate is float64's."""
-    if apply32 is None:
-        return top_eigenpairs(apply, n, k, seed, tol)
+    those Ritz vectors to ``tol``: most products avoid converting the data, and the certificate is float64's.
+    ``dense`` and ``budget`` are the float64 phase's (:func:`top_eigenpairs`)."""
+    if apply32 is None or n <= 16 * min(n, k + max(8, k // 2) + 1):  # (a full eigendecomposition: no phases)
+        return top_eigenpairs(apply, n, k, seed, tol, dense=dense, budget=budget)
     # k + 1 pairs, so that the float64 phase also starts from the pair its gap needs.
     kr = min(n, k + 1)
     rough = top_eigenpairs(apply32, n, kr, seed, 1e-5, budget=40 * (kr + max(8, kr // 2) + 1), fallback=False)
-    fine = top_eigenpairs(apply, n, k, seed, tol, start=rough.vectors)
+    fine = top_eigenpairs(apply, n, k, seed, tol, start=rough.vectors, dense=dense, budget=budget)
     return dataclasses.replace(fine, products=fine.products + rough.products)

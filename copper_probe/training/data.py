@@ -105,8 +105,10 @@ def load_training_data(
     horizon = cfg.action_horizon
     nodes = max(cfg.num_future_steps, 1)
     sizes = [(v.height, v.width) for v in cfg.views]
-    views: list[list[torch.Tensor]] = [[] for _ in cameras]
-    world: list[torch.Tensor] = []
+    # Filled in place (no list of per-episode copies to concatenate: peak memory is the data once).
+    total = sum(ds.episode(e).length for e in episodes)
+    views = [torch.empty(total, 3, h, w, dtype=torch.uint8) for h, w in sizes]
+    world: torch.Tensor | None = None
     states, actions, chunk_rows, fut_rows, tasks, eps, frames = [], [], [], [], [], [], []
     instructions = sorted({ds.episode(e).task for e in episodes})
     offset = 0
@@ -123,11 +125,14 @@ def load_training_data(
                 )
         per_view = preprocess_views(decoded, list(cameras), sizes)  # [T, 3, h, w] each, in [-1, 1]
         for i, cam in enumerate(cameras):
-            views[i].append(torch.from_numpy(np.ascontiguousarray(decoded[cam])).movedim(-1, -3).contiguous())
+            views[i][offset : offset + length] = torch.from_numpy(np.ascontiguousarray(decoded[cam])).movedim(-1, -3)
         if world_encoder is not None:
             with torch.inference_mode():
-                world.append(torch.cat([world_encoder([v[j : j + 64].unsqueeze(2) for v in per_view])
-                                        for j in range(0, length, 64)]))  # fmt: skip
+                for j in range(0, length, 64):
+                    w = world_encoder([v[j : j + 64].unsqueeze(2) for v in per_view])
+                    if world is None:
+                        world = torch.empty(total, *w.shape[1:], dtype=w.dtype)
+                    world[offset + j : offset + j + w.shape[0]] = w
         states.append(table[ds.state_key].reshape(length, -1))
         actions.append(table[ds.action_key].reshape(length, -1))
         chunk_rows.append(offset + chunk_indices(length, horizon))
@@ -148,8 +153,8 @@ def load_training_data(
     action_n = torch.from_numpy(apply_zscore(action, normalization["action"]))
     chunks = action_n[torch.from_numpy(np.concatenate(chunk_rows))]  # (F, H, A)
     return TrainingData(
-        views=[torch.cat(v) for v in views],
-        world=torch.cat(world) if world else None,
+        views=views,
+        world=world,
         state=torch.from_numpy(apply_zscore(state, normalization["proprio"])),
         chunks=chunks.contiguous(),
         future_index=torch.from_numpy(np.concatenate(fut_rows)).long(),

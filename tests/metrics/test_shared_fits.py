@@ -12,11 +12,13 @@ from copper_probe.cli import main
 from copper_probe.errors import UserInputError
 from copper_probe.io import save_feature_file
 from copper_probe.io.table import PerturbedViews, RepresentationTable, validate_table
-from copper_probe.metrics.geometry import GeometryConfig, geometry
+from copper_probe.metrics.geometry import GeometryConfig, change_vectors, geometry
+from copper_probe.metrics.splits import episode_splits, episode_tasks
 from copper_probe.metrics.subspace import (
     ANGLE_TOLERANCE,
     dense_eigenpairs,
     fast_singular_subspace,
+    haar_subspaces,
     top_eigenpairs,
     top_singular_subspace,
 )
@@ -188,3 +190,33 @@ def test_an_unconverged_iteration_returns_what_it_reached_or_falls_back():
     fell_back = top_eigenpairs(lambda x: a @ x, n, k, seed=0, budget=34)
     assert fell_back.route == "eigh"
     torch.testing.assert_close(fell_back.values[:k], lam[:k], rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("d", [5, 64, 130, 384])
+def test_the_block_moment_is_the_exact_symmetric_second_moment(d):
+    g = torch.Generator().manual_seed(d)
+    x = torch.randn(300, d, generator=g, dtype=torch.float64)
+    m = shared_fits._moment(x)
+    assert torch.equal(m, m.T)  # exactly symmetric: the lower blocks are the upper ones transposed
+    torch.testing.assert_close(m, x.T @ x, rtol=1e-13, atol=1e-12)
+
+
+def test_energies_of_the_moments_route_are_taken_on_held_out_groups_only(planted):
+    cfg = GeometryConfig(space="channel")
+    cv = change_vectors(planted, "z", cfg)
+    splits = episode_splits(episode_tasks(planted.episode, planted.task), 2, 0.2, 0)
+    stats = shared_fits.SharedStatistics(cv, splits, len(planted.perturbed.names), haar_subspaces(cv.dim, 2, 2, 0),
+                                         [1, 2], 0, "moments")  # fmt: skip
+    fit = stats.fit(shared_fits.Group("T", 0, "train"), required=True)
+    with pytest.raises(ValueError, match="held-out groups only"):
+        stats.energies(fit, shared_fits.Group("N", 0, "train"))
+    with pytest.raises(ValueError, match="held-out groups only"):
+        stats.random_energies(shared_fits.Group("N", 0, "train", 0))
+    # The training sums (the total less the held-out part) equal sums over the training episodes themselves.
+    for kind in (None, 0):
+        rows = stats.rows(shared_fits.Group("N", 0, "train", kind))
+        x = cv.nuisance[rows].to(torch.float64)
+        torch.testing.assert_close(stats.sums[shared_fits.Group("N", 0, "train", kind)], x.T @ x, rtol=1e-12, atol=1e-9)
+    rows = stats.rows(shared_fits.Group("T", 0, "train"))
+    x = cv.temporal[rows].to(torch.float64)
+    torch.testing.assert_close(stats.sums[shared_fits.Group("T", 0, "train")], x.T @ x, rtol=1e-12, atol=1e-9)
