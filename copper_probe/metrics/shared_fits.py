@@ -38,7 +38,6 @@ from copper_probe.metrics.subspace import (
     ANGLE_TOLERANCE,
     KRYLOV_TOLERANCE,
     EigenFit,
-    _two_precisions,
     dense_eigenpairs,
     top_eigenpairs,
     top_singular_subspace,
@@ -49,10 +48,14 @@ logger = logging.getLogger(__name__)
 # The moments route holds (1 + 2·kinds) D × D float64 sums per split; the Gram route (nN + nT)² inner products.
 MOMENTS_MAX_BYTES = 1 << 30
 GRAM_MAX_BYTES = 3 << 30
-# The Gram route's block Krylov fits: relative residual at which they stop, and 1 (float64) or 2 (float32, then
-# float64) precisions.
-GRAM_TOLERANCE = KRYLOV_TOLERANCE
-GRAM_PRECISIONS = 1
+# The Gram route's block Krylov fits stop at max ||A y − θ y|| <= GRAM_TOLERANCE θ_1. On the paper-scale benchmark's
+# flat spectrum (σ_k / σ_(k+1) ≈ 1.0001 past the planted directions) 1e-8 takes 40% fewer products than 1e-11 and
+# changes no overlap or energy by more than 4e-9 (bench/bench_geometry.py); where the gap is too small for it, the
+# certificate names the rank ill-determined.
+GRAM_TOLERANCE = 1e-8
+# Sub-blocks up to this size are fully eigendecomposed (at 1,600 rows, ~1 s against ~3 s of block Krylov on a flat
+# spectrum, measured on the paper-scale benchmark).
+GRAM_DENSE_MAX = 2048
 # Rows per block when projecting onto the random bases.
 _ROW_BLOCK = 8192
 # Columns per block of a moment: blocks on and above the diagonal only (``_moment``).
@@ -288,10 +291,8 @@ class SharedStatistics:
                 return self._explicit(g) if required else None
             # Past 3n products (~6 n³ operations) a full eigendecomposition (~11 n³) is the cheaper way on.
             n = rows.numel()
-            if GRAM_PRECISIONS == 2:
-                sub32 = sub.to(torch.float32)
-                eig = _two_precisions(lambda q: sub @ q, lambda q: (sub32 @ q.to(torch.float32)).to(torch.float64),
-                                      n, self.r_max, seed, GRAM_TOLERANCE, dense=lambda: sub, budget=3 * n)  # fmt: skip
+            if n <= GRAM_DENSE_MAX:
+                eig = dense_eigenpairs(sub, self.r_max)
             else:
                 eig = top_eigenpairs(lambda q: sub @ q, n, self.r_max, seed, GRAM_TOLERANCE, dense=lambda: sub,
                                      budget=3 * n)  # fmt: skip
@@ -384,6 +385,9 @@ class SharedStatistics:
             name = "explicit (rank-deficient)" if f.eig is None else f.eig.route
             routes[name] = routes.get(name, 0) + 1
         out.update({"statistics": self.route, "fits": len(self.fits), "routes": dict(sorted(routes.items()))})
+        if self.route == "gram":
+            out["tolerance"] = GRAM_TOLERANCE
+            out["dense_up_to"] = GRAM_DENSE_MAX
         return out
 
 

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 
 import torch
 
@@ -373,9 +373,8 @@ def fast_singular_subspace(x: torch.Tensor, k: int, seed: int = 0,
 
         def apply(q: torch.Tensor) -> torch.Tensor:  # XᵀX q, q [D, b]
             out = torch.zeros_like(q)
-            for i in range(0, n, step):
-                b = x[i : i + step].to(torch.float64)
-                out += b.T @ (b @ q)
+            for _, b in _float64_rows(x, step):
+                out.addmm_(b.T, b @ q)
             return out
 
         fit = top_eigenpairs(apply, d, k, seed, tol)
@@ -387,20 +386,16 @@ def fast_singular_subspace(x: torch.Tensor, k: int, seed: int = 0,
 
         def apply(q: torch.Tensor) -> torch.Tensor:  # X (Xᵀ q), q [n, b], in contiguous row blocks
             xtq = torch.zeros(d, q.shape[1], dtype=torch.float64)
-            for i in range(0, n, rows):
-                xtq += x[i : i + rows].to(torch.float64).T @ q[i : i + rows]
+            for i, blk in _float64_rows(x, rows):
+                xtq.addmm_(blk.T, q[i : i + blk.shape[0]])
             last.update(q=q, xtq=xtq)  # the certificate's last product holds Xᵀ V: U = Xᵀ V Σ⁻¹ comes free
             out = torch.empty_like(q)
-            for i in range(0, n, rows):
-                out[i : i + rows] = x[i : i + rows].to(torch.float64) @ xtq
+            for i, blk in _float64_rows(x, rows):
+                torch.mm(blk, xtq, out=out[i : i + blk.shape[0]])
             return out
 
         def apply32(q: torch.Tensor) -> torch.Tensor:  # the same in float32 products: no conversion of x
-            q32 = q.to(torch.float32)
-            xtq = torch.zeros(d, q.shape[1], dtype=torch.float32)
-            for i in range(0, n, rows):
-                xtq += x[i : i + rows].T @ q32[i : i + rows]
-            return (x @ xtq).to(torch.float64)
+            return (x @ (x.T @ q.to(torch.float32))).to(torch.float64)
 
         fit = _two_precisions(apply, apply32 if x.dtype == torch.float32 else None, n, k, seed, tol)
         theta = fit.values[:k].clamp_min(0)
@@ -413,9 +408,22 @@ def fast_singular_subspace(x: torch.Tensor, k: int, seed: int = 0,
         else:
             coef = fit.vectors / theta.sqrt()
             u = torch.zeros(d, k, dtype=torch.float64)
-            for i in range(0, n, rows):
-                u += x[i : i + rows].to(torch.float64).T @ coef[i : i + rows]
+            for i, blk in _float64_rows(x, rows):
+                u.addmm_(blk.T, coef[i : i + blk.shape[0]])
     return _fix_signs(u), fit.values[:k].clamp_min(0).sqrt(), fit
+
+
+def _float64_rows(x: torch.Tensor, rows: int) -> Iterator[tuple[int, torch.Tensor]]:
+    """(start, float64 copy of x[start : start + rows]) for consecutive row blocks, all copied into one buffer
+    (a fresh allocation per block costs page faults comparable to the products themselves at large D)."""
+    if x.dtype == torch.float64:
+        for i in range(0, x.shape[0], rows):
+            yield i, x[i : i + rows]
+        return
+    buf = torch.empty(min(rows, x.shape[0]), x.shape[1], dtype=torch.float64)
+    for i in range(0, x.shape[0], rows):
+        m = min(rows, x.shape[0] - i)
+        yield i, buf[:m].copy_(x[i : i + m])
 
 
 def _dense_fast(x: torch.Tensor, k: int, seed: int, tol: float) -> tuple[torch.Tensor, torch.Tensor, EigenFit]:
@@ -447,15 +455,14 @@ def _dense_fast(x: torch.Tensor, k: int, seed: int, tol: float) -> tuple[torch.T
 
 
 def _two_precisions(apply: Callable[[torch.Tensor], torch.Tensor], apply32: Callable[[torch.Tensor], torch.Tensor] | None,
-                    n: int, k: int, seed: int, tol: float, dense: Callable[[], torch.Tensor] | None = None,
-                    budget: int | None = None) -> EigenFit:  # fmt: skip
+                    n: int, k: int, seed: int, tol: float) -> EigenFit:  # fmt: skip
     """Block Krylov first with float32 products (to 1e-5, about where their rounding stops it), then in float64 from
-    those Ritz vectors to ``tol``: most products avoid converting the data, and the certificate is float64's.
-    ``dense`` and ``budget`` are the float64 phase's (:func:`top_eigenpairs`)."""
-    if apply32 is None or n <= 16 * min(n, k + max(8, k // 2) + 1):  # (a full eigendecomposition: no phases)
-        return top_eigenpairs(apply, n, k, seed, tol, dense=dense, budget=budget)
-    # k + 1 pairs, so that the float64 phase also starts from the pair its gap needs.
-    kr = min(n, k + 1)
-    rough = top_eigenpairs(apply32, n, kr, seed, 1e-5, budget=40 * (kr + max(8, kr // 2) + 1), fallback=False)
-    fine = top_eigenpairs(apply, n, k, seed, tol, start=rough.vectors, dense=dense, budget=budget)
+    those Ritz vectors to ``tol``: most products avoid converting the data, and the certificate is float64's."""
+    if apply32 is None:
+        return top_eigenpairs(apply, n, k, seed, tol)
+    # k pairs only: the (k+1)-th sits at the top of the bulk below the gap and converges slowly; the float64 phase
+    # needs it only to bound the gap (to a tenth of it), and asking it of the float32 phase doubled that phase
+    # (948 products against 453 at D = 10^5, bench/bench_geometry.py --only wide).
+    rough = top_eigenpairs(apply32, n, k, seed, 1e-5, budget=40 * (k + max(8, k // 2) + 1), fallback=False)
+    fine = top_eigenpairs(apply, n, k, seed, tol, start=rough.vectors)
     return dataclasses.replace(fine, products=fine.products + rough.products)

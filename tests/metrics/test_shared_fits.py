@@ -59,6 +59,7 @@ def planted():
 def test_the_fast_route_gives_the_exact_numbers_on_a_planted_subspace(planted, space, statistics, monkeypatch):
     if statistics != "moments":
         monkeypatch.setattr(shared_fits, "MOMENTS_MAX_BYTES", 0)
+        monkeypatch.setattr(shared_fits, "GRAM_DENSE_MAX", 0)  # block Krylov on every sub-block large enough for it
     if statistics == "per fit":  # neither sum fits: every subset is fitted on its own, by block Krylov
         monkeypatch.setattr(shared_fits, "GRAM_MAX_BYTES", 0)
     cfg = dict(rank=3, ranks=(1, 2, 3, 4), n_splits=3, space=space)
