@@ -175,6 +175,17 @@ def _rows_of(episode: torch.Tensor, eps: Sequence[int]) -> torch.Tensor:
     return torch.isin(episode, torch.tensor(list(eps), dtype=torch.int64))
 
 
+def _fold_rows(episode: torch.Tensor, train: torch.Tensor, split: Any,
+               folds: int) -> list[tuple[torch.Tensor, torch.Tensor]]:  # fmt: skip
+    """(fitting rows, validation rows) of each cross-validation fold grouped by episode inside ``split``'s
+    training rows ``train``."""
+    out = []
+    for fold in grouped_folds(split.train, folds, split.seed):
+        val = train & _rows_of(episode, fold)
+        out.append((train & ~val, val))
+    return out
+
+
 def action_probe(table: RepresentationTable, rep: str = "z", cfg: ProbeConfig = ProbeConfig()) -> dict[str, Any]:
     """``results.<rep>`` of ``probe --target action``: ``r2``, ``r2_variance_weighted`` and per-split detail.
 
@@ -202,9 +213,7 @@ def action_probe(table: RepresentationTable, rep: str = "z", cfg: ProbeConfig = 
         tr = _rows_of(episode, s.train)
         te = _rows_of(episode, s.test)
         sse = torch.zeros(len(cfg.alphas), dtype=torch.float64)
-        for fold in grouped_folds(s.train, cfg.cv_folds, s.seed):
-            val = tr & _rows_of(episode, fold)
-            fit = tr & ~val
+        for fit, val in _fold_rows(episode, tr, s, cfg.cv_folds):
             pred = ridge_path(x[fit], y[fit], x[val], cfg.alphas)
             sse += ((pred - y[val].to(torch.float64)) ** 2).sum(dim=(1, 2))
         best = int(torch.argmin(sse))
@@ -380,18 +389,14 @@ def nuisance_probe(table: RepresentationTable, rep: str = "z", cfg: ProbeConfig 
         path: dict[str, Any] = {}
         if cfg.solver == "full":
             loss = torch.zeros(len(cfg.alphas), dtype=torch.float64)
-            for fold in grouped_folds(s.train, cfg.cv_folds, s.seed):
-                val = tr & _rows_of(episode, fold)
-                fit = tr & ~val
+            for fit, val in _fold_rows(episode, tr, s, cfg.cv_folds):
                 for i, logp in enumerate(_logistic_path(x[fit], y[fit], x[val], n_classes, cfg.alphas, cfg.max_iter)):
                     loss[i] += -logp[torch.arange(int(val.sum())), y[val]].sum()
             best = int(torch.argmin(loss))
             logp = _logistic_path(x[tr], y[tr], x[te], n_classes, [cfg.alphas[best]], cfg.max_iter)[0]
         else:
             folds = []
-            for fold in grouped_folds(s.train, cfg.cv_folds, s.seed):
-                val = tr & _rows_of(episode, fold)
-                fit = tr & ~val
+            for fit, val in _fold_rows(episode, tr, s, cfg.cv_folds):
                 lam, (z_fit, z_val) = eigen_coordinates(*standardize(x[fit], x[val]))
                 folds.append(_Fold(lam, z_fit, z_val, y[fit], y[val]))
             loss, path = _cv_path(folds, n_classes, cfg.alphas, cfg.tol, cfg.max_iter)

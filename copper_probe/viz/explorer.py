@@ -26,7 +26,7 @@ import io
 import logging
 import os
 import threading
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -311,15 +311,14 @@ class Explorer:
 
     _SLIDER_ORDER = 10.0  # the frame slider, then what it shows, then the episode list (orders are explicit)
 
-    def _make_slider(self, frames: Sequence[int]) -> Any:
-        """The frame slider for ``frames``, its marks at the frames with attention maps (made anew per episode:
-        viser's slider marks are fixed when it is made)."""
+    def _make_slider(self, frames: Sequence[int], with_maps: Iterable[int] = ()) -> Any:
+        """The frame slider for ``frames``, its marks at ``with_maps``, the frames with attention maps (made anew
+        per episode: viser's slider marks are fixed when it is made)."""
         old = getattr(self, "frame", None)
         value = 0 if old is None else int(old.value)
         if old is not None:
             old.remove()
-        v = self.current if hasattr(self, "focus") else None
-        with_maps = set() if v is None else set(v.attention.attention.get(int(self.focus.value), {}))
+        with_maps = set(with_maps)
         top = max(1, len(frames) - 1)
         slider = self.server.gui.add_slider(
             "frame", min=0, max=top, step=1, initial_value=min(value, top) if value <= len(frames) - 1 else 0,
@@ -386,7 +385,8 @@ class Explorer:
         self._on_focus(frame_camera=True)
 
     def _on_focus(self, frame_camera: bool = False) -> None:
-        self.frame = self._make_slider(self._focus_frames())
+        self.frame = self._make_slider(self._focus_frames(),
+                                       self.current.attention.attention.get(int(self.focus.value), {}))
         self.redraw(frame_camera=frame_camera)
 
     def _focus_frames(self) -> list[int]:

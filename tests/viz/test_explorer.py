@@ -282,14 +282,26 @@ def test_legend_fade_point_size_axes_and_the_episode_toggle(explorer):
 
 
 def test_the_camera_frames_the_drawn_states(explorer):
-    from copper_probe.viz.explorer import PAGE_ASPECT, _clear_of_panel, camera_framing
+    from copper_probe.viz.explorer import PAGE_ASPECT, PANEL_SHARE
 
     ex = explorer
     ex.frame_camera()
-    look_at, position, _ = camera_framing(ex._drawn_points(), ex.server.initial_camera.fov)
-    at, pos = _clear_of_panel(look_at, position, ex.server.initial_camera.fov, PAGE_ASPECT)
-    np.testing.assert_allclose(ex.server.initial_camera.look_at, at, atol=1e-9)
-    np.testing.assert_allclose(ex.server.initial_camera.position, pos, atol=1e-9)
+    cam = ex.server.initial_camera
+    pos, at, fov = np.asarray(cam.position, float), np.asarray(cam.look_at, float), float(cam.fov)
+    # Project every drawn point with a pinhole camera (up +z, the page's aspect) into normalised device coordinates.
+    f = (at - pos) / np.linalg.norm(at - pos)
+    r = np.cross(f, [0.0, 0.0, 1.0])
+    r /= np.linalg.norm(r)
+    u = np.cross(r, f)
+    v = ex._drawn_points().astype(float) - pos
+    depth = v @ f
+    assert (depth > 0).all()  # every point lies in front of the camera
+    x = (v @ r) / (depth * np.tan(fov / 2) * PAGE_ASPECT)
+    y = (v @ u) / (depth * np.tan(fov / 2))
+    # All of them inside the page and left of the control panel (the right PANEL_SHARE of the width) ...
+    assert np.abs(y).max() <= 1 and x.min() >= -1 and x.max() <= 1 - 2 * PANEL_SHARE
+    # ... and filling it: the cloud spans more than a third of the visible height or width.
+    assert max(y.max() - y.min(), (x.max() - x.min()) / (2 - 2 * PANEL_SHARE) * 2) > 2 / 3
 
 
 def test_slider_marks_name_the_frames_with_maps_and_the_frame_enlarges(explorer, exports):
