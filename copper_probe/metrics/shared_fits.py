@@ -423,8 +423,8 @@ def _held_out_only(g: Group) -> None:
 
 
 def _moment(x: torch.Tensor, block: int = _MOMENT_BLOCK) -> torch.Tensor:
-    """xᵀx of x [n, D]: only the column blocks on and above the diagonal are multiplied (about half the work
-    for D of a few blocks), the rest is their transpose, so the result is exactly symmetric."""
+    """xᵀx of x [n, D]: only the column blocks on and above the diagonal are multiplied, the rest is their
+    transpose, so the result is exactly symmetric (at D = 384 the smaller products make it ~15% faster, not 2×)."""
     d = x.shape[1]
     out = torch.empty(d, d, dtype=x.dtype)
     for i in range(0, d, block):
