@@ -31,7 +31,6 @@ from copper_probe.metrics.geometry import (
     geometry,
 )
 from copper_probe.metrics.shared_fits import GRAM_DENSE_MAX, GRAM_TOLERANCE
-from copper_probe.metrics.subspace import KRYLOV_TOLERANCE
 from copper_probe.parsing import int_list, str_list
 
 NAME = "geometry"
@@ -96,8 +95,9 @@ def document(table: RepresentationTable, cfg: GeometryConfig, reps: Any = None, 
         "solver": ("fast: second moments (or inner products) summed once over the episodes and shared by every fit; "
                    "moments fully eigendecomposed (D × D), inner-product sub-blocks up to "
                    f"{GRAM_DENSE_MAX} rows too, larger ones by block Krylov seeded with {cfg.seed} + the fit's index, "
-                   f"iterated until max ||A y − θ y|| <= {GRAM_TOLERANCE:g} θ_1 ({KRYLOV_TOLERANCE:g} θ_1 where "
-                   "neither sum fits in memory and each fit reads its vectors)" if cfg.solver == "fast" else
+                   f"iterated until max ||A y − θ y|| <= {GRAM_TOLERANCE:g} θ_1 (also where neither sum fits in "
+                   "memory and each fit reads its vectors); products in the vectors' precision (at least float32), "
+                   "sums in float64" if cfg.solver == "fast" else
                    "exact: every fit's second-moment or Gram matrix formed anew and fully eigendecomposed"),
     }
     doc["results"] = {rep: geometry(table, rep, cfg) for rep in names}

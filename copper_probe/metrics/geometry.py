@@ -260,8 +260,10 @@ def _evaluate(
 
 
 def _sweep_of(m: torch.Tensor, ranks: Sequence[int]) -> dict[int, float]:
-    """||U_aᵀ U_b||_F² / k per rank from the full overlap matrix U_aᵀ U_b (as :func:`overlap_sweep`)."""
-    return {k: float((m[:k, :k] ** 2).sum() / k) for k in ranks}
+    """||U_aᵀ U_b||_F² / k per rank from the full overlap matrix U_aᵀ U_b (as :func:`overlap_sweep`): the
+    leading k × k block sums of the squares are the diagonal of their cumulative sums along both axes."""
+    corner = torch.diagonal((m * m).cumsum(dim=0).cumsum(dim=1)).tolist()
+    return {k: corner[k - 1] / k for k in ranks}
 
 
 def _evaluate_fast(stats: SharedStatistics, u_t: Fit, train: Group, test: Group,

@@ -20,7 +20,7 @@ ridge path for all strengths costs one eigendecomposition.
 The logistic fits have two solvers (``ProbeConfig.solver``). ``"path"`` (the default)
 rescales the eigen coordinates by the objective's starting curvature, stops each fit at
 a stated gradient tolerance (or ``max_iter``), warm-starts each fold along the
-strengths from the strongest down and stops the path PATH_PATIENCE strengths past the
+strengths from the strongest down (from the path extrapolated in log α) and stops the path PATH_PATIENCE strengths past the
 cross-validation minimum; it holds every fold's coordinates at once (the folds advance
 together along the path). ``"full"`` fits every strength of each fold in turn with
 plain L-BFGS for ``max_iter`` iterations.
@@ -287,6 +287,15 @@ class _Fold:
     y_fit: torch.Tensor
     y_val: torch.Tensor
     init: tuple[torch.Tensor, torch.Tensor] | None = None
+    prev: tuple[torch.Tensor, torch.Tensor] | None = None  # the solution one strength before ``init``
+
+    def start(self) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """The next strength's starting point: the path extrapolated linearly in log α from its last two solutions
+        (the strengths are equally spaced in log α), else the last solution (on the demo's representations this
+        takes a third fewer L-BFGS iterations than restarting from the last solution, with the same choices)."""
+        if self.init is None or self.prev is None:
+            return self.init
+        return 2 * self.init[0] - self.prev[0], 2 * self.init[1] - self.prev[1]
 
 
 def logistic_fit_preconditioned(
@@ -308,6 +317,9 @@ def logistic_fit_preconditioned(
     n, r = z.shape
     h = torch.sqrt((lam.to(torch.float64) / n_classes + alpha) / n)  # (r,)
     zp = z / h  # coordinates of v
+    # The gradient's product reads zp's columns: from a contiguous copy of zpᵀ it runs ~4× faster than from the
+    # transposed view (a narrow product, C columns, measured at 2,458 × 1,024).
+    zpt = zp.T.contiguous()
     pen = alpha / (h * h)  # penalty of each v coordinate: α/2 Σ pen_i v_i² equals α/2 ||w||²
     v = torch.zeros(r, n_classes, dtype=torch.float64) if init is None else init[0] * h[:, None]
     b = torch.zeros(n_classes, dtype=torch.float64) if init is None else init[1].clone()
@@ -319,7 +331,7 @@ def logistic_fit_preconditioned(
         logp = torch.log_softmax(zp @ v + b, dim=1)
         loss = (-(onehot * logp).sum() + 0.5 * (pen[:, None] * v * v).sum()) / n
         resid = (logp.exp() - onehot) / n
-        v.grad = zp.T @ resid + (pen[:, None] / n) * v
+        v.grad = zpt @ resid + (pen[:, None] / n) * v
         b.grad = resid.sum(dim=0)
         return loss
 
@@ -333,7 +345,7 @@ def logistic_fit_preconditioned(
 def _cv_path(folds: list[_Fold], n_classes: int, alphas: Sequence[float], tol: float,
              max_iter: int) -> tuple[torch.Tensor, dict[str, Any]]:  # fmt: skip
     """Validation log-loss summed over folds for each strength, strongest first, each fold warm-started
-    from its previous strength; stops once the sum has not improved for PATH_PATIENCE strengths.
+    from its path so far (:meth:`_Fold.start`); stops once the sum has not improved for PATH_PATIENCE strengths.
 
     Returns:
         (loss [len(alphas)], inf where not fitted; what was done: fitted strengths, fits short of ``tol``).
@@ -344,8 +356,8 @@ def _cv_path(folds: list[_Fold], n_classes: int, alphas: Sequence[float], tol: f
         total = 0.0
         for f in folds:
             w, b, ok, _ = logistic_fit_preconditioned(f.z_fit, f.lam, f.y_fit, n_classes, alphas[i], tol=tol,
-                                                      max_iter=max_iter, init=f.init)  # fmt: skip
-            f.init = (w, b)
+                                                      max_iter=max_iter, init=f.start())  # fmt: skip
+            f.prev, f.init = f.init, (w, b)
             short += not ok
             logp = torch.log_softmax(f.z_val @ w + b, dim=1)
             total += float(-logp[torch.arange(f.y_val.numel()), f.y_val].sum())

@@ -5,12 +5,14 @@ U_N on the training and on the held-out δ_N, and the same per perturbation kind
 13 fits per split, 65 at the default 5 splits, each on a subset of the same change
 vectors. The exact route (``GeometryConfig(solver="exact")``) forms every fit's
 second-moment or Gram matrix from the vectors again and takes its full
-eigendecomposition. Here the sums are taken once, in one pass over the vectors, in
-float64:
+eigendecomposition. Here the sums are taken once, in one pass over the vectors, and
+kept in float64:
 
 * **moments** (D small, the channel space): per episode and kind the D × D matrix
   Σ δ δᵀ (its blocks on and above the diagonal only), added into the run's total
-  and into the held-out sums of the splits that hold the episode out; a training sum
+  (its products in the vectors' precision, at least float32, over one segment at a
+  time, the segments added in float64) and into the held-out sums of the splits
+  that hold the episode out; a training sum
   is the total less the held-out one, and the unit sums Σ δδᵀ/||δ||² that energies
   read are formed for held-out groups only; a fit is the eigendecomposition of its
   group's sum (exact, D × D);
@@ -48,11 +50,11 @@ logger = logging.getLogger(__name__)
 # The moments route holds (1 + 2·kinds) D × D float64 sums per split; the Gram route (nN + nT)² inner products.
 MOMENTS_MAX_BYTES = 1 << 30
 GRAM_MAX_BYTES = 3 << 30
-# The Gram route's block Krylov fits stop at max ||A y − θ y|| <= GRAM_TOLERANCE θ_1. On the paper-scale benchmark's
-# flat spectrum (σ_k / σ_(k+1) ≈ 1.0001 past the planted directions) 1e-8 takes 40% fewer products than 1e-11 and
-# changes no overlap or energy by more than 4e-9 (bench/bench_geometry.py); where the gap is too small for it, the
-# certificate names the rank ill-determined.
-GRAM_TOLERANCE = 1e-8
+# The Gram route's block Krylov fits stop at max ||A y − θ y|| <= GRAM_TOLERANCE θ_1 (KRYLOV_TOLERANCE). On the
+# paper-scale benchmark's flat spectrum (σ_k / σ_(k+1) ≈ 1.0001 past the planted directions) 1e-8 takes 40% fewer
+# products than 1e-11 and changes no overlap or energy by more than 4e-9 (bench/bench_geometry.py); where the gap is
+# too small for it, the certificate names the rank ill-determined.
+GRAM_TOLERANCE = KRYLOV_TOLERANCE
 # Sub-blocks up to this size are fully eigendecomposed (at 1,600 rows, ~1 s against ~3 s of block Krylov on a flat
 # spectrum, measured on the paper-scale benchmark).
 GRAM_DENSE_MAX = 2048
@@ -150,7 +152,7 @@ class SharedStatistics:
         t_eps = cv.temporal_episode[t_order]
         for e, count in zip(*(x.tolist() for x in torch.unique_consecutive(t_eps, return_counts=True))):
             lo = int(torch.searchsorted(t_eps, e))
-            m_t = _moment(cv.temporal[t_order[lo : lo + count]].to(torch.float64))
+            m_t = _moment(cv.temporal[t_order[lo : lo + count]])
             t_total += m_t
             for split, parts in self._episode_part.items():
                 if parts.get(int(e)) != "train":
@@ -174,16 +176,16 @@ class SharedStatistics:
             away = [split for split, parts in self._episode_part.items() if parts.get(e) != "train"]
             for start in range(lo, lo + count, _ROW_BLOCK):
                 rows = n_order[start : min(start + _ROW_BLOCK, lo + count)]
-                xn = cv.nuisance[rows].to(torch.float64)
+                xn = _product_precision(cv.nuisance[rows])
                 m = _moment(xn)
                 self._add(kind, m, d, totals)
                 for split in away:
                     self._add(Group("N", split, "train", kind), m, d, outside)
                 if not held_in:
                     continue
-                norms = (xn * xn).sum(dim=1)
+                norms = (xn.to(torch.float64) ** 2).sum(dim=1)
                 keep = norms > 0
-                mu = _moment(xn[keep] / norms[keep].sqrt()[:, None])
+                mu = _moment(xn[keep] / norms[keep].sqrt().to(xn.dtype)[:, None])
                 counts = [int(keep.sum()), int((~keep).sum())]
                 for split in held_in:
                     g = Group("N", split, "test", kind)
@@ -234,19 +236,19 @@ class SharedStatistics:
         rows = max(1, _BLOCK_ELEMENTS // d)
         starts = list(range(0, n_all, rows))
 
-        def block(i: int) -> torch.Tensor:  # rows i .. i + rows of [δ_N; δ_T], float64
+        def block(i: int) -> torch.Tensor:  # rows i .. i + rows of [δ_N; δ_T], in the products' precision
             hi = min(i + rows, n_all)
             parts = []
             if i < n_n:
                 parts.append(cv.nuisance[i : min(hi, n_n)])
             if hi > n_n:
                 parts.append(cv.temporal[max(i, n_n) - n_n : hi - n_n])
-            return torch.cat(parts).to(torch.float64) if len(parts) > 1 else parts[0].to(torch.float64)
+            return _product_precision(torch.cat(parts) if len(parts) > 1 else parts[0])
 
         for a, i in enumerate(starts):
             bi = block(i)
             if i < n_n:
-                self._p_n[i : min(i + rows, n_n)] = bi[: min(i + rows, n_n) - i] @ flat_r
+                self._p_n[i : min(i + rows, n_n)] = bi[: min(i + rows, n_n) - i] @ flat_r.to(bi.dtype)
             for j in starts[a:]:
                 bj = bi if j == i else block(j)
                 g = bi @ bj.T
@@ -335,9 +337,9 @@ class SharedStatistics:
                 return zero, dict(zero), skipped
             m, mu, u = self.sums[g], self.unit_sums[g], f.u
             assert u is not None  # the moments route holds every basis explicitly
-            mean = ((u * (mu @ u)).sum(dim=0).cumsum(dim=0)) / n
-            pooled = ((u * (m @ u)).sum(dim=0).cumsum(dim=0)) / torch.trace(m)
-            return ({k: float(mean[k - 1]) for k in self.ranks}, {k: float(pooled[k - 1]) for k in self.ranks}, skipped)
+            mean = (((u * (mu @ u)).sum(dim=0).cumsum(dim=0)) / n).tolist()
+            pooled = (((u * (m @ u)).sum(dim=0).cumsum(dim=0)) / torch.trace(m)).tolist()
+            return ({k: mean[k - 1] for k in self.ranks}, {k: pooled[k - 1] for k in self.ranks}, skipped)
         rows = self.rows(g)
         cum = (self.project("N", rows, f) ** 2).cumsum(dim=1)[:, [k - 1 for k in self.ranks]]
         return _energies(cum, self.norms[rows], self.ranks)
@@ -351,11 +353,8 @@ class SharedStatistics:
             if n == 0:
                 return [{k: 0.0 for k in self.ranks} for _ in range(draws)]
             mu = self.unit_sums[g]
-            out = []
-            for u in self.randoms:
-                mean = (u * (mu @ u)).sum(dim=0).cumsum(dim=0) / n
-                out.append({k: float(mean[k - 1]) for k in self.ranks})
-            return out
+            means = ((self.randoms * (mu @ self.randoms)).sum(dim=1).cumsum(dim=1) / n).tolist()  # [draws][r_max]
+            return [{k: mean[k - 1] for k in self.ranks} for mean in means]
         rows = self.rows(g)
         norms = self.norms[rows]
         return [_energies(self.random_cum[rows, d], norms, self.ranks)[0] for d in range(draws)]
@@ -422,13 +421,22 @@ def _held_out_only(g: Group) -> None:
         raise ValueError(f"energies are taken on held-out groups only (the moments route keeps no unit sums of {g})")
 
 
+def _product_precision(x: torch.Tensor) -> torch.Tensor:
+    """``x`` in the precision its products are taken in: its own, at least float32."""
+    return x if x.dtype in (torch.float32, torch.float64) else x.to(torch.float32)
+
+
 def _moment(x: torch.Tensor, block: int = _MOMENT_BLOCK) -> torch.Tensor:
-    """xᵀx of x [n, D]: only the column blocks on and above the diagonal are multiplied, the rest is their
-    transpose, so the result is exactly symmetric (at D = 384 the smaller products make it ~15% faster, not 2×)."""
+    """xᵀx of x [n, D] as float64: only the column blocks on and above the diagonal are multiplied, the rest is
+    their transpose, so the result is exactly symmetric (at D = 384 the smaller products make it ~15% faster, not
+    2×). The products are taken in x's precision (at least float32; float32 GEMMs run ~2.3× faster than float64
+    here) over at most one segment's rows (an episode and kind, <= _ROW_BLOCK), and the segments are added in
+    float64, so the rounding of a sum grows with a segment's length, not with the run's."""
+    x = _product_precision(x)
     d = x.shape[1]
-    out = torch.empty(d, d, dtype=x.dtype)
+    out = torch.empty(d, d, dtype=torch.float64)
     for i in range(0, d, block):
-        r = x[:, i : i + block].T @ x[:, i:]  # [b, D - i]
+        r = (x[:, i : i + block].T @ x[:, i:]).to(torch.float64)  # [b, D - i]
         j = min(block, d - i)
         out[i : i + block, i:] = r
         out[i:, i : i + block] = r.T

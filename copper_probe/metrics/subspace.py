@@ -163,8 +163,11 @@ def project_out(z: torch.Tensor, mean: torch.Tensor, basis: torch.Tensor) -> tor
 
 
 # ---------------------------------------------------------------------- the fast route: top eigenpairs
-# Relative eigen-residual at which the block Krylov iteration stops: max_i ||A y_i − θ_i y_i|| / θ_1.
-KRYLOV_TOLERANCE = 1e-11
+# Relative eigen-residual at which the block Krylov iteration stops: max_i ||A y_i − θ_i y_i|| / θ_1. The overlaps and
+# energies are quadratic in the fitted basis: at a gap the Davis–Kahan angle is below residual / gap, their error below
+# its square, so 1e-8 leaves them exact to far below the 1e-6 they are checked to against the exact route; where the
+# gap is too small for it, the certificate names the rank ill-determined.
+KRYLOV_TOLERANCE = 1e-8
 # A subspace whose Davis–Kahan angle bound exceeds this is reported as ill-determined.
 ANGLE_TOLERANCE = 1e-6
 

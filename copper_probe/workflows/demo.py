@@ -50,14 +50,6 @@ logger = logging.getLogger(__name__)
 VARIANT_ORDER = ("full", "no_future", "no_vision", "no_future_no_vision", "no_world")  # state_only sees no image: not analysed
 DEMO_MARKER = "demo.json"
 TRAINING_SCENE_SEED = 7  # base seed of the shipped variants' training dataset (BUILD.md)
-# The probes' strength grid and folds in the demo: PROTOCOL.md's 19 strengths and 5 folds cost about 10x more
-# (the nuisance probe's logistic fits); the report's probe tables say when the grid is reduced. The demo keeps the
-# plain solver at 50 iterations: the path solver converges every fit, which on some of the demo's representations
-# (classes nearly separable, the CV minimum at a weak strength) costs more than the whole demo's budget.
-DEMO_PROBE_ALPHAS = (1e-2, 1e-1, 1.0, 10.0, 100.0, 1e3, 1e4)
-DEMO_PROBE_FOLDS = 3
-DEMO_PROBE_MAX_ITER = 50
-DEMO_PROBE_SOLVER = "full"
 
 
 def variants_root() -> Path:
@@ -150,9 +142,8 @@ def run_demo(out: str | os.PathLike[str], cfg: DemoConfig = DemoConfig(), *, var
     report_dir = root / "report"
     eval_file = Path(found["full"]).parent / "evaluation.json"
     evaluation = json.loads(eval_file.read_text(encoding="utf-8")) if eval_file.is_file() else None
-    rcfg = ReportConfig(baseline="full", seed=cfg.seed, overwrite=True, probe_alphas=DEMO_PROBE_ALPHAS,
-                        probe_cv_folds=DEMO_PROBE_FOLDS, probe_max_iter=DEMO_PROBE_MAX_ITER,
-                        probe_solver=DEMO_PROBE_SOLVER, patch_masking=cfg.patch_masking,
+    # The probes search PROTOCOL.md's grid (ReportConfig's defaults: 19 strengths, 5 grouped folds, the path solver).
+    rcfg = ReportConfig(baseline="full", seed=cfg.seed, overwrite=True, patch_masking=cfg.patch_masking,
                         evaluation=str(eval_file) if evaluation and evaluation.get("conditions") else None)  # fmt: skip
     report = run_report([str(p) for p in exports.values()], report_dir, rcfg)
     recording = None
@@ -187,7 +178,7 @@ def run_demo(out: str | os.PathLike[str], cfg: DemoConfig = DemoConfig(), *, var
     if evaluation is not None and evaluation.get("conditions"):
         closed_loop_plot(evaluation, root / "closed_loop.png")
     atomic_write_text(findings, findings_markdown(checks, evaluation, summary, training_seed=TRAINING_SCENE_SEED,
-                                                  probe_grid=(len(DEMO_PROBE_ALPHAS), DEMO_PROBE_FOLDS)))
+                                                  probe_grid=(len(rcfg.probe_alphas), rcfg.probe_cv_folds)))
     summary["findings"] = str(findings)
     atomic_write_text(root / DEMO_MARKER, json.dumps(summary, indent=2, sort_keys=True) + "\n")
     return summary

@@ -16,6 +16,7 @@ from copper_probe.metrics.geometry import GeometryConfig, change_vectors, geomet
 from copper_probe.metrics.splits import episode_splits, episode_tasks
 from copper_probe.metrics.subspace import (
     ANGLE_TOLERANCE,
+    KRYLOV_TOLERANCE,
     dense_eigenpairs,
     fast_singular_subspace,
     haar_subspaces,
@@ -137,13 +138,14 @@ def test_top_eigenpairs_known_spectrum_residuals_and_gaps():
     fit = top_eigenpairs(lambda x: a @ x, n, k, seed=0)
     assert fit.route == "krylov" and fit.products > 0
     torch.testing.assert_close(fit.values[:k], lam[:k], rtol=0, atol=1e-9)
-    assert float(fit.residuals.max()) <= 1e-11 * 100 * 1.01
+    assert float(fit.residuals.max()) <= KRYLOV_TOLERANCE * 100 * 1.01
     # The gap at the fitted rank is stated conservatively (θ_{k+1} plus its residual, which the iteration brings
     # within a tenth of θ_k − θ_{k+1}): never above the true one.
     assert math.sqrt(50.0 / (5.0 + 0.1 * 45.0)) <= fit.gap(k) <= math.sqrt(50.0 / 5.0) * (1 + 1e-12)
     exact = q[:, :k]
     assert float(((exact.T @ fit.vectors) ** 2).sum() / k) == pytest.approx(1.0, abs=1e-12)
-    assert fit.angle_bound(k) < 1e-10
+    # Davis–Kahan: the residuals' norm (<= sqrt(k) · tol · θ_1) over the gap θ_k − θ_{k+1} = 45.
+    assert fit.angle_bound(k) <= math.sqrt(k) * KRYLOV_TOLERANCE * 100 * 1.01 / 45.0
     small = dense_eigenpairs(a[:20, :20], 3)
     assert small.route == "eigh" and small.values.numel() == 4
     with pytest.raises(UserInputError, match="rank 0 is not feasible"):
@@ -162,7 +164,8 @@ def test_fast_singular_subspace_equals_the_exact_fit(shape):
     torch.testing.assert_close(s_f, s_e, rtol=1e-10, atol=0)
     m = u_f.T @ u_e
     assert max(abs(1 - float((m[:j, :j] ** 2).sum()) / j) for j in range(1, k + 1)) < 1e-10
-    assert fit.relative_residual() < 1e-9
+    # The iteration stops at eigen residuals <= tol · σ_1²; a triplet's relative residual is that over σ_i σ_1.
+    assert fit.relative_residual() <= KRYLOV_TOLERANCE * float(s_f[0] / s_f[-1]) * 1.01
 
 
 def test_solver_flag_and_config_errors(tmp_path, planted, capsys):
