@@ -16,7 +16,7 @@ splits, whether every split chose the same strength). The full route stops each 
 after 100 L-BFGS iterations, so it is the reference for speed, not for the optimum:
 the path route converges to its tolerance.
 
-Usage: python bench/bench_nuisance.py [--export DIR] [--rep z] [--json FILE] [--threads N]
+Usage: python bench/bench_nuisance.py [--export DIR] [--rep z] [--json FILE] [--threads N] [--solvers path[,full]]
 """
 
 from __future__ import annotations
@@ -75,6 +75,7 @@ def main() -> int:
     p.add_argument("--rep", default="z")
     p.add_argument("--json", type=Path, default=None)
     p.add_argument("--threads", type=int, default=THREADS)
+    p.add_argument("--solvers", default="path,full", help="routes timed (default path,full; full is the accuracy reference)")
     args = p.parse_args()
     torch.set_num_threads(THREADS)
     results: dict = {"machine_start": machine_line("start"), "input": _describe(args.export),
@@ -82,11 +83,22 @@ def main() -> int:
     table = load_export(args.export) if args.export else synthetic_table(DEMO_SCALE)
     base = yardstick(table, args.rep)
     runs = {}
-    for solver in ("path", "full"):
+    solvers = args.solvers.split(",")
+    if not set(solvers) <= {"path", "full"} or "path" not in solvers:
+        p.error(f"--solvers takes path or path,full, got {args.solvers!r}")
+    for solver in solvers:
         doc, secs = timed(lambda s=solver: nuisance_probe(table, args.rep, ProbeConfig(solver=s)))
         runs[solver] = {"s": secs, "balanced_accuracy": doc["balanced_accuracy"], "features": doc["features"],
                         "splits": doc["splits"]}  # fmt: skip
-    path, full = runs["path"], runs["full"]
+    path = runs["path"]
+    if "full" not in runs:
+        results.update(yardstick_s=base, runs=runs, ratio_path=path["s"] / base, peak_rss_mb=rss_mb())
+        print_table("nuisance probe, PROTOCOL.md's grid (19 strengths x 5 folds x 5 splits)",
+                    ["route", "seconds", "/ yardstick", "balanced accuracy"],
+                    [["numpy thin SVD (yardstick)", base, 1.0, "-"],
+                     ["path", path["s"], path["s"] / base, path["balanced_accuracy"]["mean"]]])  # fmt: skip
+        return finish(results, [], args.json)
+    full = runs["full"]
     d_acc = max(abs(a["balanced_accuracy"] - b["balanced_accuracy"]) for a, b in zip(path["splits"], full["splits"]))
     same_alpha = all(a["alpha"] == b["alpha"] for a, b in zip(path["splits"], full["splits"]))
     results.update(yardstick_s=base, runs=runs, max_abs_delta_balanced_accuracy=d_acc, same_strengths=same_alpha,

@@ -20,10 +20,10 @@ ridge path for all strengths costs one eigendecomposition.
 The logistic fits have two solvers (``ProbeConfig.solver``). ``"path"`` (the default)
 rescales the eigen coordinates by the objective's starting curvature, stops each fit at
 a stated gradient tolerance (or ``max_iter``), warm-starts each fold along the
-strengths from the strongest down (from the path extrapolated in log α) and stops the path PATH_PATIENCE strengths past the
-cross-validation minimum; it holds every fold's coordinates at once (the folds advance
-together along the path). ``"full"`` fits every strength of each fold in turn with
-plain L-BFGS for ``max_iter`` iterations.
+strengths from the strongest down (from its path extrapolated in log α) and stops
+the path PATH_PATIENCE strengths past the cross-validation minimum; it holds every
+fold's coordinates at once (the folds advance together along the path). ``"full"``
+fits every strength of each fold in turn with plain L-BFGS for ``max_iter`` iterations.
 """
 
 from __future__ import annotations

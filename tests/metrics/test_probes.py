@@ -179,6 +179,31 @@ def test_the_cv_path_stops_past_its_minimum_and_says_so():
     assert all(loss[i] >= loss[best] for i in range(best - PATH_PATIENCE, best))
 
 
+def test_the_paths_extrapolated_starts_reach_every_optimum_in_fewer_iterations():
+    from copper_probe.metrics.probes import _Fold, logistic_fit_preconditioned
+
+    z, lam, y = _logistic_problem(n=400)
+    fold = _Fold(lam, z, z[:0], y, y[:0])
+    assert fold.start() is None
+    last, steps = None, {"extrapolated": 0, "last solution": 0}
+    onehot = torch.nn.functional.one_hot(y, 4).to(torch.float64)
+    for alpha in sorted((float(a) for a in torch.logspace(-3, 6, 19, dtype=torch.float64)), reverse=True):
+        start = fold.start()
+        if fold.prev is not None:  # 2 w(α_i) − w(α_(i−1)): linear in log α on the equally spaced grid
+            torch.testing.assert_close(start[0], 2 * fold.init[0] - fold.prev[0], rtol=0, atol=0)
+        w, b, ok, it = logistic_fit_preconditioned(z, lam, y, 4, alpha, tol=1e-6, max_iter=5000, init=start)
+        fold.prev, fold.init = fold.init, (w, b)
+        w0, b0, ok0, it0 = logistic_fit_preconditioned(z, lam, y, 4, alpha, tol=1e-6, max_iter=5000, init=last)
+        last = (w0, b0)
+        assert ok and ok0
+        for w_, b_ in ((w, b), (w0, b0)):  # both at the optimum: Zᵀ(P − Y) + α W = 0
+            resid = torch.softmax(z @ w_ + b_, dim=1) - onehot
+            assert float((z.T @ resid + alpha * w_).abs().max()) < 1e-5 * z.shape[0]
+        steps["extrapolated"] += it
+        steps["last solution"] += it0
+    assert steps["extrapolated"] < steps["last solution"], steps
+
+
 def test_path_and_full_solvers_agree_on_separable_and_random_classes():
     cfg_full = ProbeConfig(n_splits=2, alphas=(1e-3, 1e-1, 10.0, 1e3), max_iter=50, solver="full")
     cfg_path = ProbeConfig(n_splits=2, alphas=(1e-3, 1e-1, 10.0, 1e3), solver="path")
