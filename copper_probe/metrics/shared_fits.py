@@ -245,10 +245,11 @@ class SharedStatistics:
                 parts.append(cv.temporal[max(i, n_n) - n_n : hi - n_n])
             return _product_precision(torch.cat(parts) if len(parts) > 1 else parts[0])
 
+        flat_r = flat_r.to(block(0).dtype)  # the random bases in the products' precision, converted once
         for a, i in enumerate(starts):
             bi = block(i)
             if i < n_n:
-                self._p_n[i : min(i + rows, n_n)] = bi[: min(i + rows, n_n) - i] @ flat_r.to(bi.dtype)
+                self._p_n[i : min(i + rows, n_n)] = bi[: min(i + rows, n_n) - i] @ flat_r
             for j in starts[a:]:
                 bj = bi if j == i else block(j)
                 g = bi @ bj.T
