@@ -44,6 +44,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--augment-shift", type=int, default=0, metavar="PX",
                    help="shift each view by a random offset of up to PX pixels per sample, edges replicated "
                         "(default 0: none); the world tokens are recomputed from the shifted views")
+    p.add_argument("--world-pool", type=int, default=0, metavar="PX",
+                   help="world source: each 16 x 16 patch as the means of its PX x PX pixel cells (2, 4 or 8), "
+                        "which keeps where things lie inside the patch, plus the position code "
+                        "(default 0: the fixed orthogonal projection to 96 channels)")
     p.add_argument("--threads", type=int, default=1, help="torch threads (default 1; results depend on it)")
     p.add_argument("--overwrite", action="store_true", help="start afresh even if OUT holds a run")
     p.add_argument("--no-resume", action="store_true", help="refuse to continue a run found in OUT")
@@ -95,7 +99,7 @@ def run_train(args: argparse.Namespace) -> int:
                        ema_decay=args.ema_decay, future_weight=args.future_weight,
                        holdout_per_task=args.holdout_per_task, seed=args.seed,
                        checkpoint_every=args.checkpoint_every, log_every=args.log_every,
-                       augment_shift=args.augment_shift)  # fmt: skip
+                       augment_shift=args.augment_shift, **world_pool_settings(args.world_pool))  # fmt: skip
     record = train(args.dataset, args.out, tcfg, resume=not args.no_resume, overwrite=args.overwrite,
                    stop_after=args.stop_after, show_progress=sys.stderr.isatty())  # fmt: skip
     last = record["log"][-1] if record["log"] else {}
@@ -103,6 +107,15 @@ def run_train(args: argparse.Namespace) -> int:
     state = "complete" if record["complete"] else "stopped (resume with the same command)"
     print(f"{args.out}: {record['train_config']['variant']} step {record['steps_done']}/{args.steps} {state}; {losses}")
     return 0
+
+
+def world_pool_settings(pool: int) -> dict[str, int]:
+    """TrainConfig fields for ``--world-pool``: the pool, and the token width it implies."""
+    if not pool:
+        return {}
+    positions = TrainConfig.world_position_dims
+    width = 3 * (16 // pool) ** 2 + positions if pool > 0 and 16 % pool == 0 else TrainConfig.world_dim
+    return {"world_pool": pool, "world_dim": width}
 
 
 def run_evaluate(args: argparse.Namespace) -> int:

@@ -153,6 +153,7 @@ class PolicyConfig:
     world_dim: int = 1024  # width of the world-encoder tokens (teacher_dim)
     image_patch_size: int = 16  # world-encoder patch size; fixes the compactor grid
     world_position_dims: int = 0  # pixels world source: channels of its fixed 2-D position code (0: none)
+    world_pixel_pool: int = 0  # pixels world source: side of the pixel cells each patch is pooled to (0: orthogonal)
     text_dim: int = 4096  # width of the text embeddings (umT5-XXL)
     hidden_dim: int = 1280  # MoT width, also d_v
     num_layers: int = 30  # MoT depth
@@ -261,6 +262,17 @@ class PolicyConfig:
             raise UserInputError("PolicyConfig.dino_batched_views=True needs every view to have the same grid")
         if self.init_seed is not None and not self.untrained:
             raise UserInputError("PolicyConfig.init_seed is set on a checkpoint not marked untrained; drop one of them")
+        pool = self.world_pixel_pool
+        if isinstance(pool, bool) or not isinstance(pool, int) or pool < 0:
+            raise UserInputError(f"PolicyConfig.world_pixel_pool={pool!r} must be an integer >= 0")
+        if pool:
+            expected = 3 * (self.image_patch_size // pool) ** 2 + self.world_position_dims
+            if self.world_encoder != "pixels" or self.image_patch_size % pool or self.world_dim != expected:
+                raise UserInputError(
+                    f"PolicyConfig.world_pixel_pool={pool} needs world_encoder='pixels', a pool dividing "
+                    f"image_patch_size={self.image_patch_size} and world_dim = 3·(patch/pool)² + position dims "
+                    f"= {expected}, got world_encoder={self.world_encoder!r}, world_dim={self.world_dim}"
+                )
         if self.dino_spatial_mean_dim not in (0, self.world_dim):
             raise UserInputError(
                 f"PolicyConfig.dino_spatial_mean_dim={self.dino_spatial_mean_dim} must be 0 or "
@@ -374,6 +386,8 @@ class PolicyConfig:
             del out["compact_comparator_dim"]
         if out["world_position_dims"] == 0:
             del out["world_position_dims"]
+        if out["world_pixel_pool"] == 0:
+            del out["world_pixel_pool"]
         return out
 
     @classmethod

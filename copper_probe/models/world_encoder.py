@@ -61,7 +61,7 @@ IMAGENET_STD = (0.229, 0.224, 0.225)
 
 WORLD_ENCODER_KINDS = ("vjepa2_1", "pixels", "module")
 PRECISIONS = ("float32", "bfloat16_autocast", "bfloat16")
-PIXEL_PROJECTIONS = ("none", "orthogonal")
+PIXEL_PROJECTIONS = ("none", "orthogonal", "pool")
 VJEPA_CHECKPOINT_NAME = "vjepa2_1_vitl_dist_vitG_384.pt"
 # Pixel values may overshoot [-1, 1] by resampling before they reach us; more than this
 # means another convention (0..1 or 0..255).
@@ -125,10 +125,11 @@ class WorldEncoderConfig:
     checkpoint_key: str = "ema_encoder"  # vjepa2_1: payload key of the encoder weights, as the release loads it
     precision: str = "float32"  # "float32", "bfloat16_autocast" (LIBERO eval) or "bfloat16" (RoboTwin deploy)
     patch_size: int = 16  # pixels/module: token grid patch side; the policy's grid is 16 pixels
-    pixel_projection: str = "none"  # pixels: "none" (raw 3*p*p values) or "orthogonal" (fixed seeded map)
-    out_dim: int | None = None  # pixels+orthogonal: projected width; module: the width it declares
+    pixel_projection: str = "none"  # pixels: "none" (raw 3*p*p values), "orthogonal" (fixed seeded map) or "pool"
+    out_dim: int | None = None  # pixels+orthogonal/pool: token width, position code included; module: its width
     seed: int = 0  # pixels+orthogonal: seed of the fixed projection (recorded with the output)
-    pixel_position_dims: int = 0  # pixels+orthogonal: last channels hold a fixed 2-D sin-cos code of the patch
+    pixel_position_dims: int = 0  # pixels+orthogonal/pool: last channels hold a fixed 2-D sin-cos code of the patch
+    pixel_pool: int = 0  # pixels+pool: side of the square pixel cells averaged inside each patch (divides patch_size)
     module: str | None = None  # module: "package.module:factory", called with no arguments
 
     def __post_init__(self) -> None:
@@ -155,10 +156,22 @@ class WorldEncoderConfig:
         pos = self.pixel_position_dims
         if not isinstance(pos, int) or isinstance(pos, bool) or pos < 0 or pos % 4:
             raise UserInputError(f"WorldEncoderConfig.pixel_position_dims must be a multiple of 4 >= 0, got {pos!r}")
-        if pos and (self.kind != "pixels" or self.pixel_projection != "orthogonal" or (self.out_dim or 0) <= pos):
+        if pos and (self.kind != "pixels" or self.pixel_projection == "none" or (self.out_dim or 0) <= pos):
             raise UserInputError(
-                "WorldEncoderConfig.pixel_position_dims needs kind='pixels', pixel_projection='orthogonal' and "
-                f"out_dim > pixel_position_dims, got kind={self.kind!r}, out_dim={self.out_dim}, dims={pos}"
+                "WorldEncoderConfig.pixel_position_dims needs kind='pixels', pixel_projection='orthogonal' or 'pool' "
+                f"and out_dim > pixel_position_dims, got kind={self.kind!r}, out_dim={self.out_dim}, dims={pos}"
+            )
+        pool = self.pixel_pool
+        if not isinstance(pool, int) or isinstance(pool, bool) or pool < 0:
+            raise UserInputError(f"WorldEncoderConfig.pixel_pool must be an int >= 0, got {pool!r}")
+        if (self.pixel_projection == "pool") != bool(pool):
+            raise UserInputError(
+                "WorldEncoderConfig.pixel_pool (> 0) goes with pixel_projection='pool' and only with it, got "
+                f"pixel_projection={self.pixel_projection!r}, pixel_pool={pool}"
+            )
+        if pool and self.patch_size % pool:
+            raise UserInputError(
+                f"WorldEncoderConfig.pixel_pool={pool} must divide patch_size={self.patch_size} (e.g. 2, 4 or 8)"
             )
         # A field that only another kind reads is most likely a typo of the kind.
         if self.kind != "module" and self.module is not None:
@@ -190,6 +203,12 @@ class WorldEncoderConfig:
                 raise UserInputError(
                     "WorldEncoderConfig.pixel_projection='orthogonal' needs out_dim (e.g. 1024 for the released compactor)"
                 )
+            if self.pixel_projection == "pool" and self.out_dim != self.pooled_dim + pos:
+                raise UserInputError(
+                    f"WorldEncoderConfig.out_dim must be {self.pooled_dim + pos} for pixel_pool={pool} on "
+                    f"{self.patch_size}x{self.patch_size} patches ({self.pooled_dim} cell means + {pos} position "
+                    f"channels), got {self.out_dim}"
+                )
             if self.pixel_projection == "none" and self.out_dim not in (None, self.pixel_dim):
                 raise UserInputError(
                     f"WorldEncoderConfig.out_dim={self.out_dim} cannot hold raw {self.patch_size}x{self.patch_size} "
@@ -205,6 +224,11 @@ class WorldEncoderConfig:
     def pixel_dim(self) -> int:
         """Values in one raw pixel patch: 3 * patch_size**2."""
         return 3 * self.patch_size * self.patch_size
+
+    @property
+    def pooled_dim(self) -> int:
+        """Cell means in one pooled patch: 3 * (patch_size / pixel_pool)**2 (0 without pooling)."""
+        return 3 * (self.patch_size // self.pixel_pool) ** 2 if self.pixel_pool else 0
 
     @property
     def token_dim(self) -> int:
@@ -504,12 +528,19 @@ class PixelPatchEncoder(nn.Module):
     and w = (col + 1/2) / cols, the values sin(pi 2^k u), cos(pi 2^k u), sin(pi 2^k w),
     cos(pi 2^k w) for k = 0 .. position_dims / 4 - 1. Without it a compactor reading
     raw patches (which carry no position) could tell which band, not where in it.
+
+    With ``projection='pool'`` a patch is instead the means of its ``pool`` x ``pool``
+    pixel cells, (channel, cell row, cell col): 3 (p / pool)^2 numbers that keep the
+    patch's colour layout, so where an object lies inside its patch stays a linear
+    function of the token (a random projection to fewer channels mixes it with
+    everything else the patch holds).
     """
 
     def __init__(self, patch_size: int, projection: str = "none", out_dim: int | None = None, seed: int = 0,
-                 position_dims: int = 0) -> None:  # fmt: skip
+                 position_dims: int = 0, pool: int = 0) -> None:  # fmt: skip
         super().__init__()
         self.patch_size = patch_size
+        self.pool = int(pool) if projection == "pool" else 0
         raw = 3 * patch_size * patch_size
         self.out_dim = raw if projection == "none" else int(out_dim)  # type: ignore[arg-type]
         self.position_dims = int(position_dims)
@@ -534,6 +565,14 @@ class PixelPatchEncoder(nn.Module):
         p = self.patch_size
         frame = x[:, :, -1]  # (B, 3, H, W)
         b, c, h, w = frame.shape
+        if self.pool:
+            q = self.pool
+            cells = frame.reshape(b, c, h // p, p // q, q, w // p, p // q, q).mean(dim=(4, 7))  # (B,3,gh,k,gw,k)
+            out = cells.permute(0, 2, 4, 1, 3, 5).reshape(b, (h // p) * (w // p), c * (p // q) ** 2)
+            if not self.position_dims:
+                return out
+            code = self.position_code(h // p, w // p).to(out.dtype).expand(b, -1, -1)
+            return torch.cat([out, code], dim=-1)
         patches = frame.reshape(b, c, h // p, p, w // p, p).permute(0, 2, 4, 1, 3, 5)  # (B, gh, gw, 3, p, p)
         patches = patches.reshape(b, (h // p) * (w // p), c * p * p)  # (B, N, 3*p*p)
         if self.projection is None:
@@ -763,22 +802,28 @@ def build_world_encoder(config: WorldEncoderConfig) -> WorldEncoder:
         backbone: nn.Module = load_vjepa2_1(config.weights, config.vjepa, config.checkpoint_key)
     elif config.kind == "pixels":
         backbone = PixelPatchEncoder(config.patch_size, config.pixel_projection, config.out_dim, config.seed,
-                                     config.pixel_position_dims)
+                                     config.pixel_position_dims, config.pixel_pool)
     else:
         backbone = _build_user_module(config)
     return WorldEncoder(config, backbone)
 
 
 def pixel_world_encoder(cfg: Any, seed: int, reason: str | None = None) -> tuple[WorldEncoderConfig, dict[str, Any]]:
-    """The pixel-patch world source for a policy config (fixed orthogonal projection to its world width).
+    """The pixel-patch world source for a policy config: a fixed orthogonal projection to its world
+    width, or (``cfg.world_pixel_pool`` > 0) the patches' pooled cells.
 
     Returns the encoder's config and the record extraction and ``verify`` write for it
     (``reason``, when given, says why the pixel source was chosen).
     """
-    wcfg = WorldEncoderConfig(kind="pixels", pixel_projection="orthogonal", out_dim=cfg.world_dim, seed=int(seed),
-                              pixel_position_dims=cfg.world_position_dims, patch_size=cfg.image_patch_size)  # fmt: skip
-    record: dict[str, Any] = {"kind": "pixels", "projection": "orthogonal", "out_dim": cfg.world_dim, "seed": int(seed),
+    pool = int(cfg.world_pixel_pool)
+    projection = "pool" if pool else "orthogonal"
+    wcfg = WorldEncoderConfig(kind="pixels", pixel_projection=projection, out_dim=cfg.world_dim, seed=int(seed),
+                              pixel_position_dims=cfg.world_position_dims, patch_size=cfg.image_patch_size,
+                              pixel_pool=pool)  # fmt: skip
+    record: dict[str, Any] = {"kind": "pixels", "projection": projection, "out_dim": cfg.world_dim, "seed": int(seed),
                               "patch_size": cfg.image_patch_size}  # fmt: skip
+    if pool:
+        record["pool"] = pool
     if reason is not None:
         record["reason"] = reason
     if cfg.world_position_dims:

@@ -13,6 +13,10 @@ Conventions (stated, since the release's training code is not public):
   is the frame at the end of block k, t + (k + 1)·H / N_f, clamped to the last frame.
 * **Normalisation**: z-score per channel over the training episodes' frames, the
   standard deviation floored at 1e-3 (constant channels pass through centred).
+* **Pooled pixel sources are not held**: a pooled patch (``pixel_projection='pool'``)
+  costs more to keep (72 KB per frame at pool 2) than to recompute from the uint8
+  views each batch, so :meth:`TrainingData.world_tokens` computes it per batch; other
+  sources are computed once, at load.
 """
 
 from __future__ import annotations
@@ -40,7 +44,7 @@ class TrainingData:
     """
 
     views: list[torch.Tensor]  # one uint8 [F, 3, h_v, w_v] per model view (model_views() gives [-1, 1])
-    world: torch.Tensor | None  # S float32 [F, N, C] (None without world input)
+    world: torch.Tensor | None  # S float32 [F, N, C] (None without world input, or when recomputed per batch)
     state: torch.Tensor  # float32 [F, P] normalised
     chunks: torch.Tensor  # float32 [F, H, A] normalised action chunks
     future_index: torch.Tensor  # int64 [F, N_f] flat frame index of each future target
@@ -49,6 +53,16 @@ class TrainingData:
     frame: torch.Tensor  # int64 [F] frame index inside the episode
     instructions: tuple[str, ...]  # distinct instructions, sorted
     normalization: dict[str, Any]  # checkpoint_normalization: {"action": {...}, "proprio": {...}}
+    world_encoder: Any | None = None  # the frozen source, when S is recomputed per batch instead of held
+
+    def world_tokens(self, rows: torch.Tensor) -> torch.Tensor:
+        """S [B, N, C] of frames ``rows``: held, or recomputed from the views by the frozen source."""
+        if self.world is not None:
+            return self.world[rows]
+        if self.world_encoder is None:
+            raise UserInputError("training data: this model reads no world tokens (loaded without a world encoder)")
+        with torch.no_grad():
+            return self.world_encoder([v.unsqueeze(2) for v in self.model_views(rows)])
 
     @property
     def num_frames(self) -> int:
@@ -111,6 +125,7 @@ def load_training_data(
     world: torch.Tensor | None = None
     states, actions, chunk_rows, fut_rows, tasks, eps, frames = [], [], [], [], [], [], []
     instructions = sorted({ds.episode(e).task for e in episodes})
+    recompute_world = world_encoder is not None and recomputed_per_batch(world_encoder)
     offset = 0
     for e in tqdm(list(episodes), desc="load episodes", unit="episode", disable=not show_progress):
         info = ds.episode(e)
@@ -126,7 +141,7 @@ def load_training_data(
         per_view = preprocess_views(decoded, list(cameras), sizes)  # [T, 3, h, w] each, in [-1, 1]
         for i, cam in enumerate(cameras):
             views[i][offset : offset + length] = torch.from_numpy(np.ascontiguousarray(decoded[cam])).movedim(-1, -3)
-        if world_encoder is not None:
+        if world_encoder is not None and not recompute_world:
             with torch.inference_mode():
                 for j in range(0, length, 64):
                     w = world_encoder([v[j : j + 64].unsqueeze(2) for v in per_view])
@@ -163,4 +178,11 @@ def load_training_data(
         frame=torch.from_numpy(np.concatenate(frames)).long(),
         instructions=tuple(instructions),
         normalization=normalization,
+        world_encoder=world_encoder if recompute_world else None,
     )
+
+
+def recomputed_per_batch(world_encoder: Any) -> bool:
+    """Whether training recomputes this source's tokens per batch (pooled pixels) instead of holding them."""
+    config = world_encoder.config  # a copper_probe.models.world_encoder.WorldEncoder
+    return config.kind == "pixels" and config.pixel_projection == "pool"

@@ -59,7 +59,10 @@ from copper_probe.models.flow import (
 )
 from copper_probe.models.policy import CopperPolicy, decoder_layout
 from copper_probe.models.pretrained import TEXT_EMBEDDINGS_FILE
-from copper_probe.models.world_encoder import WorldEncoderConfig, build_world_encoder
+from copper_probe.models.world_encoder import build_world_encoder
+from copper_probe.models.world_encoder import (
+    pixel_world_encoder as shared_pixel_world_encoder,
+)
 from copper_probe.training.data import load_training_data
 from copper_probe.training.text import word_table_embeddings, write_word_table
 
@@ -96,6 +99,7 @@ class TrainConfig:
     log_every: int = 50
     world_dim: int = 128  # width of the frozen pixel source (the compactor's input), position code included
     world_position_dims: int = 32  # of which channels hold the fixed 2-D position code of each patch
+    world_pool: int = 0  # > 0: each patch's channels are the means of its world_pool x world_pool pixel cells
     text_seed: int = 0  # seed of the word table
     # Model widths (applied to the tiny preset's structure; recorded with the run).
     compact_dim: int = 64  # d: width of z_t (compact_heads x 16)
@@ -122,6 +126,15 @@ class TrainConfig:
                 raise UserInputError(f"--{name.replace('_', '-')} must be a multiple of 16, got {getattr(self, name)}")
         if not isinstance(self.augment_shift, int) or isinstance(self.augment_shift, bool) or self.augment_shift < 0:
             raise UserInputError(f"--augment-shift must be an integer >= 0 (pixels), got {self.augment_shift!r}")
+        pool = self.world_pool
+        if not isinstance(pool, int) or isinstance(pool, bool) or pool < 0 or (pool and 16 % pool):
+            raise UserInputError(f"--world-pool must be 0 or a divisor of the 16-pixel patch (2, 4, 8), got {pool!r}")
+        if pool and self.world_dim != 3 * (16 // pool) ** 2 + self.world_position_dims:
+            need = 3 * (16 // pool) ** 2 + self.world_position_dims
+            raise UserInputError(
+                f"--world-pool {pool} makes tokens of 3·{16 // pool}² cell means + {self.world_position_dims} "
+                f"position channels = {need}; pass --world-dim {need} (got {self.world_dim})"
+            )
         if self.holdout_per_task < 0 or self.warmup < 0 or self.seed < 0 or self.future_weight < 0:
             raise UserInputError("--holdout-per-task, --warmup, --seed and --future-weight must be >= 0")
 
@@ -147,7 +160,7 @@ def model_widths(tcfg: TrainConfig) -> dict[str, Any]:
 
     d, h = tcfg.compact_dim, tcfg.hidden_dim
     return {
-        "world_position_dims": tcfg.world_position_dims,
+        "world_position_dims": tcfg.world_position_dims, "world_pixel_pool": tcfg.world_pool,
         "compact_dim": d, "compact_heads": d // 16, "compact_head_dim": 16, "compact_comparator_dim": 4 * d,
         "hidden_dim": h, "num_heads": h // 16, "head_dim": 16,
         "video_ffn_dim": tcfg.ffn_mult * h, "action_ffn_dim": tcfg.ffn_mult * h,
@@ -160,9 +173,18 @@ def model_widths(tcfg: TrainConfig) -> dict[str, Any]:
 def pixel_world_encoder(cfg: Any) -> Any:
     """The frozen pixel-patch source f, as extraction rebuilds it from the config."""
 
-    return build_world_encoder(WorldEncoderConfig(kind="pixels", pixel_projection="orthogonal", out_dim=cfg.world_dim,
-                                                  pixel_position_dims=cfg.world_position_dims,
-                                                  seed=PIXEL_SEED, patch_size=cfg.image_patch_size))  # fmt: skip
+    wcfg, _ = shared_pixel_world_encoder(cfg, PIXEL_SEED)
+    return build_world_encoder(wcfg)
+
+
+def world_record(cfg: Any) -> dict[str, Any]:
+    """The frozen pixel source as ``training.json`` records it."""
+    record = {"kind": "pixels", "projection": "pool" if cfg.world_pixel_pool else "orthogonal",
+              "out_dim": cfg.world_dim, "seed": PIXEL_SEED, "patch_size": cfg.image_patch_size,
+              "position_dims": cfg.world_position_dims}  # fmt: skip
+    if cfg.world_pixel_pool:
+        record["pool"] = cfg.world_pixel_pool
+    return record
 
 
 def dataset_cameras(ds: Any) -> list[tuple[str, int, int]]:
@@ -280,7 +302,7 @@ def training_loss(policy: Any, decoder: Any, data: Any, rows: torch.Tensor, text
     if tcfg.augment_shift and (cfg.use_world or cfg.use_vision):
         views = shifted_views([x[rows] for x in data.views], tcfg.augment_shift, gen)
     if cfg.use_world:
-        source = data.world[rows]
+        source = data.world_tokens(rows)
         if views is not None:
             if world_encoder is None:
                 raise UserInputError("--augment-shift with world input needs the frozen world encoder")
@@ -300,7 +322,7 @@ def training_loss(policy: Any, decoder: Any, data: Any, rows: torch.Tensor, text
         idx = data.future_index[rows]  # (B, N_f)
         n_f = idx.shape[1]
         with torch.no_grad():
-            src = policy.normalize_world(data.world[idx.reshape(-1)])  # (B*N_f, N, C)
+            src = policy.normalize_world(data.world_tokens(idx.reshape(-1)))  # (B*N_f, N, C)
             rep = lambda t: t.repeat_interleave(n_f, dim=0)  # noqa: E731 - one row per target node
             z_target, _ = policy.compactor_ema(src, rep(emb), rep(mask))  # (B*N_f, K, d)
             z_target = z_target.reshape(b, n_f, *z_target.shape[1:])  # (B, N_f, K, d)
@@ -502,8 +524,7 @@ def train(dataset: str | Path, out: str | Path, tcfg: TrainConfig, *, resume: bo
         "heldout_episodes": held,
         "instructions": all_instructions,
         "text_encoder": {"kind": "word-table", "seed": tcfg.text_seed, "file": TEXT_EMBEDDINGS_FILE},
-        "world_encoder": {"kind": "pixels", "projection": "orthogonal", "out_dim": cfg.world_dim, "seed": PIXEL_SEED,
-                          "patch_size": cfg.image_patch_size, "position_dims": cfg.world_position_dims},  # fmt: skip
+        "world_encoder": world_record(cfg),
         "frames": n,
         "steps_done": step,
         "complete": step >= tcfg.steps,

@@ -53,3 +53,40 @@ def test_the_expert_localises_exactly_and_a_shipped_policy_is_measured(localisat
     # The expert's chunk-end command is the target pad's position plus a fixed offset: R² 1 on x and y.
     assert min(row["r2_expert_xy"]) > 0.99
     assert len(row["r2_policy_xy"]) == 2 and row["median_cm_to_expert"] >= 0
+
+
+@pytest.fixture(scope="module")
+def supervised():
+    return _load("supervised_localisation")
+
+
+def test_supervised_r2_is_one_for_the_truth_zero_for_the_mean_and_known_for_a_scaled_error(supervised):
+    import torch
+
+    y = torch.tensor([[0.0, 1.0], [1.0, 3.0], [2.0, 5.0], [3.0, 7.0]])
+    assert supervised.r2(y, y) == [1.0, 1.0]
+    assert supervised.r2(y.mean(0).expand_as(y), y) == [0.0, 0.0]
+    # pred = y + c (y − mean): R² = 1 − c².
+    got = supervised.r2(y + 0.5 * (y - y.mean(0)), y)
+    np.testing.assert_allclose(got, [0.75, 0.75], atol=1e-6)
+
+
+def test_supervised_scenes_carry_the_target_objects_start_and_each_path_builds(supervised):
+    from copper_probe.data.sim.env import make_env
+    from copper_probe.data.sim.generate import episode_seed
+
+    scenes = supervised.render_scenes(1000, 1)
+    assert scenes["task"].tolist() == [0, 1, 2]
+    for t, name in enumerate(supervised.TARGET):
+        env = make_env(name, "robotwin", episode_seed(1000, name, 0), image_sizes=supervised.SIZES)
+        want = env.body_position(supervised.TARGET[name])[:2]
+        env.close()
+        np.testing.assert_allclose(scenes["xy"][t].numpy(), want, atol=1e-6)
+    assert scenes["images"]["observation.images.cam_high"].shape == (3, 112, 128, 3)
+    assert supervised.policy_for("pool", 2).world_pixel_pool == 2 and supervised.policy_for("pool", 2).world_dim == 224
+    assert supervised.policy_for("orthogonal", 2).world_pixel_pool == 0
+    assert not supervised.policy_for("dino", 2).use_world
+    rows = supervised.run("pool", scenes, scenes, steps=2, pool=4, seed=0)
+    again = supervised.run("pool", scenes, scenes, steps=2, pool=4, seed=0)
+    timeless = lambda rs: [{k: v for k, v in r.items() if k != "seconds"} for r in rs]  # noqa: E731
+    assert timeless(rows) == timeless(again) and rows[-1]["step"] == 2 and all(np.isfinite(rows[-1]["new_r2_xy"]))

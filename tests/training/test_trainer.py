@@ -297,3 +297,49 @@ def test_unshifted_world_tokens_are_the_precomputed_ones(sim_ds):
     with torch.no_grad():
         again = world([x.unsqueeze(2) for x in views])
     torch.testing.assert_close(again, data.world[rows], rtol=0, atol=1e-6)
+
+
+def test_pooled_world_tokens_are_recomputed_per_batch_and_equal_the_held_ones(sim_ds):
+    from copper_probe.data.lerobot import open_dataset
+    from copper_probe.training.data import load_training_data
+    from copper_probe.training.trainer import (
+        dataset_cameras,
+        model_config,
+        pixel_world_encoder,
+    )
+
+    ds = open_dataset(sim_ds)
+    cfg = model_config(ds, dataset_cameras(ds), TrainConfig(world_pool=4, world_dim=3 * 16 + 32))
+    world = pixel_world_encoder(cfg)
+    assert world.config.pixel_projection == "pool" and world.token_dim == 80
+    keys = [v.key for v in cfg.views]
+    data = load_training_data(ds, cfg, keys, [0, 1], world)
+    assert data.world is None and data.world_encoder is world  # not held: recomputed from the uint8 views
+    decoded = ds.frames(0, [0, 3], keys)
+    from copper_probe.models.processor import preprocess_views
+
+    per_view = preprocess_views(decoded, keys, [(v.height, v.width) for v in cfg.views])
+    with torch.no_grad():
+        held = world([v.unsqueeze(2) for v in per_view])
+    torch.testing.assert_close(data.world_tokens(torch.tensor([0, 3])), held, rtol=0, atol=1e-6)
+    plain = model_config(ds, dataset_cameras(ds), TrainConfig())
+    no_world = load_training_data(ds, plain.with_variant("no_world"), keys, [0], None)
+    with pytest.raises(UserInputError, match="reads no world tokens"):
+        no_world.world_tokens(torch.tensor([0]))
+
+
+def test_pooled_runs_are_reproducible_recorded_and_evaluated(sim_ds, tmp_path):
+    from copper_probe.training.evaluate import PolicyRunner
+
+    pooled = {"world_pool": 4, "world_dim": 80}
+    a = train(sim_ds, tmp_path / "a", _cfg(steps=4, **pooled))
+    train(sim_ds, tmp_path / "b", _cfg(steps=4, **pooled))
+    assert _files(tmp_path / "a") == _files(tmp_path / "b")
+    assert a["world_encoder"] == {"kind": "pixels", "projection": "pool", "pool": 4, "out_dim": 80, "seed": 0,
+                                  "patch_size": 16, "position_dims": 32}  # fmt: skip
+    cfg = json.loads((tmp_path / "a" / "config.json").read_text())
+    assert cfg["config"]["world_pixel_pool"] == 4 and cfg["config"]["world_dim"] == 80
+    runner = PolicyRunner(tmp_path / "a")
+    assert runner.world is not None and runner.world.config.pixel_pool == 4
+    plain = train(sim_ds, tmp_path / "c", _cfg(steps=4))
+    assert plain["world_encoder"]["projection"] == "orthogonal" and plain["log"] != a["log"]
