@@ -135,10 +135,9 @@ def run(path: str, train: dict, new: dict, steps: int, pool: int, seed: int) -> 
                 p_new = predict("new", torch.arange(len(new["xy"])))
             row = {"step": step + 1, "train_r2_xy": np.round(r2(p_tr, train["xy"]), 3).tolist(),
                    "new_r2_xy": np.round(r2(p_new, new["xy"]), 3).tolist(),
-                   "new_median_cm": round(float((p_new - new["xy"]).norm(dim=1).median()) * 100, 2),
-                   "seconds": round(time.perf_counter() - t0, 1)}  # fmt: skip
+                   "new_median_cm": round(float((p_new - new["xy"]).norm(dim=1).median()) * 100, 2)}  # fmt: skip
             print(f"{path:>10} step {row['step']:>5}: training R² {row['train_r2_xy']}, new R² {row['new_r2_xy']}, "
-                  f"new median {row['new_median_cm']} cm", flush=True)
+                  f"new median {row['new_median_cm']} cm ({time.perf_counter() - t0:.0f} s)", flush=True)
             out.append(row)
     return out
 
@@ -158,7 +157,9 @@ def main() -> int:
     torch.set_num_threads(1)
     train = render_scenes(a.train_seed, a.scenes_per_task)
     new = render_scenes(a.new_seed, a.new_scenes_per_task)
-    result = {"settings": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(a).items()}, "paths": {}}
+    settings = {k: v for k, v in vars(a).items() if k != "json"}  # no path of this machine in the record
+    result = {"command": "python tools/supervised_localisation.py " + " ".join(a.paths) +
+              f" --scenes-per-task {a.scenes_per_task} --steps {a.steps}", "settings": settings, "paths": {}}
     for path in a.paths:
         result["paths"][path] = run(path, train, new, a.steps, a.pool, a.seed)
     if a.json:

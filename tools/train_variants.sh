@@ -2,12 +2,16 @@
 # Rebuild the shipped variants from nothing: the training dataset, the five trained variants,
 # the state-only reference, and their closed-loop study.
 # Usage: tools/train_variants.sh [WORK_DIR]        (STEPS=8000 by default; deterministic at --threads 1)
+#   EPISODES=N       expert episodes per task (default 100, the shipped set)
+#   WORLD_POOL=PX    train with --world-pool PX (default 0: the shipped orthogonal pixel source)
 # Every step is resumable: rerun the script after an interruption and each run continues from
 # its last checkpoint (simulation is skipped once the dataset exists).
 set -euo pipefail
 export MUJOCO_GL="${MUJOCO_GL:-egl}"
 work="${1:-variants-build}"
 steps="${STEPS:-8000}"
+episodes="${EPISODES:-100}"
+pool="${WORLD_POOL:-0}"
 here="$(cd "$(dirname "$0")" && pwd)"
 mkdir -p "$work"
 if [ ! -f "$work/train_ds/simulation.json" ]; then
@@ -15,13 +19,13 @@ if [ ! -f "$work/train_ds/simulation.json" ]; then
   # (noise injection) while the recorded actions stay the expert's, so the data show how to
   # recover from states a policy's own errors lead to. Lossless PNG frames, so training sees
   # exactly what the closed loop renders.
-  copper-probe simulate "$work/train_ds" --episodes-per-task 100 --seed 7 \
+  copper-probe simulate "$work/train_ds" --episodes-per-task "$episodes" --seed 7 \
     --image-size cam_high=112x128 --image-size cam_left_wrist=48x64 --image-size cam_right_wrist=48x64 \
     --image --action-noise 0.01 --workers 2 --masks --overwrite
 fi
 train() {  # VARIANT [STEPS]
   copper-probe train "$work/train_ds" --out "$work/$1" --variant "$1" --steps "${2:-$steps}" --seed 0 --threads 1 \
-    --checkpoint-every 500 >> "$work/$1.log" 2>&1
+    --checkpoint-every 500 --world-pool "$pool" >> "$work/$1.log" 2>&1
 }
 # Two lanes, one core each. The state-only reference sees no image, so more steps cannot give it vision:
 # it trains 2000 steps (its loss has flattened by then); every variant trains $steps.

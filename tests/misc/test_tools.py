@@ -88,5 +88,4 @@ def test_supervised_scenes_carry_the_target_objects_start_and_each_path_builds(s
     assert not supervised.policy_for("dino", 2).use_world
     rows = supervised.run("pool", scenes, scenes, steps=2, pool=4, seed=0)
     again = supervised.run("pool", scenes, scenes, steps=2, pool=4, seed=0)
-    timeless = lambda rs: [{k: v for k, v in r.items() if k != "seconds"} for r in rs]  # noqa: E731
-    assert timeless(rows) == timeless(again) and rows[-1]["step"] == 2 and all(np.isfinite(rows[-1]["new_r2_xy"]))
+    assert rows == again and rows[-1]["step"] == 2 and all(np.isfinite(rows[-1]["new_r2_xy"]))
