@@ -44,6 +44,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--augment-shift", type=int, default=0, metavar="PX",
                    help="shift each view by a random offset of up to PX pixels per sample, edges replicated "
                         "(default 0: none); the world tokens are recomputed from the shifted views")
+    p.add_argument("--state-dropout", type=float, default=0.0, metavar="P",
+                   help="probability per sample of showing the policy the mean state instead of its own, so that "
+                        "it must find the arm and the objects in the images (default 0: never)")
     p.add_argument("--world-pool", type=int, default=0, metavar="PX",
                    help="world source: each 16 x 16 patch as the means of its PX x PX pixel cells (2, 4 or 8), "
                         "which keeps where things lie inside the patch, plus the position code "
@@ -99,7 +102,8 @@ def run_train(args: argparse.Namespace) -> int:
                        ema_decay=args.ema_decay, future_weight=args.future_weight,
                        holdout_per_task=args.holdout_per_task, seed=args.seed,
                        checkpoint_every=args.checkpoint_every, log_every=args.log_every,
-                       augment_shift=args.augment_shift, **world_pool_settings(args.world_pool))  # fmt: skip
+                       augment_shift=args.augment_shift, state_dropout=args.state_dropout,
+                       **world_pool_settings(args.world_pool))  # fmt: skip
     record = train(args.dataset, args.out, tcfg, resume=not args.no_resume, overwrite=args.overwrite,
                    stop_after=args.stop_after, show_progress=sys.stderr.isatty())  # fmt: skip
     last = record["log"][-1] if record["log"] else {}

@@ -107,6 +107,7 @@ class TrainConfig:
     dino_dim: int = 32  # current-frame encoder width
     ffn_mult: int = 2  # MoT FFN width / hidden_dim
     augment_shift: int = 0  # random shift of each view by up to this many pixels per sample (0: none)
+    state_dropout: float = 0.0  # probability per sample that the policy sees the mean state instead of its own
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
@@ -126,6 +127,8 @@ class TrainConfig:
                 raise UserInputError(f"--{name.replace('_', '-')} must be a multiple of 16, got {getattr(self, name)}")
         if not isinstance(self.augment_shift, int) or isinstance(self.augment_shift, bool) or self.augment_shift < 0:
             raise UserInputError(f"--augment-shift must be an integer >= 0 (pixels), got {self.augment_shift!r}")
+        if not 0.0 <= self.state_dropout < 1.0:
+            raise UserInputError(f"--state-dropout must lie in [0, 1), got {self.state_dropout!r}")
         pool = self.world_pool
         if not isinstance(pool, int) or isinstance(pool, bool) or pool < 0 or (pool and 16 % pool):
             raise UserInputError(f"--world-pool must be 0 or a divisor of the 16-pixel patch (2, 4, 8), got {pool!r}")
@@ -330,7 +333,13 @@ def training_loss(policy: Any, decoder: Any, data: Any, rows: torch.Tensor, text
         future_sigma = shifted(torch.rand(b, generator=gen), tcfg.time_shift)
         future = noised(z_target, noise_f, future_sigma)
         target_f = velocity_target(z_target, noise_f)
-    out = decoder.training_forward(z, v, emb, mask, data.state[rows], noised(clean, noise, sigma), sigma,
+    state = data.state[rows]
+    if tcfg.state_dropout:
+        # The normalised state is z-scored, so 0 is the training mean: the arm's own position is hidden
+        # and the sample must be read from the images. Drawn only when on, so other runs keep their draws.
+        hidden = torch.rand(b, generator=gen) < tcfg.state_dropout
+        state = state.masked_fill(hidden[:, None], 0.0)
+    out = decoder.training_forward(z, v, emb, mask, state, noised(clean, noise, sigma), sigma,
                                    future, future_sigma)  # fmt: skip
     action_loss = torch.mean((out.action_velocity.float() - velocity_target(clean, noise)) ** 2)
     parts = {"action": float(action_loss.detach())}

@@ -343,3 +343,42 @@ def test_pooled_runs_are_reproducible_recorded_and_evaluated(sim_ds, tmp_path):
     assert runner.world is not None and runner.world.config.pixel_pool == 4
     plain = train(sim_ds, tmp_path / "c", _cfg(steps=4))
     assert plain["world_encoder"]["projection"] == "orthogonal" and plain["log"] != a["log"]
+
+
+def test_state_dropout_hides_the_state_of_the_drawn_samples_only(sim_ds):
+    from copper_probe.data.lerobot import open_dataset
+    from copper_probe.models.flow import ActionDecoderParts, FlowActionDecoder
+    from copper_probe.models.policy import decoder_layout
+    from copper_probe.training.data import load_training_data
+    from copper_probe.training.trainer import dataset_cameras, model_config, pixel_world_encoder, training_loss
+
+    ds = open_dataset(sim_ds)
+    cfg = model_config(ds, dataset_cameras(ds), TrainConfig(variant="no_future"))
+    policy = build_policy(cfg, seed=0)
+    data = load_training_data(ds, cfg, [v.key for v in cfg.views], [0, 1], pixel_world_encoder(cfg))
+    text = word_table_embeddings(data.instructions, cfg.text_max_tokens, cfg.text_dim, 0)
+    seen = []
+
+    class Recording(FlowActionDecoder):
+        def training_forward(self, z, v, emb, mask, state, *rest):
+            seen.append(state.clone())
+            return super().training_forward(z, v, emb, mask, state, *rest)
+
+    dec = Recording(ActionDecoderParts.from_policy(policy), decoder_layout(cfg))
+    rows = torch.arange(16)
+    for p in (0.0, 0.5):
+        training_loss(policy, dec, data, rows, text, TrainConfig(variant="no_future", state_dropout=p),
+                      torch.Generator().manual_seed(3))  # fmt: skip
+    plain, dropped = seen
+    torch.testing.assert_close(plain, data.state[rows], rtol=0, atol=0)
+    # Draws come after the noise and the noise levels: replay the generator to know which samples were hidden.
+    g = torch.Generator().manual_seed(3)
+    torch.randn(data.chunks[rows].shape, generator=g)
+    torch.rand(16, generator=g)
+    hidden = torch.rand(16, generator=g) < 0.5
+    assert 0 < int(hidden.sum()) < 16
+    assert torch.equal(dropped[hidden], torch.zeros_like(dropped[hidden]))
+    assert torch.equal(dropped[~hidden], data.state[rows][~hidden])
+    for bad in (-0.1, 1.0, float("nan")):
+        with pytest.raises(UserInputError, match=r"--state-dropout must lie in \[0, 1\), got"):
+            TrainConfig(state_dropout=bad)
