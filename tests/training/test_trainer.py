@@ -350,7 +350,12 @@ def test_state_dropout_hides_the_state_of_the_drawn_samples_only(sim_ds):
     from copper_probe.models.flow import ActionDecoderParts, FlowActionDecoder
     from copper_probe.models.policy import decoder_layout
     from copper_probe.training.data import load_training_data
-    from copper_probe.training.trainer import dataset_cameras, model_config, pixel_world_encoder, training_loss
+    from copper_probe.training.trainer import (
+        dataset_cameras,
+        model_config,
+        pixel_world_encoder,
+        training_loss,
+    )
 
     ds = open_dataset(sim_ds)
     cfg = model_config(ds, dataset_cameras(ds), TrainConfig(variant="no_future"))
