@@ -136,7 +136,7 @@ class TrainConfig:
             need = 3 * (16 // pool) ** 2 + self.world_position_dims
             raise UserInputError(
                 f"--world-pool {pool} makes tokens of 3·{16 // pool}² cell means + {self.world_position_dims} "
-                f"position channels = {need}; pass --world-dim {need} (got {self.world_dim})"
+                f"position channels = {need}; set world_dim={need} (got {self.world_dim}; the CLI sets it)"
             )
         if self.holdout_per_task < 0 or self.warmup < 0 or self.seed < 0 or self.future_weight < 0:
             raise UserInputError("--holdout-per-task, --warmup, --seed and --future-weight must be >= 0")

@@ -85,7 +85,7 @@ def test_train_config_pool_and_the_cli_width():
     assert world_pool_settings(2) == {"world_pool": 2, "world_dim": 224}
     assert world_pool_settings(4) == {"world_pool": 4, "world_dim": 80}
     tcfg = TrainConfig(**world_pool_settings(2))
-    with pytest.raises(UserInputError, match=r"--world-pool 2 makes tokens of 3·8² cell means \+ 32 position channels = 224; pass --world-dim 224 \(got 128\)"):
+    with pytest.raises(UserInputError, match=r"--world-pool 2 makes tokens of 3·8² cell means \+ 32 position channels = 224; set world_dim=224 \(got 128; the CLI sets it\)"):
         TrainConfig(world_pool=2)
     with pytest.raises(UserInputError, match=r"--world-pool must be 0 or a divisor of the 16-pixel patch \(2, 4, 8\), got 3"):
         TrainConfig(world_pool=3)
