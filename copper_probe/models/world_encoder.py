@@ -569,15 +569,12 @@ class PixelPatchEncoder(nn.Module):
             q = self.pool
             cells = frame.reshape(b, c, h // p, p // q, q, w // p, p // q, q).mean(dim=(4, 7))  # (B,3,gh,k,gw,k)
             out = cells.permute(0, 2, 4, 1, 3, 5).reshape(b, (h // p) * (w // p), c * (p // q) ** 2)
-            if not self.position_dims:
-                return out
-            code = self.position_code(h // p, w // p).to(out.dtype).expand(b, -1, -1)
-            return torch.cat([out, code], dim=-1)
-        patches = frame.reshape(b, c, h // p, p, w // p, p).permute(0, 2, 4, 1, 3, 5)  # (B, gh, gw, 3, p, p)
-        patches = patches.reshape(b, (h // p) * (w // p), c * p * p)  # (B, N, 3*p*p)
-        if self.projection is None:
-            return patches
-        out = patches @ self.projection.T
+        else:
+            patches = frame.reshape(b, c, h // p, p, w // p, p).permute(0, 2, 4, 1, 3, 5)  # (B, gh, gw, 3, p, p)
+            patches = patches.reshape(b, (h // p) * (w // p), c * p * p)  # (B, N, 3*p*p)
+            if self.projection is None:
+                return patches
+            out = patches @ self.projection.T
         if not self.position_dims:
             return out
         code = self.position_code(h // p, w // p).to(out.dtype).expand(b, -1, -1)

@@ -132,8 +132,8 @@ class TrainConfig:
         pool = self.world_pool
         if not isinstance(pool, int) or isinstance(pool, bool) or pool < 0 or (pool and 16 % pool):
             raise UserInputError(f"--world-pool must be 0 or a divisor of the 16-pixel patch (2, 4, 8), got {pool!r}")
-        if pool and self.world_dim != 3 * (16 // pool) ** 2 + self.world_position_dims:
-            need = 3 * (16 // pool) ** 2 + self.world_position_dims
+        need = 3 * (16 // pool) ** 2 + self.world_position_dims if pool else self.world_dim
+        if self.world_dim != need:
             raise UserInputError(
                 f"--world-pool {pool} makes tokens of 3·{16 // pool}² cell means + {self.world_position_dims} "
                 f"position channels = {need}; set world_dim={need} (got {self.world_dim}; the CLI sets it)"
