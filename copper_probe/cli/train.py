@@ -47,6 +47,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--state-dropout", type=float, default=0.0, metavar="P",
                    help="probability per sample of showing the policy the mean state instead of its own, so that "
                         "it must find the arm and the objects in the images (default 0: never)")
+    p.add_argument("--early-frames", type=int, default=0, metavar="N",
+                   help="the first N frames of each episode (the approach, where the chunk depends on where the "
+                        "object lies) are drawn --early-weight times as often (default 0: uniform)")
+    p.add_argument("--early-weight", type=float, default=1.0, metavar="W",
+                   help="sampling weight of the --early-frames against 1 for the others (default 1: uniform)")
     p.add_argument("--world-pool", type=int, default=0, metavar="PX",
                    help="world source: each 16 x 16 patch as the means of its PX x PX pixel cells (2, 4 or 8), "
                         "which keeps where things lie inside the patch, plus the position code "
@@ -103,6 +108,7 @@ def run_train(args: argparse.Namespace) -> int:
                        holdout_per_task=args.holdout_per_task, seed=args.seed,
                        checkpoint_every=args.checkpoint_every, log_every=args.log_every,
                        augment_shift=args.augment_shift, state_dropout=args.state_dropout,
+                       early_frames=args.early_frames, early_weight=args.early_weight,
                        **world_pool_settings(args.world_pool))  # fmt: skip
     record = train(args.dataset, args.out, tcfg, resume=not args.no_resume, overwrite=args.overwrite,
                    stop_after=args.stop_after, show_progress=sys.stderr.isatty())  # fmt: skip

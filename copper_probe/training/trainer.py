@@ -108,6 +108,8 @@ class TrainConfig:
     ffn_mult: int = 2  # MoT FFN width / hidden_dim
     augment_shift: int = 0  # random shift of each view by up to this many pixels per sample (0: none)
     state_dropout: float = 0.0  # probability per sample that the policy sees the mean state instead of its own
+    early_frames: int = 0  # the first this many frames of each episode are drawn early_weight times as often
+    early_weight: float = 1.0  # sampling weight of those frames against 1 for the rest (1: uniform)
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
@@ -129,6 +131,11 @@ class TrainConfig:
             raise UserInputError(f"--augment-shift must be an integer >= 0 (pixels), got {self.augment_shift!r}")
         if not 0.0 <= self.state_dropout < 1.0:
             raise UserInputError(f"--state-dropout must lie in [0, 1), got {self.state_dropout!r}")
+        early = self.early_frames
+        if not isinstance(early, int) or isinstance(early, bool) or early < 0:
+            raise UserInputError(f"--early-frames must be an integer >= 0 (frames), got {early!r}")
+        if not (math.isfinite(self.early_weight) and self.early_weight >= 1.0):
+            raise UserInputError(f"--early-weight must be a finite number >= 1 (1: uniform), got {self.early_weight!r}")
         pool = self.world_pool
         if not isinstance(pool, int) or isinstance(pool, bool) or pool < 0 or (pool and 16 % pool):
             raise UserInputError(f"--world-pool must be 0 or a divisor of the 16-pixel patch (2, 4, 8), got {pool!r}")
@@ -352,6 +359,26 @@ def training_loss(policy: Any, decoder: Any, data: Any, rows: torch.Tensor, text
     return loss, parts
 
 
+def frame_weights(frame: torch.Tensor, tcfg: TrainConfig) -> torch.Tensor | None:
+    """Sampling weight of every training frame (``frame`` [F]: index inside its episode), or None for uniform.
+
+    The first ``early_frames`` frames of each episode, where the arm travels to the object and the
+    chunk depends on where the object is, weigh ``early_weight``; the rest weigh 1.
+    """
+    if not tcfg.early_frames or tcfg.early_weight == 1.0:
+        return None
+    w = torch.ones(frame.shape[0], dtype=torch.float64)
+    w[frame < tcfg.early_frames] = tcfg.early_weight
+    return w
+
+
+def draw_rows(weights: torch.Tensor | None, n: int, batch: int, gen: torch.Generator) -> torch.Tensor:
+    """``batch`` frame rows of ``n``, with replacement: uniform (the default's draws) or by ``weights``."""
+    if weights is None:
+        return torch.randint(n, (batch,), generator=gen)
+    return torch.multinomial(weights, batch, replacement=True, generator=gen)
+
+
 @torch.no_grad()
 def ema_update(ema: torch.nn.Module, online: torch.nn.Module, decay: float) -> None:
     """phi' <- m phi' + (1 - m) phi, parameter by parameter (buffers copied)."""
@@ -487,13 +514,14 @@ def train(dataset: str | Path, out: str | Path, tcfg: TrainConfig, *, resume: bo
         step, log, window = _load_resume(out, policy, opt, gen, identity)
         logger.info("resuming %s at step %d of %d", out, step, tcfg.steps)
     n = data.num_frames
+    weights = frame_weights(data.frame, tcfg)
     bar = tqdm(total=tcfg.steps, initial=step, desc=f"train {tcfg.variant}{busy_note()}", unit="step", disable=not show_progress)
     t0 = time.perf_counter()
     done_here = 0
     while step < tcfg.steps:
         for g in opt.param_groups:
             g["lr"] = lr_at(step, tcfg)
-        rows = torch.randint(n, (tcfg.batch_size,), generator=gen)
+        rows = draw_rows(weights, n, tcfg.batch_size, gen)
         loss, parts = training_loss(policy, decoder, data, rows, text, tcfg, gen, world)
         if not math.isfinite(parts["total"]):
             raise UserInputError(f"training diverged at step {step} (loss {parts['total']}); lower --lr")

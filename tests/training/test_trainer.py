@@ -387,3 +387,46 @@ def test_state_dropout_hides_the_state_of_the_drawn_samples_only(sim_ds):
     for bad in (-0.1, 1.0, float("nan")):
         with pytest.raises(UserInputError, match=r"--state-dropout must lie in \[0, 1\), got"):
             TrainConfig(state_dropout=bad)
+
+
+def test_early_frames_are_drawn_in_the_stated_proportion_and_uniform_keeps_the_default_draws():
+    from copper_probe.training.trainer import draw_rows, frame_weights
+
+    frame = torch.arange(40) % 20  # two episodes of 20 frames
+    assert frame_weights(frame, TrainConfig()) is None
+    assert frame_weights(frame, TrainConfig(early_frames=5)) is None  # weight 1: uniform
+    assert frame_weights(frame, TrainConfig(early_weight=3.0)) is None  # no early frames: uniform
+    # Uniform is exactly the default run's draws, so default runs keep their bytes.
+    g1, g2 = torch.Generator().manual_seed(4), torch.Generator().manual_seed(4)
+    assert torch.equal(draw_rows(None, 40, 8, g1), torch.randint(40, (8,), generator=g2))
+    w = frame_weights(frame, TrainConfig(early_frames=5, early_weight=3.0))
+    assert w.tolist() == ([3.0] * 5 + [1.0] * 15) * 2
+    rows = draw_rows(w, 40, 200_000, torch.Generator().manual_seed(0))
+    # 10 early frames of weight 3 against 30 of weight 1: the early share is 30 / 60 = 1/2.
+    share = float((frame[rows] < 5).double().mean())
+    assert abs(share - 0.5) < 0.005
+    again = draw_rows(w, 40, 200_000, torch.Generator().manual_seed(0))
+    assert torch.equal(rows, again)
+    for bad in (-1, 2.5, True):
+        with pytest.raises(UserInputError, match=r"--early-frames must be an integer >= 0 \(frames\), got"):
+            TrainConfig(early_frames=bad)
+    for bad in (0.5, float("nan"), float("inf")):
+        with pytest.raises(UserInputError, match=r"--early-weight must be a finite number >= 1 \(1: uniform\), got"):
+            TrainConfig(early_weight=bad)
+
+
+def test_early_frame_oversampling_is_recorded_and_changes_the_run(sim_ds, tmp_path):
+    plain = train(sim_ds, tmp_path / "p", _cfg(steps=4))
+    early = train(sim_ds, tmp_path / "e", _cfg(steps=4, early_frames=6, early_weight=4.0))
+    assert early["train_config"]["early_frames"] == 6 and early["train_config"]["early_weight"] == 4.0
+    assert plain["train_config"]["early_frames"] == 0 and early["log"] != plain["log"]
+
+
+def test_train_cli_rejects_a_bad_early_weight_in_one_line(tmp_path, capsys):
+    from copper_probe.cli import main
+
+    code = main(["train", str(tmp_path), "--out", str(tmp_path / "o"), "--early-frames", "16", "--early-weight", "0.5"])
+    assert code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--early-weight must be a finite number >= 1" in err[0]
+    assert not (tmp_path / "o").exists()
