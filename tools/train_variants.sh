@@ -4,6 +4,7 @@
 # Usage: tools/train_variants.sh [WORK_DIR]        (STEPS=8000 by default; deterministic at --threads 1)
 #   EPISODES=N       expert episodes per task (default 100, the shipped set)
 #   WORLD_POOL=PX    train with --world-pool PX (default 0: the shipped orthogonal pixel source)
+#   TRAIN_FLAGS="…"  further copper-probe train flags for every variant, e.g. "--state-dropout 0.5"
 # Every step is resumable: rerun the script after an interruption and each run continues from
 # its last checkpoint (simulation is skipped once the dataset exists).
 set -euo pipefail
@@ -12,6 +13,7 @@ work="${1:-variants-build}"
 steps="${STEPS:-8000}"
 episodes="${EPISODES:-100}"
 pool="${WORLD_POOL:-0}"
+read -r -a extra <<< "${TRAIN_FLAGS:-}"
 here="$(cd "$(dirname "$0")" && pwd)"
 mkdir -p "$work"
 if [ ! -f "$work/train_ds/simulation.json" ]; then
@@ -25,7 +27,7 @@ if [ ! -f "$work/train_ds/simulation.json" ]; then
 fi
 train() {  # VARIANT [STEPS]
   copper-probe train "$work/train_ds" --out "$work/$1" --variant "$1" --steps "${2:-$steps}" --seed 0 --threads 1 \
-    --checkpoint-every 500 --world-pool "$pool" >> "$work/$1.log" 2>&1
+    --checkpoint-every 500 --world-pool "$pool" ${extra[@]+"${extra[@]}"} >> "$work/$1.log" 2>&1
 }
 # Two lanes, one core each. The state-only reference sees no image, so more steps cannot give it vision:
 # it trains 2000 steps (its loss has flattened by then); every variant trains $steps.

@@ -8,12 +8,34 @@ from __future__ import annotations
 
 import json
 import sys
+from dataclasses import fields
 from pathlib import Path
 
 from copper_probe.models.config import PolicyConfig
+from copper_probe.training.trainer import TrainConfig
 
 ROOT = Path(__file__).resolve().parents[1] / "copper_probe" / "assets" / "variants"
 VARIANTS = ("full", "no_future", "no_vision", "no_future_no_vision", "no_world", "state_only")
+
+
+# Training flags that differ from the defaults are part of the recipe's command (name in train_config, flag).
+RECIPE_FLAGS = (("world_pool", "--world-pool"), ("augment_shift", "--augment-shift"), ("state_dropout", "--state-dropout"),
+                ("early_frames", "--early-frames"), ("early_weight", "--early-weight"))
+
+
+def recipe_flags(tc: dict) -> str:
+    """`` --flag value`` for every recipe setting of ``tc`` that is not the trainer's default."""
+    defaults = {f.name: f.default for f in fields(TrainConfig)}
+    return "".join(f" {flag} {tc[name]:g}" for name, flag in RECIPE_FLAGS if name in tc and tc[name] != defaults[name])
+
+
+def world_source(tc: dict) -> str:
+    pos = tc["world_position_dims"]
+    if tc.get("world_pool"):
+        px = tc["world_pool"]
+        return (f"16×16 patches, ImageNet-normalised, each as the means of its {px}×{px} pixel cells "
+                f"({tc['world_dim'] - pos} channels: `--world-pool {px}`, which keeps where things lie inside the patch)")
+    return f"16×16 patches, ImageNet-normalised, a fixed orthogonal projection to {tc['world_dim'] - pos} dims (seed 0)"
 
 
 def main() -> None:
@@ -69,7 +91,7 @@ python tools/closed_loop_study.py build/study
    target is offset by a draw (zero with probability 1/2, else sd {100 * sim['action_noise']:g} cm in x and y, half in z)
    while the recorded action stays the expert's command, so the data show how to return to the task from states a
    policy's own errors lead to. PNG storage keeps the frames bit-identical to what the closed loop renders.
-2. Each variant: `copper-probe train train_ds --out VARIANT --variant VARIANT --steps {tc['steps']} --seed {tc['seed']} --threads 1`
+2. Each variant: `copper-probe train train_ds --out VARIANT --variant VARIANT --steps {tc['steps']} --seed {tc['seed']} --threads 1{recipe_flags(tc)}`
    (the state-only reference: `--steps 2000`; it sees no image, so more steps cannot give it vision)
    (batch {tc['batch_size']}, AdamW lr {tc['lr']:g} with {tc['warmup']} warm-up steps and cosine decay to {tc['lr_floor']:g}×,
    weight decay {tc['weight_decay']:g}, gradient clip {tc['grad_clip']:g}, EMA decay {tc['ema_decay']:g}, prediction weight
@@ -78,8 +100,8 @@ python tools/closed_loop_study.py build/study
    tokens of width d = {cfg.compact_dim} (random overlap at rank 8: 8/{cfg.compact_dim} = {8 / cfg.compact_dim:.3f} in the channel
    space), |v_t| = {cfg.num_current_tokens} sampler tokens of width {cfg.hidden_dim}, MoT {cfg.num_layers} layers × {cfg.num_heads}
    heads, compactor comparator width {cfg.compact_comparator_dim}, DINO width {cfg.dino.hidden_size}, horizon {cfg.action_horizon},
-   N_f = {cfg.num_future_steps}. World source = pixels: 16×16 patches, ImageNet-normalised, a fixed orthogonal projection to
-   {tc['world_dim'] - tc['world_position_dims']} dims (seed 0) and {tc['world_position_dims']} channels of a fixed 2-D sin-cos
+   N_f = {cfg.num_future_steps}. World source = pixels: {world_source(tc)}
+   and {tc['world_position_dims']} channels of a fixed 2-D sin-cos
    code of the patch's place in its view (a pretrained ViT's tokens carry where they are; raw patches do not, and the
    compactor adds no position of its own). Text = frozen word table (seed {tc['text_seed']}). torch {full['torch_version']},
    1 thread per run, two runs at a time on the 2-core machine.
