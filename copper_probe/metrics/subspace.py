@@ -244,6 +244,7 @@ def top_eigenpairs(
     budget: int | None = None,
     start: torch.Tensor | None = None,
     fallback: bool = True,
+    ritz_block: bool = False,
 ) -> EigenFit:
     """Leading ``k`` eigenpairs (and θ_{k+1}) of a symmetric PSD operator ``A`` on R^n.
 
@@ -264,6 +265,9 @@ def top_eigenpairs(
             the block with seeded Gaussian columns.
         fallback: False returns the Ritz pairs reached (unconverged) where the budget or the restarts run out,
             instead of the full eigendecomposition.
+        ritz_block: a start for a more precise iteration, not a result: return, converged or not, the leading b
+            Ritz pairs reached (``vectors`` [n, b], ``values`` and ``residuals`` [b]) without the final
+            certificate pass; implies ``fallback=False``.
     """
     if not 1 <= k <= n:
         raise UserInputError(f"rank {k} is not feasible for an operator of size {n}")
@@ -275,6 +279,11 @@ def top_eigenpairs(
 
     def _reached(theta: torch.Tensor, y: torch.Tensor, res: torch.Tensor, products: int) -> EigenFit:
         """The Ritz pairs an unconverged iteration reached (``fallback=False``)."""
+        if ritz_block:  # the leading b Ritz pairs of the current Krylov space (basis[:, :c], its image, its s)
+            nb = min(b, c)
+            yb, ayb = basis[:, :c] @ s[:, :nb], image[:, :c] @ s[:, :nb]
+            rb = (ayb - yb * theta[:nb]).norm(dim=0)
+            return EigenFit(theta[:nb].clone(), yb, rb, "krylov", products)
         return EigenFit(theta[:m].clone(), y[:, :k].contiguous(), res[:k].clone(), "krylov", products,
                         float(res[k]) if m > k else 0.0)  # fmt: skip
 
@@ -307,13 +316,15 @@ def top_eigenpairs(
             # Enough for the gap: within a tenth of θ_k − θ_{k+1}, or 1e-3 of θ_{k+1} where that gap is tiny.
             enough = max(0.1 * float(theta[k - 1] - theta[k]), 1e-3 * float(theta[k].clamp_min(0)), tol * top) if m > k else 0
             if top == 0 or (float(res[:k].max()) <= tol * top and (m == k or nxt <= enough)):
+                if ritz_block:
+                    return _reached(theta, y, res, products)
                 # The certificate from A itself, not from the products the restarts carried along.
                 y = y.contiguous()
                 res = (apply(y) - y * theta[:m]).norm(dim=0)
                 nxt = float(res[k]) if m > k else 0.0
                 return EigenFit(theta[:m].clone(), y[:, :k].contiguous(), res[:k].clone(), "krylov", products + m, nxt)
             if budget is not None and products >= budget:
-                return _eigh() if fallback else _reached(theta, y, res, products)
+                return _eigh() if fallback and not ritz_block else _reached(theta, y, res, products)
             if c + b > cap or c + b > n:
                 break
             w = image[:, c - b : c]
@@ -332,6 +343,10 @@ def top_eigenpairs(
         basis[:, :b], image[:, :b] = q, aq
         t[:b, :b] = q.T @ aq
         c = b
+    if ritz_block:  # the loop ended on a thick restart: basis[:, :b] holds the leading b Ritz vectors
+        q, aq = basis[:, :b].clone(), image[:, :b]
+        theta_b = (q * aq).sum(dim=0)
+        return EigenFit(theta_b, q, (aq - q * theta_b).norm(dim=0), "krylov", products)
     return _eigh() if fallback else _reached(theta, y, res, products)
 
 
@@ -466,6 +481,65 @@ def _two_precisions(apply: Callable[[torch.Tensor], torch.Tensor], apply32: Call
     # k pairs only: the (k+1)-th sits at the top of the bulk below the gap and converges slowly; the float64 phase
     # needs it only to bound the gap (to a tenth of it), and asking it of the float32 phase doubled that phase
     # (948 products against 453 at D = 10^5, bench/bench_geometry.py --only wide).
-    rough = top_eigenpairs(apply32, n, k, seed, 1e-5, budget=40 * (k + max(8, k // 2) + 1), fallback=False)
-    fine = top_eigenpairs(apply, n, k, seed, tol, start=rough.vectors)
+    rough = top_eigenpairs(apply32, n, k, seed, 1e-5, budget=40 * (k + max(8, k // 2) + 1), ritz_block=True)
+    fine = _refine(apply, apply32, rough.vectors[:, : min(n, k + 1)], k, tol)
+    if fine is None:  # not certified within its iterations: the float64 block Krylov from the same start
+        fine = top_eigenpairs(apply, n, k, seed, tol, start=rough.vectors)
     return dataclasses.replace(fine, products=fine.products + rough.products)
+
+
+def _refine(apply: Callable[[torch.Tensor], torch.Tensor], apply32: Callable[[torch.Tensor], torch.Tensor],
+            start: torch.Tensor, k: int, tol: float, rounds: int = 8) -> EigenFit | None:  # fmt: skip
+    """Refine the m = k + 1 Ritz pairs of a float32 iteration to ``tol`` with two float64 products in all.
+
+    Rayleigh–Ritz on [Y, W], W the residuals' directions orthogonal to Y. A Y is taken once in float64; A W in
+    float32: the Ritz vectors' weights on W are of the size of the residuals, so the rounding of those products
+    enters the images only times that size (about 1e-7 of 1e-6 after the float32 phase), far below ``tol``, while
+    the images of Y's part stay the float64 products' combinations. Once the residuals so computed meet ``tol``,
+    A is applied in float64 to the Ritz vectors themselves: the certificate is that product's, and a refinement it
+    does not certify goes on from it. Returns None where ``rounds`` do not certify it (the caller then iterates
+    in float64 alone).
+    """
+    m = start.shape[1]
+    y = _orthonormal(start)
+    ay = apply(y)
+    products = m
+    for _ in range(rounds):
+        t = y.T @ ay
+        theta, s = torch.linalg.eigh((t + t.T) / 2)
+        theta, s = theta.flip(0), s.flip(1)
+        y, ay = y @ s, ay @ s
+        r = ay - y * theta
+        res = r.norm(dim=0)
+        top = float(theta[0].clamp_min(0))
+        nxt = float(res[k]) if m > k else 0.0
+        enough = max(0.1 * float(theta[k - 1] - theta[k]), 1e-3 * float(theta[k].clamp_min(0)), tol * top) if m > k else 0
+        if top == 0 or (float(res[:k].max()) <= tol * top and nxt <= enough):
+            y = y.contiguous()
+            ay = apply(y)  # the certificate: A of the Ritz vectors themselves, in float64
+            products += m
+            theta = (y * ay).sum(dim=0)
+            res = (ay - y * theta).norm(dim=0)
+            nxt = float(res[k]) if m > k else 0.0
+            if top == 0 or (float(res[:k].max()) <= tol * top and nxt <= enough):
+                return EigenFit(theta.clone(), y[:, :k].contiguous(), res[:k].clone(), "krylov", products, nxt)
+            continue
+        # Expand by the residuals of the pairs not yet converged (the (k+1)-th only while it is above its bound).
+        open_ = res > tol * top
+        if m > k and nxt <= enough:
+            open_[k] = False
+        w = r[:, open_]
+        for _ in range(2):  # orthogonal to Y twice ("twice is enough"), then within the block
+            w = w - y @ (y.T @ w)
+        w = _orthonormal(w)
+        aw = apply32(w)
+        products += w.shape[1]
+        big, abig = torch.cat([y, w], dim=1), torch.cat([ay, aw], dim=1)
+        t = big.T @ abig
+        # The cross block from the float64 side (Wᵀ A Y); A W's float32 rounding stays in the W × W block.
+        t[m:, :m] = w.T @ ay
+        t[:m, m:] = t[m:, :m].T
+        theta2, s2 = torch.linalg.eigh((t + t.T) / 2)
+        s2 = s2.flip(1)[:, :m]
+        y, ay = big @ s2, abig @ s2
+    return None

@@ -224,3 +224,47 @@ def test_energies_of_the_moments_route_are_taken_on_held_out_groups_only(planted
     rows = stats.rows(shared_fits.Group("T", 0, "train"))
     x = cv.temporal[rows].to(torch.float64)
     torch.testing.assert_close(stats.sums[shared_fits.Group("T", 0, "train")], x.T @ x, rtol=1e-12, atol=1e-9)
+
+
+def _wide_planted(n: int = 700, d: int = 3000, k: int = 8, seed: int = 4) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    basis = torch.linalg.qr(torch.randn(d, k, generator=g))[0].T
+    return torch.randn(n, k, generator=g) * torch.logspace(1, 0, k) @ basis + 0.01 * torch.randn(n, d, generator=g)
+
+
+def test_the_float64_refinement_certifies_with_a_float64_product_of_its_own_vectors():
+    from copper_probe.metrics.subspace import _refine
+
+    x = _wide_planted()
+    x64 = x.double()
+    k = 8
+    apply = lambda q: x64 @ (x64.T @ q)  # noqa: E731
+    apply32 = lambda q: (x @ (x.T @ q.float())).double()  # noqa: E731
+    rough = top_eigenpairs(apply32, x.shape[0], k, 0, 1e-5, ritz_block=True)
+    assert rough.vectors.shape[1] == k + max(8, k // 2) + 1  # the whole block, not only k
+    fit = _refine(apply, apply32, rough.vectors[:, : k + 1], k, KRYLOV_TOLERANCE)
+    assert fit is not None and fit.route == "krylov"
+    # The certificate is what float64 products of the returned vectors give, and it meets the tolerance.
+    y = fit.vectors
+    theta = (y * apply(y)).sum(dim=0)
+    torch.testing.assert_close(fit.residuals, (apply(y) - y * theta).norm(dim=0), rtol=1e-6, atol=1e-9)
+    assert float(fit.residuals.max()) <= KRYLOV_TOLERANCE * float(fit.values[0])
+    u_e, s_e = top_singular_subspace(x, k)
+    torch.testing.assert_close(fit.values[:k].sqrt(), s_e, rtol=1e-10, atol=0)
+    # A wrong float32 product cannot make it claim convergence: it certifies truthfully or returns None.
+    bad = _refine(apply, lambda q: torch.zeros_like(q), rough.vectors[:, : k + 1], k, 1e-14, rounds=3)
+    if bad is not None:
+        t = (bad.vectors * apply(bad.vectors)).sum(dim=0)
+        assert float((apply(bad.vectors) - bad.vectors * t).norm(dim=0).max()) <= 1e-14 * float(bad.values[0]) * 1.01
+    assert _refine(apply, apply32, rough.vectors[:, : k + 1], k, KRYLOV_TOLERANCE, rounds=0) is None
+
+
+def test_a_refinement_that_is_not_certified_falls_back_to_the_float64_iteration(monkeypatch):
+    import copper_probe.metrics.subspace as subspace
+
+    x = _wide_planted(seed=5)
+    monkeypatch.setattr(subspace, "_refine", lambda *a, **kw: None)
+    u_f, s_f, fit = fast_singular_subspace(x, 8)
+    u_e, s_e = top_singular_subspace(x, 8)
+    torch.testing.assert_close(s_f, s_e, rtol=1e-10, atol=0)
+    assert abs(1 - float(((u_f.T @ u_e) ** 2).sum()) / 8) < 1e-10
