@@ -119,6 +119,10 @@ class EvalConfig:
         return ("clean", *(c for c in CONDITIONS if c in self.perturbations))
 
 
+# What evaluation reads from a run's training.json (the chunk error also reads its held-out episodes).
+RECORD_KEYS = ("train_config", "steps_done", "instructions")
+
+
 class PolicyRunner:
     """A trained checkpoint with its frozen encoders: frames + state -> action chunk."""
 
@@ -131,7 +135,16 @@ class PolicyRunner:
             raise UserInputError(
                 f"{self.path} has no {TRAINING_FILE}; evaluate takes checkpoints written by `copper-probe train`"
             )
-        self.record = json.loads(record_file.read_text(encoding="utf-8"))
+        try:
+            self.record = json.loads(record_file.read_text(encoding="utf-8"))
+        except (UnicodeDecodeError, json.JSONDecodeError) as e:
+            raise UserInputError(f"{record_file} is not JSON ({e}); evaluate takes checkpoints written by `copper-probe train`") from None
+        missing = [k for k in RECORD_KEYS if not isinstance(self.record, dict) or k not in self.record]
+        if missing:
+            raise UserInputError(
+                f"{record_file} lacks {', '.join(missing)}; evaluate reads the record `copper-probe train` writes "
+                "(a run still training has none yet: evaluate it when it finishes)"
+            )
         self.blind = (self.record.get("train_config") or {}).get("variant") in BLIND_VARIANTS
         loaded = load_policy(self.path, task="all", dtype=torch.float32)
         self.policy, self.cfg = loaded.policy, loaded.config

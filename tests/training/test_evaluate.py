@@ -102,6 +102,12 @@ def test_bad_inputs(trained, tmp_path, capsys):
     plain = init_checkpoint("tiny-robotwin", tmp_path / "plain", seed=0)
     with pytest.raises(UserInputError, match="has no training.json; evaluate takes checkpoints written by"):
         PolicyRunner(plain)
+    (plain / "training.json").write_text('{"train_config": {"variant": "full"}}')
+    with pytest.raises(UserInputError, match=r"training.json lacks steps_done, instructions; evaluate reads the record"):
+        PolicyRunner(plain)
+    (plain / "training.json").write_text("{not json")
+    with pytest.raises(UserInputError, match=r"training.json is not JSON \("):
+        PolicyRunner(plain)
     with pytest.raises(UserInputError, match="--execute must be >= 1"):
         EvalConfig(execute=0)
     assert main(["evaluate", str(tmp_path / "missing")]) == 2
