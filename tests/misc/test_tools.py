@@ -55,6 +55,34 @@ def test_the_expert_localises_exactly_and_a_shipped_policy_is_measured(localisat
     assert len(row["r2_policy_xy"]) == 2 and row["median_cm_to_expert"] >= 0
 
 
+def test_the_ridge_probe_recovers_a_linear_place_and_finds_none_in_noise(localisation):
+    g = np.random.default_rng(0)
+    place = g.uniform(-0.1, 0.1, size=(260, 2))
+    mix = g.normal(size=(2, 40))
+    feats = place @ mix + 1e-4 * g.normal(size=(260, 40))
+    pr = localisation.ridge_probe(feats[:200], place[:200], feats[200:], place[200:])
+    assert min(pr["r2_new_xy"]) > 0.99 and pr["features"] == 40 and pr["train_scenes"] == 200
+    noise = g.normal(size=(260, 40))
+    pn = localisation.ridge_probe(noise[:200], place[:200], noise[200:], place[200:])
+    assert max(pn["r2_new_xy"]) < 0.1  # nothing to find: about 0 or below on new rows
+
+
+def test_first_frame_features_of_a_shipped_variant(localisation):
+    runner = PolicyRunner(Path(str(files("copper_probe") / "assets" / "variants" / "full")))
+    f = localisation.first_frame_features(runner, "touch_green", 1000, 3)
+    cfg = runner.cfg
+    assert f["z"].shape == (3, cfg.num_queries * cfg.compact_dim) and f["object"].shape == (3, 2)
+    assert f["v"].shape[0] == 3 and np.isfinite(f["z"]).all()
+
+
+def test_build_md_names_the_recipe_flags_that_differ_from_the_defaults():
+    build = _load("variants_build_md")
+    assert build.recipe_flags({"world_pool": 0, "state_dropout": 0.0, "early_frames": 0, "early_weight": 1.0}) == ""
+    assert build.recipe_flags({"world_pool": 2, "state_dropout": 0.5}) == " --world-pool 2 --state-dropout 0.5"
+    assert "2×2 pixel cells (192 channels" in build.world_source({"world_pool": 2, "world_dim": 224, "world_position_dims": 32})
+    assert "orthogonal projection to 96 dims" in build.world_source({"world_pool": 0, "world_dim": 128, "world_position_dims": 32})
+
+
 @pytest.fixture(scope="module")
 def supervised():
     return _load("supervised_localisation")
