@@ -7,9 +7,11 @@ import json
 import sys
 
 from copper_probe.data.sim.generate import SimulateConfig, write_simulated_dataset
-from copper_probe.data.sim.scene import TASKS
+from copper_probe.data.sim.scene import LAYOUT_CAMERAS, TASKS, make_layout
 from copper_probe.errors import UserInputError
+from copper_probe.io.features import file_sha256
 from copper_probe.parsing import image_size
+from copper_probe.training.evaluate import PolicyDriver, PolicyRunner
 
 # Kept in step with copper_probe.data.sim.scene; repeated here so --help needs no import of it.
 _LAYOUTS = ("robotwin", "libero")
@@ -53,6 +55,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--action-noise", type=float, default=0.0, metavar="SD",
                    help="sd in m of seeded offsets added to the executed actions while the recorded actions stay "
                    "the expert's (noise injection, DART; default 0)")  # fmt: skip
+    p.add_argument("--policy", default=None, metavar="CKPT",
+                   help="a checkpoint written by `copper-probe train` that drives further episodes while the expert "
+                   "labels them (data aggregation, DAgger); needs --policy-episodes-per-task")  # fmt: skip
+    p.add_argument("--policy-episodes-per-task", type=int, default=0, metavar="M",
+                   help="policy-driven episodes of each task, on new scenes, after the expert's (default 0)")  # fmt: skip
+    p.add_argument("--policy-execute", type=int, default=8, metavar="K",
+                   help="actions of each decoded chunk the policy executes (default 8, as evaluate)")  # fmt: skip
     p.add_argument("--workers", type=int, default=1, metavar="N",
                    help="processes that roll episodes out (default 1; the dataset is the same for any N)")  # fmt: skip
     storage = p.add_mutually_exclusive_group()
@@ -77,6 +86,9 @@ def run(args: argparse.Namespace) -> int:
         raise UserInputError(f"--workers: expected an integer from 1 to 64, got {args.workers}")
     if args.layout not in _LAYOUTS:
         raise UserInputError(f"unknown layout {args.layout!r}: expected one of {', '.join(_LAYOUTS)}")
+    driver, policy_sha = None, None
+    if args.policy is not None:
+        driver, policy_sha = _policy_driver(args)
     config = SimulateConfig(
         tasks=tuple(args.tasks) if args.tasks is not None else tuple(TASKS),
         episodes_per_task=args.episodes_per_task,
@@ -87,15 +99,35 @@ def run(args: argparse.Namespace) -> int:
         image_sizes=tuple(args.image_size),
         masks=args.masks,
         action_noise=args.action_noise,
+        policy=args.policy,
+        policy_sha256=policy_sha,
+        policy_episodes_per_task=args.policy_episodes_per_task,
+        policy_execute=args.policy_execute,
     )
     summary = write_simulated_dataset(
         args.out, config, video=args.video, codec=args.codec, overwrite=args.overwrite, progress=sys.stderr.isatty(),
-        workers=args.workers,
+        workers=args.workers, driver=driver,
     )
-    done = sum(ep["expert_success"] for ep in summary["episodes"])
-    print(
-        json.dumps(
-            {"out": str(args.out), "episodes": len(summary["episodes"]), "expert_successes": done, "seed": args.seed}
-        )
-    )
+    eps = summary["episodes"]
+    line = {"out": str(args.out), "episodes": len(eps),
+            "expert_successes": sum(ep.get("expert_success", False) for ep in eps), "seed": args.seed}  # fmt: skip
+    if args.policy is not None:
+        line["policy_successes"] = sum(ep.get("policy_success", False) for ep in eps)
+    print(json.dumps(line))
     return 0
+
+
+def _policy_driver(args: argparse.Namespace) -> tuple[object, str]:
+    """The --policy checkpoint as a driver, checked against the asked layout and image sizes."""
+    runner = PolicyRunner(args.policy)
+    layout = make_layout(args.layout, {cam: (h, w) for cam, h, w in args.image_size})
+    want = [(f"observation.images.{c}", hw) for c, hw in zip(LAYOUT_CAMERAS[args.layout], layout.sizes, strict=True)]
+    got = [(v.key, (v.height, v.width)) for v in runner.cfg.views]
+    if want != got:
+        raise UserInputError(
+            f"--policy {args.policy} sees {', '.join(f'{k}={h}x{w}' for k, (h, w) in got)}, but the dataset asked for has "
+            f"{', '.join(f'{k}={h}x{w}' for k, (h, w) in want)}; pass the --layout and --image-size it was trained on"
+        )
+    driver = PolicyDriver(args.policy)
+    driver._runner = runner
+    return driver, file_sha256(runner.path / "model.safetensors")

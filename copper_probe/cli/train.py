@@ -11,7 +11,7 @@ from copper_probe.cli.output import add_json_flag, emit, json_file
 from copper_probe.models.shipped import resolve_checkpoint
 from copper_probe.reports.closed_loop import format_table
 from copper_probe.training.evaluate import CONDITIONS, EvalConfig, evaluate_many
-from copper_probe.training.trainer import TrainConfig, train
+from copper_probe.training.trainer import TrainConfig, init_settings, train
 
 # Kept in step with copper_probe.training.trainer.VARIANTS; repeated so --help imports no torch.
 _VARIANTS = ("full", "no_future", "no_vision", "no_future_no_vision", "no_world", "state_only")
@@ -56,6 +56,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="world source: each 16 x 16 patch as the means of its PX x PX pixel cells (2, 4 or 8), "
                         "which keeps where things lie inside the patch, plus the position code "
                         "(default 0: the fixed orthogonal projection to 96 channels)")
+    p.add_argument("--init", default=None, metavar="CKPT",
+                   help="start the weights from this checkpoint of the same model (e.g. to go on training on a "
+                   "dataset grown with simulate --policy); the optimizer and schedule start afresh")  # fmt: skip
     p.add_argument("--threads", type=int, default=1, help="torch threads (default 1; results depend on it)")
     p.add_argument("--overwrite", action="store_true", help="start afresh even if OUT holds a run")
     p.add_argument("--no-resume", action="store_true", help="refuse to continue a run found in OUT")
@@ -109,9 +112,9 @@ def run_train(args: argparse.Namespace) -> int:
                        checkpoint_every=args.checkpoint_every, log_every=args.log_every,
                        augment_shift=args.augment_shift, state_dropout=args.state_dropout,
                        early_frames=args.early_frames, early_weight=args.early_weight,
-                       **world_pool_settings(args.world_pool))  # fmt: skip
+                       **world_pool_settings(args.world_pool), **init_settings(args.init))  # fmt: skip
     record = train(args.dataset, args.out, tcfg, resume=not args.no_resume, overwrite=args.overwrite,
-                   stop_after=args.stop_after, show_progress=sys.stderr.isatty())  # fmt: skip
+                   stop_after=args.stop_after, show_progress=sys.stderr.isatty(), init=args.init)  # fmt: skip
     last = record["log"][-1] if record["log"] else {}
     losses = ", ".join(f"{k} {v:.4f}" for k, v in last.items() if k not in ("step", "lr"))
     state = "complete" if record["complete"] else "stopped (resume with the same command)"

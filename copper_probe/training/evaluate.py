@@ -199,6 +199,40 @@ class PolicyRunner:
         return out.actions.numpy(), out.normalized.numpy()
 
 
+class PolicyDriver:
+    """A checkpoint as the driver of policy-driven simulation (``simulate --policy``): picklable, so
+    worker processes each load it once, on first use."""
+
+    def __init__(self, checkpoint: str | Path) -> None:
+        self.path = str(checkpoint)
+        self._runner: PolicyRunner | None = None
+
+    def __getstate__(self) -> dict[str, Any]:
+        return {"path": self.path}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.path, self._runner = state["path"], None
+
+    @property
+    def runner(self) -> PolicyRunner:
+        if self._runner is None:
+            self._runner = PolicyRunner(self.path)
+        return self._runner
+
+    def __call__(self, images: dict[str, np.ndarray], state: np.ndarray, instruction: str, seed: int) -> np.ndarray:
+        """Physical actions [B, H, A] for frames {key: uint8 [B, h, w, 3]} and state [B, P], decoded at one
+        torch thread wherever it runs (results depend on the thread count), so any --workers give one dataset."""
+        threads = torch.get_num_threads()
+        if threads != 1:
+            torch.set_num_threads(1)
+        try:
+            actions, _ = self.runner.act(images, state, instruction, seed=seed)
+        finally:
+            if threads != 1:
+                torch.set_num_threads(threads)
+        return actions
+
+
 def chunk_error(runner: PolicyRunner, dataset: str | Path | None, ecfg: EvalConfig,
                 work_dir: str | Path | None = None) -> dict[str, Any]:  # fmt: skip
     """Held-out action-chunk MSE (normalised units) with the two references.

@@ -48,6 +48,7 @@ from copper_probe.data.cameras import map_cameras
 from copper_probe.data.lerobot import open_dataset
 from copper_probe.data.sim.recipe import dataset_record
 from copper_probe.errors import UserInputError
+from copper_probe.io.features import file_sha256
 from copper_probe.models.checkpoint import read_toolkit, write_toolkit
 from copper_probe.models.config import DinoConfig, tiny_preset
 from copper_probe.models.flow import (
@@ -110,6 +111,7 @@ class TrainConfig:
     state_dropout: float = 0.0  # probability per sample that the policy sees the mean state instead of its own
     early_frames: int = 0  # the first this many frames of each episode are drawn early_weight times as often
     early_weight: float = 1.0  # sampling weight of those frames against 1 for the rest (1: uniform)
+    init_sha256: str | None = None  # SHA-256 of the model.safetensors the weights start from (--init), None: fresh
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
@@ -463,7 +465,8 @@ def _write_checkpoint(out: Path, cfg: Any, policy: Any, normalization: dict[str,
 
 def train(dataset: str | Path, out: str | Path, tcfg: TrainConfig, *, resume: bool = True, overwrite: bool = False,
           stop_after: int | None = None, show_progress: bool = False,
-          on_log: Callable[[dict[str, Any]], None] | None = None) -> dict[str, Any]:  # fmt: skip
+          on_log: Callable[[dict[str, Any]], None] | None = None,
+          init: str | Path | None = None) -> dict[str, Any]:  # fmt: skip
     """Train one variant on a LeRobot dataset; returns the ``training.json`` record.
 
     Args:
@@ -472,6 +475,9 @@ def train(dataset: str | Path, out: str | Path, tcfg: TrainConfig, *, resume: bo
         resume: continue a run found in ``out`` (same settings); otherwise refuse a non-empty ``out``.
         overwrite: start afresh even if ``out`` holds a run.
         stop_after: stop (checkpointed) after this many steps of this call, for tests of resuming.
+        init: a checkpoint of this trainer with the same model to start the weights (online and EMA
+            compactor alike) from, instead of the seeded initialisation; ``tcfg.init_sha256`` must be
+            its model.safetensors' SHA-256 (:func:`init_settings` gives it). The optimizer starts afresh.
     """
     import shutil
 
@@ -501,6 +507,8 @@ def train(dataset: str | Path, out: str | Path, tcfg: TrainConfig, *, resume: bo
     write_word_table(out / TEXT_EMBEDDINGS_FILE, all_instructions, cfg.text_max_tokens, cfg.text_dim, tcfg.text_seed)
 
     policy = build_policy(cfg, tcfg.seed)
+    if init is not None:
+        start_from(policy, init, _trained(cfg), tcfg)
     policy.train()
     if policy.compactor_ema is not None:
         policy.compactor_ema.eval()
@@ -580,6 +588,38 @@ def train(dataset: str | Path, out: str | Path, tcfg: TrainConfig, *, resume: bo
                  "torch_threads": torch.get_num_threads(), "frames": n}  # fmt: skip
         atomic_write_text(out / SPEED_FILE, json.dumps(speed, sort_keys=True) + "\n")
     return record
+
+
+def init_settings(init: str | Path | None) -> dict[str, str]:
+    """TrainConfig fields for ``--init CKPT``: the SHA-256 of its weights (checked to exist)."""
+    if init is None:
+        return {}
+    weights = Path(init) / "model.safetensors"
+    if not weights.is_file():
+        raise UserInputError(f"--init {init}: expected a checkpoint folder written by `copper-probe train`, found no {weights.name}")
+    return {"init_sha256": file_sha256(weights)}
+
+
+def start_from(policy: Any, init: str | Path, cfg: Any, tcfg: TrainConfig) -> None:
+    """Load ``init``'s weights into ``policy`` after checking it is the same model (strict keys)."""
+    init = Path(init)
+    got = file_sha256(init / "model.safetensors") if (init / "model.safetensors").is_file() else None
+    if got != tcfg.init_sha256:
+        raise UserInputError(f"--init {init}: its model.safetensors has SHA-256 {str(got)[:12]}, the settings say "
+                             f"{str(tcfg.init_sha256)[:12]}; pass the checkpoint the settings were made from")  # fmt: skip
+    raw = read_toolkit(init)
+    theirs, ours = raw.config.to_dict() if raw.config is not None else {}, cfg.to_dict()
+    diff = sorted(k for k in set(theirs) | set(ours) if k != "dataset_path" and theirs.get(k) != ours.get(k))
+    if diff:
+        raise UserInputError(
+            f"--init {init} is another model ({', '.join(diff[:6])}{' …' if len(diff) > 6 else ''} differ); "
+            "start from a checkpoint trained with the same --variant, --world-pool and dataset cameras"
+        )
+    result = policy.load_state_dict(raw.tensors, strict=False)
+    if result.missing_keys or result.unexpected_keys:
+        raise UserInputError(f"--init {init}: keys differ (missing {result.missing_keys[:4]}, unexpected "
+                             f"{result.unexpected_keys[:4]}); start from a checkpoint of the same variant")  # fmt: skip
+    logger.info("starting %s from the weights of %s", tcfg.variant, init)
 
 
 def _trained(cfg: Any) -> Any:

@@ -144,3 +144,118 @@ class ScriptedExpert:
 def expert(env: SimEnv) -> ScriptedExpert:
     """The scripted expert for ``env``'s task, seeded from ``env.seed``; create it right after reset."""
     return ScriptedExpert(env)
+
+
+# ---- the replanning expert: labels for states another driver reached ------------------------
+
+_NEAR_XY = 0.004  # m: a command this close (in x, y) to a phase's goal counts as there
+_NEAR_Z = 0.005  # m: the same in height
+_CLOSED_CMD = 0.001  # a finger command at or below this is "closed"
+
+
+def _xy_near(a: np.ndarray, b: np.ndarray, tol: float = _NEAR_XY) -> bool:
+    return bool(np.linalg.norm(np.asarray(a[:2]) - np.asarray(b[:2])) <= tol)
+
+
+class ReplanningExpert:
+    """The scripted expert's plan, entered wherever the scene is: a label for any state.
+
+    Each frame it reads which phase of the task's plan the scene is in — from where the
+    objects are, whether the fingers hold one and where the last executed command put
+    the arm's targets — and returns one step of the expert's bounded-speed move from
+    that command toward the phase's goal (the same speeds, yaw and finger rates). It
+    keeps no state between frames but one flag (the fingers closed on nothing and must
+    open first), so it labels the frames of a rollout that another driver (a policy)
+    produced: the data-aggregation labels of DAgger. No noise: the
+    labels are clean. When it drives the loop itself it completes every task.
+    """
+
+    def __init__(self, env: SimEnv) -> None:
+        self.env = env
+        self.task = env.task
+        self._speed = _SPEED / env.fps
+        self._missed = False  # the fingers closed on nothing; they open before the next try
+
+    def _goal(self, cmd: np.ndarray) -> tuple[np.ndarray, float, float, str]:
+        """(xyz, yaw, finger, phase name) of the phase the scene is in, given the last command ``cmd`` [5]."""
+        env = self.env
+        if self.task == "touch_green":
+            pad = env.body_position("target_pad")
+            if _xy_near(cmd, pad):
+                return np.array([pad[0], pad[1], 0.014]), float(cmd[3]), _CLOSED, "touch pad"
+            return np.array([pad[0], pad[1], _HOVER]), float(cmd[3]), _CLOSED, "above pad"
+        if self.task == "push_red_left":
+            block, start = env.body_position("red_block"), env.start["red_block"]
+            side = BLOCK_HALF + 0.03
+            if start[0] - block[0] >= 0.09:
+                return np.array([cmd[0], cmd[1], _HOVER]), float(cmd[3]), _CLOSED, "retreat"
+            beside = np.array([block[0] + side, block[1]])
+            low = cmd[2] <= 0.018 + _NEAR_Z
+            if low and abs(cmd[1] - block[1]) <= 0.01 and -0.005 <= cmd[0] - block[0] <= side + 0.008:
+                return np.array([start[0] + side - 0.13, block[1], 0.018]), float(cmd[3]), _CLOSED, "push left"
+            if _xy_near(cmd, beside):
+                return np.array([*beside, 0.018]), float(cmd[3]), _CLOSED, "down beside block"
+            if cmd[2] < _HOVER - _NEAR_Z and not _xy_near(cmd, beside, 0.02):
+                # Low and off the push line: rise before travelling (never through the block).
+                return np.array([cmd[0], cmd[1], _HOVER]), float(cmd[3]), _CLOSED, "above right of block"
+            return np.array([*beside, _HOVER]), float(cmd[3]), _CLOSED, "above right of block"
+        if self.task == "lift_cube":
+            return self._grasp_goal("cube", CUBE_HALF, cmd, lift_z=0.16)
+        # stack_red_on_blue
+        red, blue = env.body_position("red_block"), env.body_position("blue_block")
+        place = 3 * BLOCK_HALF + 0.004
+        on_blue = _xy_near(red, blue, 0.02) and abs(red[2] - (blue[2] + 2 * BLOCK_HALF)) < 0.006
+        held = env.gripper_contacts("red_block") >= 2 and cmd[4] <= _CLOSED_CMD
+        if on_blue and (not held or cmd[2] <= place + _NEAR_Z):
+            if cmd[4] < _OPEN - 1e-6:
+                return np.array(cmd[:3]), float(cmd[3]), _OPEN, "release"
+            return np.array([cmd[0], cmd[1], 0.14]), float(cmd[3]), _OPEN, "retreat"
+        if held:
+            yaw = _grasp_yaw(env, "blue_block")
+            if not _xy_near(cmd, blue):
+                if cmd[2] < 0.13 - _NEAR_Z and not _xy_near(cmd, blue, 0.03):
+                    return np.array([cmd[0], cmd[1], 0.13]), float(cmd[3]), _CLOSED, "lift"
+                return np.array([blue[0], blue[1], 0.13]), yaw, _CLOSED, "above blue"
+            return np.array([blue[0], blue[1], place]), yaw, _CLOSED, "lower onto blue"
+        return self._grasp_goal("red_block", BLOCK_HALF, cmd, lift_z=0.13)
+
+    def _grasp_goal(self, body: str, half: float, cmd: np.ndarray, lift_z: float) -> tuple[np.ndarray, float, float, str]:
+        env = self.env
+        obj = env.body_position(body)
+        yaw = _grasp_yaw(env, body)
+        if env.gripper_contacts(body) >= 2 and cmd[4] <= _CLOSED_CMD:
+            self._missed = False
+            return np.array([cmd[0], cmd[1], lift_z]), float(cmd[3]), _CLOSED, "lift"
+        at_grasp = _xy_near(cmd, obj) and abs(cmd[2] - half) <= _NEAR_Z
+        if at_grasp and cmd[4] <= _CLOSED_CMD:
+            self._missed = True  # closed on nothing: open again, then come down again
+        if self._missed:
+            if cmd[4] >= _OPEN - 1e-6:
+                self._missed = False
+            else:
+                return np.array([cmd[0], cmd[1], max(float(cmd[2]), half + 0.02)]), float(cmd[3]), _OPEN, "reopen"
+        if at_grasp and (cmd[4] < _OPEN - 1e-6 or abs(cmd[3] - yaw) <= 0.02):
+            return np.array(cmd[:3]), float(cmd[3]), _CLOSED, "close"
+        if _xy_near(cmd, obj) and cmd[4] >= _OPEN - 1e-6:
+            return np.array([obj[0], obj[1], half]), yaw, _OPEN, "down to object"
+        if cmd[2] < _HOVER - _NEAR_Z and not _xy_near(cmd, obj, 0.02):
+            # Low away from the object: rise before travelling.
+            return np.array([cmd[0], cmd[1], _HOVER]), yaw, _OPEN, "above object"
+        return np.array([obj[0], obj[1], _HOVER]), yaw, _OPEN, "above object"
+
+    def phase(self, command: np.ndarray) -> str:
+        """The name of the phase the scene is in, given the last executed command [5]."""
+        return self._goal(np.asarray(command, dtype=np.float64))[3]
+
+    def act(self, command: np.ndarray) -> np.ndarray:
+        """The expert's next command [5] float32 from the last executed command ``command`` [5]."""
+        cmd = np.asarray(command, dtype=np.float64)
+        xyz, yaw, grip, _ = self._goal(cmd)
+        goal = np.array([*xyz, yaw, grip])
+        step = goal - cmd
+        dist = float(np.linalg.norm(step[:3]))
+        if dist > self._speed:
+            step[:3] *= self._speed / dist
+        step[3] = float(np.clip(step[3], -0.25, 0.25))
+        step[4] = float(np.clip(step[4], -_GRIP_SPEED / self.env.fps, _GRIP_SPEED / self.env.fps))
+        return (cmd + step).astype(np.float32)

@@ -24,7 +24,7 @@ import logging
 import shutil
 import tempfile
 import zipfile
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -41,7 +41,7 @@ from copper_probe._atomic import (
 )
 from copper_probe.data.lerobot_write import write_dataset
 from copper_probe.data.sim.env import MASK_CLASSES, make_env
-from copper_probe.data.sim.expert import expert
+from copper_probe.data.sim.expert import ReplanningExpert, expert
 from copper_probe.data.sim.scene import LAYOUT_CAMERAS, TASKS, check_task, make_layout
 from copper_probe.errors import UserInputError
 
@@ -63,6 +63,10 @@ class SimulateConfig:
     image_sizes: tuple[tuple[str, int, int], ...] = field(default=())  # (camera, height, width) overrides
     masks: bool = False  # also render segmentation masks
     action_noise: float = 0.0  # sd (m) of the seeded offsets added to the executed actions (labels stay clean)
+    policy: str | None = None  # checkpoint that drives the policy-driven episodes (DAgger), as given
+    policy_sha256: str | None = None  # SHA-256 of that checkpoint's model.safetensors
+    policy_episodes_per_task: int = 0  # policy-driven, expert-labelled episodes of each task, after the expert's
+    policy_execute: int = 8  # actions of each decoded chunk the policy executes before it decodes again
 
     def __post_init__(self) -> None:
         if not self.tasks:
@@ -88,6 +92,21 @@ class SimulateConfig:
                 f"action noise: expected a standard deviation from 0 to 0.05 m, got {self.action_noise!r}; "
                 "pass e.g. --action-noise 0.01"
             )
+        if isinstance(self.policy_episodes_per_task, bool) or not isinstance(self.policy_episodes_per_task, int) \
+                or self.policy_episodes_per_task < 0:  # fmt: skip
+            raise UserInputError(
+                f"policy episodes per task: expected an integer >= 0, got {self.policy_episodes_per_task!r}; "
+                "pass e.g. --policy-episodes-per-task 100"
+            )
+        if (self.policy is None) != (self.policy_episodes_per_task == 0):
+            raise UserInputError(
+                "--policy and --policy-episodes-per-task go together: expected a checkpoint and a count >= 1, got "
+                f"{self.policy!r} and {self.policy_episodes_per_task}; pass both, e.g. --policy RUN "
+                "--policy-episodes-per-task 100"
+            )
+        if isinstance(self.policy_execute, bool) or not isinstance(self.policy_execute, int) \
+                or not 1 <= self.policy_execute <= 64:  # fmt: skip
+            raise UserInputError(f"policy execute: expected an integer from 1 to 64, got {self.policy_execute!r}")
         make_layout(self.layout, self.sizes())
 
     def sizes(self) -> dict[str, tuple[int, int]]:
@@ -102,7 +121,8 @@ class SimulatedEpisode:
     episode: dict[str, Any]  # the writer's episode dict: task, observation.images.<cam>, state, action
     masks: dict[str, np.ndarray] | None  # camera -> uint8 [T, H, W], or None without masks
     seed: int  # the episode's seed
-    success: bool  # whether the task's goal held at the last frame
+    success: bool  # expert-driven: whether the task's goal held at the last frame; policy-driven: whether it held at any frame
+    driver: str = "expert"  # who drove the arm: "expert" (the scripted expert) or "policy" (labels from the replanning expert)
 
 
 NOISE_SEGMENT = 8  # frames between two draws of the executed-action offset
@@ -174,41 +194,131 @@ def simulate_episode(
         )
 
 
-def _simulate_job(job: tuple[SimulateConfig, str, int]) -> SimulatedEpisode:
-    config, task, i = job
-    return simulate_episode(
-        task,
-        config.layout,
-        episode_seed(config.seed, task, i),
-        frames=config.frames,
-        fps=config.fps,
-        image_sizes=config.sizes(),
-        masks=config.masks,
-        action_noise=config.action_noise,
-    )
+# (images {"observation.images.<cam>": uint8 [1, H, W, 3]}, state [1, 5], instruction, seed=) -> actions [1, H, 5]
+Driver = Callable[..., np.ndarray]
 
 
-def simulate_episodes(config: SimulateConfig, *, progress: bool = True, workers: int = 1) -> Iterator[SimulatedEpisode]:
+def driven_episode(
+    task: str,
+    layout: str,
+    seed: int,
+    driver: Driver,
+    *,
+    frames: int = 64,
+    fps: int = 10,
+    image_sizes: dict[str, tuple[int, int]] | None = None,
+    masks: bool = False,
+    execute: int = 8,
+) -> SimulatedEpisode:
+    """An episode the policy ``driver`` drives and the replanning expert labels (DAgger's data).
+
+    Every ``execute`` frames the driver decodes an action chunk from what the cameras show
+    and the state (start-noise seed: the episode's seed plus the chunk's number); the arm
+    executes its actions one per frame, as in closed loop. At every frame the recorded
+    action is :class:`~copper_probe.data.sim.expert.ReplanningExpert`'s label for that
+    state, stepped from the command the arm is executing, so the data say what the expert
+    would do from where the policy's own errors lead. ``success`` is whether the task's
+    goal held at any frame.
+    """
+
+    with make_env(task, layout, seed, image_sizes=image_sizes, fps=fps) as env:
+        labeller = ReplanningExpert(env)
+        images: dict[str, list[np.ndarray]] = {cam: [] for cam in env.cameras}
+        seg: dict[str, list[np.ndarray]] = {cam: [] for cam in env.cameras}
+        states, actions = [], []
+        command = env.state().astype(np.float64)
+        chunk = np.zeros((0, 5))
+        for t in range(frames):
+            seen = env.render()
+            for cam, img in seen.items():
+                images[cam].append(img)
+            if masks:
+                for cam, mask in env.render_masks().items():
+                    seg[cam].append(mask)
+            state = env.state()
+            states.append(state)
+            if t % execute == 0:
+                batch = {f"observation.images.{cam}": img[None] for cam, img in seen.items()}
+                got = np.asarray(driver(batch, state[None], env.instruction, seed=seed + t // execute))
+                if got.ndim != 3 or got.shape[0] != 1 or got.shape[2] != 5 or got.shape[1] < 1:
+                    raise UserInputError(f"the driving policy returned actions of shape {list(got.shape)}, expected [1, H, 5]")
+                chunk = got[0]
+            actions.append(labeller.act(command))
+            env.step(chunk[min(t % execute, chunk.shape[0] - 1)])
+            ctrl = env.data.ctrl
+            command = np.array([*ctrl[:4], ctrl[4]], dtype=np.float64)  # what the arm executes, after the limits
+        episode: dict[str, Any] = {"task": env.instruction}
+        for cam in env.cameras:
+            episode[f"observation.images.{cam}"] = np.stack(images[cam])  # [T, H, W, 3]
+        episode["observation.state"] = np.stack(states)  # [T, 5]
+        episode["action"] = np.stack(actions)  # [T, 5]
+        return SimulatedEpisode(
+            episode=episode,
+            masks={cam: np.stack(seg[cam]) for cam in env.cameras} if masks else None,
+            seed=seed,
+            success=bool(env.ever_succeeded),
+            driver="policy",
+        )
+
+
+_DRIVER: Driver | None = None  # the policy of the policy-driven jobs, set once per process
+
+
+def _set_driver(driver: Driver | None) -> None:
+    global _DRIVER
+    _DRIVER = driver
+
+
+def _simulate_job(job: tuple[SimulateConfig, str, int, str]) -> SimulatedEpisode:
+    config, task, i, who = job
+    common = {"frames": config.frames, "fps": config.fps, "image_sizes": config.sizes(), "masks": config.masks}
+    seed = episode_seed(config.seed, task, i)
+    if who == "policy":
+        if _DRIVER is None:
+            raise RuntimeError("a policy-driven episode was asked for without a driver")
+        return driven_episode(task, config.layout, seed, _DRIVER, execute=config.policy_execute, **common)
+    return simulate_episode(task, config.layout, seed, action_noise=config.action_noise, **common)
+
+
+def simulate_episodes(config: SimulateConfig, *, progress: bool = True, workers: int = 1,
+                      driver: Driver | None = None) -> Iterator[SimulatedEpisode]:  # fmt: skip
     """Yield every episode of ``config`` in task-major order, with a progress bar on stderr.
 
+    The expert's episodes come first (task-major); then, with ``config.policy_episodes_per_task``,
+    that many episodes per task (task-major) that ``driver`` drives and the replanning
+    expert labels, on new scenes: episode numbers ``episodes_per_task`` onward of each
+    task's seed sequence, so they never repeat an expert episode's scene.
+
     ``workers`` > 1 rolls episodes out in that many processes (spawned, so each has its
-    own MuJoCo and GL context); every episode depends on its own seed only, so the
-    result is the same for any number of workers.
+    own MuJoCo and GL context; ``driver`` is pickled to each); every episode depends on its
+    own seed only, so the result is the same for any number of workers.
     """
     from tqdm import tqdm
 
-    jobs = [(config, task, i) for task in config.tasks for i in range(config.episodes_per_task)]
+    n, m = config.episodes_per_task, config.policy_episodes_per_task
+    if m and driver is None:
+        raise UserInputError(
+            f"the settings ask for {m} policy-driven episodes per task ({config.policy}) but no policy was given; "
+            "make the dataset with copper-probe simulate --policy CKPT, or pass the dataset itself (--dataset DS)"
+        )
+    jobs = [(config, task, i, "expert") for task in config.tasks for i in range(n)]
+    jobs += [(config, task, n + i, "policy") for task in config.tasks for i in range(m)]
     bar = tqdm(total=len(jobs), desc="simulate", unit="episode", disable=not progress)
     if workers <= 1 or len(jobs) < 2:
-        for job in jobs:
-            bar.set_postfix_str(job[1])
-            yield _simulate_job(job)
-            bar.update(1)
+        _set_driver(driver)
+        try:
+            for job in jobs:
+                bar.set_postfix_str(f"{job[1]} ({job[3]})")
+                yield _simulate_job(job)
+                bar.update(1)
+        finally:
+            _set_driver(None)
         bar.close()
         return
     import multiprocessing
 
-    with multiprocessing.get_context("spawn").Pool(min(workers, len(jobs))) as pool:
+    with multiprocessing.get_context("spawn").Pool(min(workers, len(jobs)), initializer=_set_driver,
+                                                   initargs=(driver,)) as pool:  # fmt: skip
         for episode in pool.imap(_simulate_job, jobs, chunksize=1):
             yield episode
             bar.update(1)
@@ -268,8 +378,11 @@ def write_simulated_dataset(
     overwrite: bool = False,
     progress: bool = True,
     workers: int = 1,
+    driver: Driver | None = None,
 ) -> dict[str, Any]:
     """Simulate ``config`` and write it to ``out`` as a LeRobot v3.0 dataset.
+
+    ``driver`` drives the policy-driven episodes that ``config.policy_episodes_per_task`` asks for.
 
     Everything is written into a temporary folder beside ``out`` and renamed onto it
     at the end, so ``out`` never holds a half-written dataset. Returns the summary
@@ -285,7 +398,7 @@ def write_simulated_dataset(
             raise UserInputError(
                 f"video storage needs even image sizes (yuv420p), got {', '.join(odd)}; pass even sizes or --image"
             )
-    episodes = list(simulate_episodes(config, progress=progress, workers=workers))
+    episodes = list(simulate_episodes(config, progress=progress, workers=workers, driver=driver))
     out.parent.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent))
     try:
@@ -307,7 +420,8 @@ def write_simulated_dataset(
             "state_names": ["arm_x", "arm_y", "arm_z", "arm_yaw", "gripper"],
             "action_names": ["target_x", "target_y", "target_z", "target_yaw", "target_gripper"],
             "episodes": [
-                {"episode_index": i, "task": ep.episode["task"], "seed": ep.seed, "expert_success": ep.success}
+                {"episode_index": i, "task": ep.episode["task"], "seed": ep.seed, "driver": ep.driver,
+                 ("expert_success" if ep.driver == "expert" else "policy_success"): ep.success}
                 for i, ep in enumerate(episodes)
             ],
         }
@@ -324,6 +438,6 @@ def write_simulated_dataset(
         raise place_error(out, reason) from exc
     finally:
         shutil.rmtree(staging, ignore_errors=True)
-    successes = sum(ep.success for ep in episodes)
+    successes = sum(ep.success for ep in episodes if ep.driver == "expert")
     logger.info("wrote %d episodes to %s (%d expert successes)", len(episodes), out, successes)
     return summary

@@ -54,6 +54,9 @@ def simulate_command(config: dict[str, Any], storage: dict[str, Any], out: str =
         args.append("--masks")
     if config.get("action_noise"):
         args += ["--action-noise", repr(float(config["action_noise"]))]
+    if config.get("policy_episodes_per_task"):
+        args += ["--policy", str(config["policy"]), "--policy-episodes-per-task", str(config["policy_episodes_per_task"]),
+                 "--policy-execute", str(config.get("policy_execute", 8))]  # fmt: skip
     if storage.get("video"):
         args += ["--video", "--codec", str(storage.get("codec") or "h264")]
     else:
