@@ -36,6 +36,11 @@ STAND_INS = (("--device cuda", "--device cpu"),
 pytestmark = pytest.mark.slow
 
 
+# A guard against a command that hangs, not a speed check (benchmarks measure speed): the demo's ten
+# minutes on an idle machine become over 15 on a slow or shared one, and must not fail the suite there.
+COMMAND_LIMIT_S = 2400
+
+
 def readme_commands(text: str) -> list[tuple[int, str]]:
     """(README line, command) of every runnable command in the ```bash blocks, in order."""
     out: list[tuple[int, str]] = []
@@ -117,11 +122,11 @@ def _run(command: str, work: Path, env: dict[str, str], number: int) -> None:
         proc = subprocess.Popen(command, shell=True, cwd=work, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                 text=True, start_new_session=True)  # fmt: skip
         try:
-            out, err = proc.communicate(timeout=900)
+            out, err = proc.communicate(timeout=COMMAND_LIMIT_S)
         except subprocess.TimeoutExpired:
             os.killpg(proc.pid, signal.SIGKILL)
             out, err = proc.communicate()
-            raise AssertionError(f"README line {number}: {command} ran past 900 s\n{out[-3000:]}\n{err[-3000:]}") from None
+            raise AssertionError(f"README line {number}: {command} ran past {COMMAND_LIMIT_S} s\n{out[-3000:]}\n{err[-3000:]}") from None
         assert proc.returncode == 0, f"README line {number}: {command}\n{out[-3000:]}\n{err[-3000:]}"
         return
     proc = subprocess.Popen(args, cwd=work, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
