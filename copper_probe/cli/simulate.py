@@ -128,6 +128,4 @@ def _policy_driver(args: argparse.Namespace) -> tuple[object, str]:
             f"--policy {args.policy} sees {', '.join(f'{k}={h}x{w}' for k, (h, w) in got)}, but the dataset asked for has "
             f"{', '.join(f'{k}={h}x{w}' for k, (h, w) in want)}; pass the --layout and --image-size it was trained on"
         )
-    driver = PolicyDriver(args.policy)
-    driver._runner = runner
-    return driver, file_sha256(runner.path / "model.safetensors")
+    return PolicyDriver(args.policy, runner), file_sha256(runner.path / "model.safetensors")

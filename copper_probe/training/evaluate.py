@@ -203,9 +203,9 @@ class PolicyDriver:
     """A checkpoint as the driver of policy-driven simulation (``simulate --policy``): picklable, so
     worker processes each load it once, on first use."""
 
-    def __init__(self, checkpoint: str | Path) -> None:
+    def __init__(self, checkpoint: str | Path, runner: PolicyRunner | None = None) -> None:
         self.path = str(checkpoint)
-        self._runner: PolicyRunner | None = None
+        self._runner = runner  # already loaded (kept in this process only)
 
     def __getstate__(self) -> dict[str, Any]:
         return {"path": self.path}

@@ -615,10 +615,7 @@ def start_from(policy: Any, init: str | Path, cfg: Any, tcfg: TrainConfig) -> No
             f"--init {init} is another model ({', '.join(diff[:6])}{' …' if len(diff) > 6 else ''} differ); "
             "start from a checkpoint trained with the same --variant, --world-pool and dataset cameras"
         )
-    result = policy.load_state_dict(raw.tensors, strict=False)
-    if result.missing_keys or result.unexpected_keys:
-        raise UserInputError(f"--init {init}: keys differ (missing {result.missing_keys[:4]}, unexpected "
-                             f"{result.unexpected_keys[:4]}); start from a checkpoint of the same variant")  # fmt: skip
+    policy.load_state_dict(raw.tensors, strict=True)  # the same config builds the same keys
     logger.info("starting %s from the weights of %s", tcfg.variant, init)
 
 

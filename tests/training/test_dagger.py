@@ -143,6 +143,13 @@ def test_simulate_with_a_policy_appends_its_episodes_on_new_scenes_the_same_for_
                                "storage": {"video": False}, "command": "x"}, "fingerprint": "0"}, tmp_path / "c")  # fmt: skip
 
 
+def test_policy_settings_are_checked_in_one_line():
+    with pytest.raises(UserInputError, match=r"policy episodes per task: expected an integer >= 0, got -1; pass e.g."):
+        SimulateConfig(("touch_green",), 1, policy="x", policy_episodes_per_task=-1)
+    with pytest.raises(UserInputError, match=r"policy execute: expected an integer from 1 to 64, got 65"):
+        SimulateConfig(("touch_green",), 1, policy="x", policy_episodes_per_task=1, policy_execute=65)
+
+
 def test_simulate_cli_with_a_policy_and_its_errors(trained, tmp_path, capsys):
     ckpt, _ = trained
     sizes = [a for c, h, w in SIZES for a in ("--image-size", f"{c}={h}x{w}")]

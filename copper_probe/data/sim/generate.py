@@ -135,6 +135,18 @@ def episode_seed(seed: int, task: str, episode: int) -> int:
     return int(np.random.SeedSequence([seed, task_index, episode]).generate_state(1)[0])
 
 
+def _recorded(env: Any, images: dict[str, list[np.ndarray]], seg: dict[str, list[np.ndarray]] | None,
+              states: list[np.ndarray], actions: list[np.ndarray], *, success: bool, driver: str) -> SimulatedEpisode:  # fmt: skip
+    """The frames recorded per camera, state and action, stacked into the writer's episode dict."""
+    episode: dict[str, Any] = {"task": env.instruction}
+    for cam in env.cameras:
+        episode[f"observation.images.{cam}"] = np.stack(images[cam])  # [T, H, W, 3]
+    episode["observation.state"] = np.stack(states)  # [T, 5]
+    episode["action"] = np.stack(actions)  # [T, 5]
+    masks = {cam: np.stack(seg[cam]) for cam in env.cameras} if seg is not None else None
+    return SimulatedEpisode(episode=episode, masks=masks, seed=env.seed, success=success, driver=driver)
+
+
 def simulate_episode(
     task: str,
     layout: str,
@@ -181,17 +193,7 @@ def simulate_episode(
             action = policy.act()
             actions.append(action)
             env.step(action + offset.astype(np.float32) if action_noise > 0 else action)
-        episode: dict[str, Any] = {"task": env.instruction}
-        for cam in env.cameras:
-            episode[f"observation.images.{cam}"] = np.stack(images[cam])  # [T, H, W, 3]
-        episode["observation.state"] = np.stack(states)  # [T, 5]
-        episode["action"] = np.stack(actions)  # [T, 5]
-        return SimulatedEpisode(
-            episode=episode,
-            masks={cam: np.stack(seg[cam]) for cam in env.cameras} if masks else None,
-            seed=seed,
-            success=env.success(),
-        )
+        return _recorded(env, images, seg if masks else None, states, actions, success=env.success(), driver="expert")
 
 
 # (images {"observation.images.<cam>": uint8 [1, H, W, 3]}, state [1, 5], instruction, seed=) -> actions [1, H, 5]
@@ -247,18 +249,8 @@ def driven_episode(
             env.step(chunk[min(t % execute, chunk.shape[0] - 1)])
             ctrl = env.data.ctrl
             command = np.array([*ctrl[:4], ctrl[4]], dtype=np.float64)  # what the arm executes, after the limits
-        episode: dict[str, Any] = {"task": env.instruction}
-        for cam in env.cameras:
-            episode[f"observation.images.{cam}"] = np.stack(images[cam])  # [T, H, W, 3]
-        episode["observation.state"] = np.stack(states)  # [T, 5]
-        episode["action"] = np.stack(actions)  # [T, 5]
-        return SimulatedEpisode(
-            episode=episode,
-            masks={cam: np.stack(seg[cam]) for cam in env.cameras} if masks else None,
-            seed=seed,
-            success=bool(env.ever_succeeded),
-            driver="policy",
-        )
+        return _recorded(env, images, seg if masks else None, states, actions, success=bool(env.ever_succeeded),
+                         driver="policy")  # fmt: skip
 
 
 _DRIVER: Driver | None = None  # the policy of the policy-driven jobs, set once per process
