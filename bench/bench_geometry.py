@@ -293,11 +293,11 @@ def run_compare(table: Any, seed: int, results: dict[str, Any], failures: list[s
 
 
 def run_e2e(features: Path, seed: int, results: dict[str, Any], failures: list[str], solvers: Any = "fast,exact",
-            label: str = "paper scale", yardstick: bool = True) -> None:  # fmt: skip
+            label: str = "paper scale", yardstick: bool = True, spaces: tuple[str, ...] = ("channel", "flat")) -> None:  # fmt: skip
     """geometry() in both spaces, each in a child process reading ``features``, per solver, with the yardstick."""
     script = str(Path(__file__).resolve())
     e2e = {}
-    for space in ("channel", "flat"):
+    for space in spaces:
         chosen = solvers if isinstance(solvers, str) else solvers[space]
         e2e[space] = run_child(script, ["--step", "e2e", "--features", str(features), "--space", space, "--seed", str(seed),
                                         "--solvers", chosen, *([] if yardstick else ["--no-yardstick"])])  # fmt: skip
@@ -317,7 +317,7 @@ def run_e2e(features: Path, seed: int, results: dict[str, Any], failures: list[s
                          c["statistics"], r["geometry_s"], y_cell, ratio, r["peak_rss_mb"],
                          c.get("max_relative_residual"), ",".join(map(str, c["ill_determined_ranks"])) or "-"])  # fmt: skip
     print_table(f"geometry() end to end, {label} (5 splits, per perturbation, 16 random draws, ranks "
-                f"{e2e['channel']['ranks']}); ratio = geometry s / yardstick s (one numpy thin SVD of split 0's training "
+                f"{next(iter(e2e.values()))['ranks']}); ratio = geometry s / yardstick s (one numpy thin SVD of split 0's training "
                 "δ_N, same process)",
                 ["space", "D", "δ_T/δ_N", "solver", "statistics", "geometry s", "yardstick s", "ratio", "peak RSS MiB",
                  "max rel. residual", "ill-determined"], rows)  # fmt: skip
@@ -391,6 +391,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--flat-solvers", default="fast,exact",
                         help="solvers timed in the flat space (default fast,exact; the exact one takes ~8 minutes)")
     parser.add_argument("--wide-exact", action="store_true", help="also run the exact wide fit (about 10 minutes at D = 10^5)")
+    parser.add_argument("--spaces", default="channel,flat", help="spaces timed end to end (default channel,flat)")
     parser.add_argument("--growth", action="store_true",
                         help="also time the fast route at 4x the episodes and at 4x the token width (no exact route)")
     parser.add_argument("--step", choices=("e2e", "wide"), help=argparse.SUPPRESS)
@@ -432,13 +433,17 @@ def main(argv: list[str] | None = None) -> int:
             features = tmp / "table.safetensors"
             save_feature_file(table, features)
             del table
-            run_e2e(features, args.seed, results, failures, {"channel": args.channel_solvers, "flat": args.flat_solvers})
+            spaces = tuple(x for x in args.spaces.split(",") if x)
+            if not spaces or set(spaces) - {"channel", "flat"}:
+                parser.error(f"--spaces takes channel and/or flat, comma-separated; got {args.spaces!r}")
+            run_e2e(features, args.seed, results, failures, {"channel": args.channel_solvers, "flat": args.flat_solvers},
+                    spaces=spaces)
             if args.growth:
                 for label, change in (("4x episodes", {"episodes_per_task": spec.episodes_per_task * 4}),
                                       ("4x token width", {"dim": spec.dim * 4})):  # fmt: skip
                     big = tmp / "big.safetensors"
                     save_feature_file(synthetic_table(dataclasses.replace(spec, **change)), big)
-                    run_e2e(big, args.seed, results, failures, solvers="fast", label=label, yardstick=False)
+                    run_e2e(big, args.seed, results, failures, solvers="fast", label=label, yardstick=False, spaces=spaces)
                     big.unlink()
         if "wide" in parts:
             run_wide_part(WIDE_QUICK if args.quick else WIDE_PAPER, args.seed, results, failures, tmp, args.wide_exact)

@@ -47,8 +47,11 @@ from copper_probe.metrics.subspace import (
 
 logger = logging.getLogger(__name__)
 
-# The moments route holds (1 + 2·kinds) D × D float64 sums per split; the Gram route (nN + nT)² inner products.
-MOMENTS_MAX_BYTES = 1 << 30
+# The largest shared sums either route may hold: the moments route's D × D float64 sums (``moments_bytes``), the Gram
+# route's (nN + nT)² inner products. Past both, every subset is fitted on its own. At 3 GiB the moments route takes
+# D up to ~1,900 at 5 splits and 5 kinds (at D = 1,536, 4x the paper's token width, it holds 2.5 GB and takes minutes
+# where fitting each subset alone takes most of an hour).
+MOMENTS_MAX_BYTES = 3 << 30
 GRAM_MAX_BYTES = 3 << 30
 # The Gram route's block Krylov fits stop at max ||A y − θ y|| <= GRAM_TOLERANCE θ_1 (KRYLOV_TOLERANCE). On the
 # paper-scale benchmark's flat spectrum (σ_k / σ_(k+1) ≈ 1.0001 past the planted directions) 1e-8 takes 40% fewer
@@ -60,6 +63,10 @@ GRAM_TOLERANCE = KRYLOV_TOLERANCE
 GRAM_DENSE_MAX = 2048
 # Rows per block when projecting onto the random bases.
 _ROW_BLOCK = 8192
+# Rows per segment of the moments route: one product per segment in the vectors' precision (float32), segments added
+# in float64. At 4,096 rows the paper-scale benchmark's fits differ from the exact route's by 1e-8 and the products run
+# at full speed (per-episode segments of ~576 rows cost ~30% more in overheads).
+_SEGMENT_ROWS = 4096
 # Columns per block of a moment: blocks on and above the diagonal only (``_moment``).
 _MOMENT_BLOCK = 64
 # Float64 elements per column block when accumulating the Gram (~256 MiB).
@@ -93,6 +100,14 @@ def fit_cost(m: int, k: int) -> float:
     return 11.0 * m**3 if m <= 16 * b else 30.0 * m * m * b  # a full eigh, or ~15 products of A with b columns
 
 
+def moments_bytes(dim: int, splits: int, kinds: int) -> int:
+    """The D × D float64 sums the moments route holds at once: per split the training δ_T sum, the training and
+    held-out δ_N sums and the held-out unit sums (per kind and all kinds), and the sums outside its training part;
+    the per-kind totals."""
+    per_split = 1 + 3 * (kinds + 1) + (1 + kinds)
+    return 8 * dim * dim * (splits * per_split + kinds + 1)
+
+
 def route_for(dim: int, n_nuisance: int, n_temporal: int, splits: int, kinds: int, rank: int,
               test_fraction: float = 0.2) -> str:  # fmt: skip
     """"moments", "gram" or "per fit": the cheaper of the shared sums that fits in memory (else each subset alone).
@@ -101,11 +116,10 @@ def route_for(dim: int, n_nuisance: int, n_temporal: int, splits: int, kinds: in
     every vector) plus the fits (13 per split: D × D for moments, each group's
     Gram sub-block for the Gram).
     """
-    groups = splits * (1 + 2 * (kinds + 1))
     fits = splits * (3 + 2 * kinds)
     n_all = n_nuisance + n_temporal
     costs: dict[str, float] = {}
-    if groups * dim * dim * 8 <= MOMENTS_MAX_BYTES:
+    if moments_bytes(dim, splits, kinds) <= MOMENTS_MAX_BYTES:
         costs["moments"] = 2.0 * n_all * dim * dim + fits * fit_cost(dim, rank)
     if n_all**2 * 8 <= GRAM_MAX_BYTES:
         train, test = 1 - test_fraction, test_fraction
@@ -125,6 +139,7 @@ class SharedStatistics:
         self.randoms = randoms  # float64 [draws, D, r_max]
         self._episode_part = self._parts(splits)
         self.fits: list[Fit] = []
+        self._traces: dict[Group, torch.Tensor] = {}  # random_energies' traces per held-out group
         if route == "moments":
             self._moments(splits)
         else:
@@ -141,60 +156,75 @@ class SharedStatistics:
         return out
 
     def _moments(self, splits: Sequence[Any]) -> None:
-        """One pass over the change vectors, sorted by (episode, kind): each segment's D × D moment, added into
-        the run's total and into the held-out sums of the splits that hold its episode out (a training sum is the
-        total less the held-out one), with, for the held-out sums only, δδᵀ/||δ||² and the count of non-zero δ."""
+        """One pass over the change vectors, in segments of at most _SEGMENT_ROWS rows of one kind whose episodes
+        play the same part in every split (so a segment's moment goes to the same sums whole): each segment's
+        D × D moment, added into the run's total and into the held-out sums of the splits that hold its episodes
+        out (a training sum is the total less the held-out one), with, for the held-out sums only, δδᵀ/||δ||² and
+        the count of non-zero δ."""
         cv, d = self.cv, self.cv.dim
         self.sums: dict[Group, torch.Tensor] = {}
         outside: dict[Group, torch.Tensor] = {}  # per split: the sums of the episodes not in its training part
+        # An episode's signature: its part ("train", "test" or absent) in every split, in split order.
+        split_ids = sorted(self._episode_part)
+        episodes = sorted({int(e) for parts in self._episode_part.values() for e in parts}
+                          | set(cv.temporal_episode.unique().tolist()) | set(cv.nuisance_episode.unique().tolist()))
+        signatures: dict[tuple[str | None, ...], int] = {}
+        of_episode = {e: signatures.setdefault(tuple(self._episode_part[s].get(e) for s in split_ids),
+                                               len(signatures)) for e in episodes}  # fmt: skip
+        by_signature = list(signatures)
+        sorted_eps = torch.tensor(episodes, dtype=torch.int64)
+        sig_of = torch.tensor([of_episode[e] for e in episodes], dtype=torch.int64)
+
+        def lookup(ep: torch.Tensor) -> torch.Tensor:  # episode ids -> signature ids
+            return sig_of[torch.searchsorted(sorted_eps, ep.to(torch.int64))]
+
+        def segments(key: torch.Tensor):  # (key, row indices) in key order, at most _SEGMENT_ROWS rows each
+            order = torch.argsort(key, stable=True)
+            keys = key[order]
+            lo = 0
+            for k, count in zip(*(x.tolist() for x in torch.unique_consecutive(keys, return_counts=True))):
+                for start in range(lo, lo + count, _SEGMENT_ROWS):
+                    yield int(k), order[start : min(start + _SEGMENT_ROWS, lo + count)]
+                lo += count
+
         t_total = torch.zeros(d, d, dtype=torch.float64)
-        t_order = torch.argsort(cv.temporal_episode, stable=True)
-        t_eps = cv.temporal_episode[t_order]
-        for e, count in zip(*(x.tolist() for x in torch.unique_consecutive(t_eps, return_counts=True))):
-            lo = int(torch.searchsorted(t_eps, e))
-            m_t = _moment(cv.temporal[t_order[lo : lo + count]])
+        for sig, rows in segments(lookup(cv.temporal_episode)):
+            m_t = _moment(cv.temporal[rows])
             t_total += m_t
-            for split, parts in self._episode_part.items():
-                if parts.get(int(e)) != "train":
+            for split, part in zip(split_ids, by_signature[sig]):
+                if part != "train":
                     self._add(Group("T", split, "train"), m_t, d, outside)
         for split in self._episode_part:
             g = Group("T", split, "train")
             self.sums[g] = t_total - outside[g] if g in outside else t_total.clone()
         kinds = max(1, self.kinds)
-        key = cv.nuisance_episode * kinds + cv.nuisance_kind
-        n_order = torch.argsort(key, stable=True)
-        keys = key[n_order]
         # Besides Σ δδᵀ, the held-out sums of δδᵀ/||δ||² over the non-zero δ and their counts: the mean energy
         # fraction of any basis U over a held-out group is then trace(Uᵀ M̂ U) / n, with no projection of a vector.
         self.unit_sums: dict[Group, torch.Tensor] = {}
         self.counts: dict[Group, list[int]] = {}  # held-out groups: [non-zero, zero]
         totals: dict[int, torch.Tensor] = {}
-        lo = 0
-        for k, count in zip(*(x.tolist() for x in torch.unique_consecutive(keys, return_counts=True))):
-            e, kind = divmod(int(k), kinds)
-            held_in = [split for split, parts in self._episode_part.items() if parts.get(e) == "test"]
-            away = [split for split, parts in self._episode_part.items() if parts.get(e) != "train"]
-            for start in range(lo, lo + count, _ROW_BLOCK):
-                rows = n_order[start : min(start + _ROW_BLOCK, lo + count)]
-                xn = _product_precision(cv.nuisance[rows])
-                m = _moment(xn)
-                self._add(kind, m, d, totals)
-                for split in away:
-                    self._add(Group("N", split, "train", kind), m, d, outside)
-                if not held_in:
-                    continue
-                norms = (xn.to(torch.float64) ** 2).sum(dim=1)
-                keep = norms > 0
-                mu = _moment(xn[keep] / norms[keep].sqrt().to(xn.dtype)[:, None])
-                counts = [int(keep.sum()), int((~keep).sum())]
-                for split in held_in:
-                    g = Group("N", split, "test", kind)
-                    self._add(g, m, d)
-                    self._add(g, mu, d, self.unit_sums)
-                    c = self.counts.setdefault(g, [0, 0])
-                    c[0] += counts[0]
-                    c[1] += counts[1]
-            lo += count
+        for k, rows in segments(lookup(cv.nuisance_episode) * kinds + cv.nuisance_kind):
+            sig, kind = divmod(k, kinds)
+            held_in = [split for split, part in zip(split_ids, by_signature[sig]) if part == "test"]
+            away = [split for split, part in zip(split_ids, by_signature[sig]) if part != "train"]
+            xn = _product_precision(cv.nuisance[rows])
+            m = _moment(xn)
+            self._add(kind, m, d, totals)
+            for split in away:
+                self._add(Group("N", split, "train", kind), m, d, outside)
+            if not held_in:
+                continue
+            norms = (xn.to(torch.float64) ** 2).sum(dim=1)
+            keep = norms > 0
+            mu = _moment(xn[keep] / norms[keep].sqrt().to(xn.dtype)[:, None])
+            counts = [int(keep.sum()), int((~keep).sum())]
+            for split in held_in:
+                g = Group("N", split, "test", kind)
+                self._add(g, m, d)
+                self._add(g, mu, d, self.unit_sums)
+                c = self.counts.setdefault(g, [0, 0])
+                c[0] += counts[0]
+                c[1] += counts[1]
         for split in self._episode_part:
             for kind, total in totals.items():
                 g = Group("N", split, "train", kind)
@@ -353,12 +383,27 @@ class SharedStatistics:
             n, _ = self.counts.get(g, [0, 0])
             if n == 0:
                 return [{k: 0.0 for k in self.ranks} for _ in range(draws)]
-            mu = self.unit_sums[g]
-            means = ((self.randoms * (mu @ self.randoms)).sum(dim=1).cumsum(dim=1) / n).tolist()  # [draws][r_max]
+            means = (self._random_traces(g) / n).tolist()  # [draws][r_max]
             return [{k: mean[k - 1] for k in self.ranks} for mean in means]
         rows = self.rows(g)
         norms = self.norms[rows]
         return [_energies(self.random_cum[rows, d], norms, self.ranks)[0] for d in range(draws)]
+
+    def _random_traces(self, g: Group) -> torch.Tensor:
+        """Σ over the group's non-zero δ_N of ||U_R[:, :k]ᵀ δ||² / ||δ||², per draw and k: float64 [draws, r_max].
+        The traces are linear in the unit sums, so every kind's are kept and the all-kinds group's is their sum
+        (one product with the random bases per kind instead of one more per split)."""
+        cache = self._traces
+        if g in cache:
+            return cache[g]
+        kinds = [k for k in range(max(1, self.kinds)) if Group(g.space, g.split, g.part, k) in self.unit_sums]
+        if g.kind is None and kinds:
+            out = sum(self._random_traces(Group(g.space, g.split, g.part, k)) for k in kinds)
+        else:
+            mu = self.unit_sums[g]
+            out = (self.randoms * (mu @ self.randoms)).sum(dim=1).cumsum(dim=1)
+        cache[g] = out
+        return out
 
     def overlap_matrix(self, a: Fit, b: Fit) -> torch.Tensor:
         """U_aᵀ U_b [r, r]."""
@@ -431,7 +476,7 @@ def _moment(x: torch.Tensor, block: int = _MOMENT_BLOCK) -> torch.Tensor:
     """xᵀx of x [n, D] as float64: only the column blocks on and above the diagonal are multiplied, the rest is
     their transpose, so the result is exactly symmetric (at D = 384 the smaller products make it ~15% faster, not
     2×). The products are taken in x's precision (at least float32; float32 GEMMs run ~2.3× faster than float64
-    here) over at most one segment's rows (an episode and kind, <= _ROW_BLOCK), and the segments are added in
+    here) over at most one segment's rows (<= _SEGMENT_ROWS of one kind), and the segments are added in
     float64, so the rounding of a sum grows with a segment's length, not with the run's."""
     x = _product_precision(x)
     d = x.shape[1]

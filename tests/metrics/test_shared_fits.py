@@ -84,6 +84,18 @@ def test_the_fast_route_gives_the_exact_numbers_on_a_planted_subspace(planted, s
     assert exact["certificate"]["solver"] == "exact"
 
 
+@pytest.mark.parametrize("segment_rows", [1, 5, 4096])
+def test_moments_from_segments_of_any_length_give_the_exact_numbers(planted, segment_rows, monkeypatch):
+    """The moments route groups the vectors of episodes that play the same part in every split into segments of at
+    most _SEGMENT_ROWS rows: one row per segment, a few, or every row of a signature at once give the same sums."""
+    monkeypatch.setattr(shared_fits, "_SEGMENT_ROWS", segment_rows)
+    cfg = dict(rank=3, ranks=(1, 2, 3, 4), n_splits=4, space="channel")
+    exact = geometry(planted, "z", GeometryConfig(**cfg, solver="exact"))
+    fast = geometry(planted, "z", GeometryConfig(**cfg))
+    assert fast["certificate"]["statistics"] == "moments"
+    assert _max_difference(exact, fast) < 1e-9
+
+
 def test_two_runs_of_the_gram_route_are_identical(planted, monkeypatch):
     monkeypatch.setattr(shared_fits, "MOMENTS_MAX_BYTES", 0)
     cfg = GeometryConfig(rank=3, ranks=(1, 2, 3, 4), n_splits=3, space="flat")
@@ -268,3 +280,18 @@ def test_a_refinement_that_is_not_certified_falls_back_to_the_float64_iteration(
     u_e, s_e = top_singular_subspace(x, 8)
     torch.testing.assert_close(s_f, s_e, rtol=1e-10, atol=0)
     assert abs(1 - float(((u_f.T @ u_e) ** 2).sum()) / 8) < 1e-10
+
+
+def test_the_moments_routes_memory_estimate_covers_the_sums_it_holds(planted):
+    """route_for admits the moments route by ``moments_bytes``: it must count every D × D sum the route keeps."""
+    cfg = GeometryConfig(rank=3, ranks=(1, 2, 3), n_splits=4, space="channel")
+    cv = change_vectors(planted, "z", cfg)
+    splits = episode_splits(episode_tasks(planted.episode, planted.task), 4, cfg.test_fraction, seed=0)
+    kinds = len(planted.perturbed.names)
+    randoms = haar_subspaces(cv.dim, 3, 2, seed=0)
+    stats = shared_fits.SharedStatistics(cv, splits, kinds, randoms, [1, 2, 3], 0, "moments")
+    held = len(stats.sums) + len(stats.unit_sums)
+    assert held * 8 * cv.dim**2 <= shared_fits.moments_bytes(cv.dim, len(splits), kinds)
+    assert shared_fits.moments_bytes(1536, 5, 5) < shared_fits.MOMENTS_MAX_BYTES  # 4x the paper's token width
+    assert shared_fits.route_for(1536, 1_152_000, 230_400, 5, 5, 64) == "moments"
+    assert shared_fits.route_for(13_824, 8_000, 1_600, 5, 5, 64) == "gram"
