@@ -60,6 +60,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="start the weights from this checkpoint of the same model (e.g. to go on training on a "
                    "dataset grown with simulate --policy); the optimizer and schedule start afresh")  # fmt: skip
     p.add_argument("--threads", type=int, default=1, help="torch threads (default 1; results depend on it)")
+    p.add_argument("--hold-world", action="store_true",
+                   help="hold --world-pool's tokens in memory instead of recomputing them each step: the same "
+                        "numbers, ~1.6x the steps/s, ~70 KB more memory per frame (7 GB at 400 episodes per task)")
     p.add_argument("--overwrite", action="store_true", help="start afresh even if OUT holds a run")
     p.add_argument("--no-resume", action="store_true", help="refuse to continue a run found in OUT")
     p.add_argument("--stop-after", type=int, default=None, help=argparse.SUPPRESS)
@@ -114,7 +117,8 @@ def run_train(args: argparse.Namespace) -> int:
                        early_frames=args.early_frames, early_weight=args.early_weight,
                        **world_pool_settings(args.world_pool), **init_settings(args.init))  # fmt: skip
     record = train(args.dataset, args.out, tcfg, resume=not args.no_resume, overwrite=args.overwrite,
-                   stop_after=args.stop_after, show_progress=sys.stderr.isatty(), init=args.init)  # fmt: skip
+                   stop_after=args.stop_after, show_progress=sys.stderr.isatty(), init=args.init,
+                   hold_world=args.hold_world)  # fmt: skip
     last = record["log"][-1] if record["log"] else {}
     losses = ", ".join(f"{k} {v:.4f}" for k, v in last.items() if k not in ("step", "lr"))
     state = "complete" if record["complete"] else "stopped (resume with the same command)"

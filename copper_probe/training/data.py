@@ -15,8 +15,9 @@ Conventions (stated, since the release's training code is not public):
   standard deviation floored at 1e-3 (constant channels pass through centred).
 * **Pooled pixel sources are not held**: a pooled patch (``pixel_projection='pool'``)
   costs more to keep (72 KB per frame at pool 2) than to recompute from the uint8
-  views each batch, so :meth:`TrainingData.world_tokens` computes it per batch; other
-  sources are computed once, at load.
+  views each batch, so :meth:`TrainingData.world_tokens` computes it per batch unless
+  ``hold_pooled`` asks to hold it (computed once from the same uint8 views: the same numbers);
+  other sources are computed once, at load.
 """
 
 from __future__ import annotations
@@ -95,6 +96,7 @@ def load_training_data(
     world_encoder: Any | None,
     normalization: dict[str, Any] | None = None,
     show_progress: bool = False,
+    hold_pooled: bool = False,
 ) -> TrainingData:
     """Decode and prepare ``episodes`` of the dataset ``ds`` for the model ``cfg``.
 
@@ -105,6 +107,9 @@ def load_training_data(
         episodes: dataset episode indices.
         world_encoder: the frozen WorldEncoder (None for a variant without world input).
         normalization: statistics to use; None computes them from these episodes.
+        hold_pooled: hold a pooled pixel source's tokens too (computed once after loading, from the uint8 views
+            exactly as each batch would recompute them, so training gives the same numbers either way): ~70 KB of
+            memory per frame at pool 2 for ~1.6x the training steps per second (``bench/bench_train.py``).
     """
     from tqdm import tqdm
 
@@ -167,6 +172,9 @@ def load_training_data(
         normalization = {"action": zscore_entry(action), "proprio": zscore_entry(state)}
     action_n = torch.from_numpy(apply_zscore(action, normalization["action"]))
     chunks = action_n[torch.from_numpy(np.concatenate(chunk_rows))]  # (F, H, A)
+    if recompute_world and hold_pooled:
+        world = _held_tokens(world_encoder, views, total)
+        recompute_world = False
     return TrainingData(
         views=views,
         world=world,
@@ -180,6 +188,24 @@ def load_training_data(
         normalization=normalization,
         world_encoder=world_encoder if recompute_world else None,
     )
+
+
+def _held_tokens(world_encoder: Any, views: list[torch.Tensor], total: int, block: int = 256) -> torch.Tensor:
+    """A per-batch source's tokens of every frame, each block computed as a batch would (``model_views`` of the
+    uint8 views, then the encoder: both per frame, so a token does not depend on the block it is computed in)."""
+    reader = TrainingData(views=views, world=None, state=torch.empty(0), chunks=torch.empty(0),
+                          future_index=torch.empty(0), task=torch.empty(0), episode=torch.empty(0),
+                          frame=torch.empty(0), instructions=(), normalization={}, world_encoder=world_encoder)  # fmt: skip
+    out: torch.Tensor | None = None
+    with torch.inference_mode():
+        for i in range(0, total, block):
+            rows = torch.arange(i, min(i + block, total))
+            w = reader.world_tokens(rows)
+            if out is None:
+                out = torch.empty(total, *w.shape[1:], dtype=w.dtype)
+            out[i : i + w.shape[0]] = w
+    assert out is not None
+    return out
 
 
 def recomputed_per_batch(world_encoder: Any) -> bool:

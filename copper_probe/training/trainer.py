@@ -466,7 +466,7 @@ def _write_checkpoint(out: Path, cfg: Any, policy: Any, normalization: dict[str,
 def train(dataset: str | Path, out: str | Path, tcfg: TrainConfig, *, resume: bool = True, overwrite: bool = False,
           stop_after: int | None = None, show_progress: bool = False,
           on_log: Callable[[dict[str, Any]], None] | None = None,
-          init: str | Path | None = None) -> dict[str, Any]:  # fmt: skip
+          init: str | Path | None = None, hold_world: bool = False) -> dict[str, Any]:  # fmt: skip
     """Train one variant on a LeRobot dataset; returns the ``training.json`` record.
 
     Args:
@@ -478,6 +478,9 @@ def train(dataset: str | Path, out: str | Path, tcfg: TrainConfig, *, resume: bo
         init: a checkpoint of this trainer with the same model to start the weights (online and EMA
             compactor alike) from, instead of the seeded initialisation; ``tcfg.init_sha256`` must be
             its model.safetensors' SHA-256 (:func:`init_settings` gives it). The optimizer starts afresh.
+        hold_world: hold a pooled pixel source's tokens in memory instead of recomputing them each batch (the
+            same numbers, faster steps, ~70 KB more per frame); not a setting of the run, so a run resumes
+            with or without it.
     """
     import shutil
 
@@ -501,7 +504,7 @@ def train(dataset: str | Path, out: str | Path, tcfg: TrainConfig, *, resume: bo
     out.mkdir(parents=True, exist_ok=True)
 
     world = pixel_world_encoder(cfg) if cfg.use_world else None
-    data = load_training_data(ds, cfg, keys, train_eps, world, show_progress=show_progress)
+    data = load_training_data(ds, cfg, keys, train_eps, world, show_progress=show_progress, hold_pooled=hold_world)
     text = word_table_embeddings(data.instructions, cfg.text_max_tokens, cfg.text_dim, tcfg.text_seed)
     all_instructions = sorted({e.task for e in ds.episodes})
     write_word_table(out / TEXT_EMBEDDINGS_FILE, all_instructions, cfg.text_max_tokens, cfg.text_dim, tcfg.text_seed)

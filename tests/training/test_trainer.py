@@ -430,3 +430,29 @@ def test_train_cli_rejects_a_bad_early_weight_in_one_line(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--early-weight must be a finite number >= 1" in err[0]
     assert not (tmp_path / "o").exists()
+
+
+def test_holding_the_pooled_world_tokens_trains_the_same_model(sim_ds, tmp_path):
+    """--hold-world computes the pooled tokens once, from the uint8 views, as every batch would recompute them:
+    the run's files are byte-identical with and without it, and a run resumes across the two."""
+    from copper_probe.data.lerobot import open_dataset
+    from copper_probe.training.data import load_training_data
+    from copper_probe.training.trainer import dataset_cameras, model_config, pixel_world_encoder
+
+    pooled = {"world_pool": 4, "world_dim": 3 * 16 + 32}
+    ds = open_dataset(sim_ds)
+    cfg = model_config(ds, dataset_cameras(ds), TrainConfig(**pooled))
+    world = pixel_world_encoder(cfg)
+    keys = [v.key for v in cfg.views]
+    held = load_training_data(ds, cfg, keys, [0, 1], world, hold_pooled=True)
+    again = load_training_data(ds, cfg, keys, [0, 1], world)
+    assert held.world is not None and held.world_encoder is None and again.world is None
+    rows = torch.arange(held.num_frames)
+    assert torch.equal(held.world_tokens(rows), again.world_tokens(rows))  # exactly, not to a tolerance
+
+    train(sim_ds, tmp_path / "recomputed", _cfg(**pooled))
+    train(sim_ds, tmp_path / "held", _cfg(**pooled), hold_world=True)
+    assert _files(tmp_path / "recomputed") == _files(tmp_path / "held")
+    train(sim_ds, tmp_path / "mixed", _cfg(**pooled), stop_after=3, hold_world=True)
+    train(sim_ds, tmp_path / "mixed", _cfg(**pooled))
+    assert _files(tmp_path / "mixed") == _files(tmp_path / "held")
