@@ -437,7 +437,11 @@ def test_holding_the_pooled_world_tokens_trains_the_same_model(sim_ds, tmp_path)
     the run's files are byte-identical with and without it, and a run resumes across the two."""
     from copper_probe.data.lerobot import open_dataset
     from copper_probe.training.data import load_training_data
-    from copper_probe.training.trainer import dataset_cameras, model_config, pixel_world_encoder
+    from copper_probe.training.trainer import (
+        dataset_cameras,
+        model_config,
+        pixel_world_encoder,
+    )
 
     pooled = {"world_pool": 4, "world_dim": 3 * 16 + 32}
     ds = open_dataset(sim_ds)
