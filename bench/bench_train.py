@@ -52,7 +52,7 @@ def main(argv: list[str] | None = None) -> int:
         ds = tmp / "ds"
         write_simulated_dataset(ds, SimulateConfig(tuple(TASKS), args.episodes_per_task, seed=7, frames=64,
                                                    image_sizes=SIZES), video=False, progress=False)  # fmt: skip
-        weights: dict[str, bytes] = {}
+        first: dict[str, bytes] = {}  # the first call's model.safetensors: every call must write the same
         for i in range(args.repeats):
             for hold in (False, True):
                 out = tmp / f"run{i}_{int(hold)}"
@@ -61,7 +61,7 @@ def main(argv: list[str] | None = None) -> int:
                 way = "held" if hold else "recomputed"
                 results["calls"].append({"way": way, **speed})
                 blob = (out / "model.safetensors").read_bytes()
-                if weights.setdefault(way, blob) != blob or weights.get("recomputed", blob) != blob:
+                if blob != first.setdefault("weights", blob):
                     failures.append(f"call {i} ({way}): weights differ from the first call's")
                 print(f"{way:>10}: {speed['steps_per_second']:.3f} steps/s ({speed['steps']} steps, {speed['frames']} frames)",
                       flush=True)  # fmt: skip

@@ -49,8 +49,8 @@ logger = logging.getLogger(__name__)
 
 # The largest shared sums either route may hold: the moments route's D × D float64 sums (``moments_bytes``), the Gram
 # route's (nN + nT)² inner products. Past both, every subset is fitted on its own. At 3 GiB the moments route takes
-# D up to ~1,900 at 5 splits and 5 kinds (at D = 1,536, 4x the paper's token width, it holds 2.5 GB and takes minutes
-# where fitting each subset alone takes most of an hour).
+# D up to ~1,900 at 5 splits and 5 kinds (at D = 1,536, 4x the paper's token width, it holds 2.5 GB and took 4 minutes
+# where fitting each subset alone would take an estimated 10–25).
 MOMENTS_MAX_BYTES = 3 << 30
 GRAM_MAX_BYTES = 3 << 30
 # The Gram route's block Krylov fits stop at max ||A y − θ y|| <= GRAM_TOLERANCE θ_1 (KRYLOV_TOLERANCE). On the
@@ -64,8 +64,8 @@ GRAM_DENSE_MAX = 2048
 # Rows per block when projecting onto the random bases.
 _ROW_BLOCK = 8192
 # Rows per segment of the moments route: one product per segment in the vectors' precision (float32), segments added
-# in float64. At 4,096 rows the paper-scale benchmark's fits differ from the exact route's by 1e-8 and the products run
-# at full speed (per-episode segments of ~576 rows cost ~30% more in overheads).
+# in float64. At 4,096 rows the paper-scale benchmark's overlaps and energies stay within 5e-8 of the exact
+# route's, and the whole geometry run took ~30% less time than with per-episode segments of ~576 rows.
 _SEGMENT_ROWS = 4096
 # Columns per block of a moment: blocks on and above the diagonal only (``_moment``).
 _MOMENT_BLOCK = 64

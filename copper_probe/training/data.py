@@ -72,7 +72,12 @@ class TrainingData:
     def model_views(self, rows: torch.Tensor) -> list[torch.Tensor]:
         """The views of frames ``rows`` as the model reads them: float32 [B, 3, h, w] in [-1, 1]
         (x·2/255 − 1, exactly what ``to_model_range`` gives)."""
-        return [v[rows].to(torch.float32) * (2.0 / 255.0) - 1.0 for v in self.views]
+        return model_range(self.views, rows)
+
+
+def model_range(views: Sequence[torch.Tensor], rows: torch.Tensor) -> list[torch.Tensor]:
+    """Frames ``rows`` of uint8 views [F, 3, h, w] as float32 in [-1, 1] (x·2/255 − 1)."""
+    return [v[rows].to(torch.float32) * (2.0 / 255.0) - 1.0 for v in views]
 
 
 def chunk_indices(length: int, horizon: int) -> np.ndarray:
@@ -191,16 +196,12 @@ def load_training_data(
 
 
 def _held_tokens(world_encoder: Any, views: list[torch.Tensor], total: int, block: int = 256) -> torch.Tensor:
-    """A per-batch source's tokens of every frame, each block computed as a batch would (``model_views`` of the
+    """A per-batch source's tokens of every frame, each block computed as a batch would (``model_range`` of the
     uint8 views, then the encoder: both per frame, so a token does not depend on the block it is computed in)."""
-    reader = TrainingData(views=views, world=None, state=torch.empty(0), chunks=torch.empty(0),
-                          future_index=torch.empty(0), task=torch.empty(0), episode=torch.empty(0),
-                          frame=torch.empty(0), instructions=(), normalization={}, world_encoder=world_encoder)  # fmt: skip
     out: torch.Tensor | None = None
     with torch.inference_mode():
         for i in range(0, total, block):
-            rows = torch.arange(i, min(i + block, total))
-            w = reader.world_tokens(rows)
+            w = world_encoder([v.unsqueeze(2) for v in model_range(views, torch.arange(i, min(i + block, total)))])
             if out is None:
                 out = torch.empty(total, *w.shape[1:], dtype=w.dtype)
             out[i : i + w.shape[0]] = w
