@@ -96,16 +96,20 @@ def probe_features(table: RepresentationTable, rep: str, perturbed: bool) -> tor
     return torch.cat([flatten_rep(r, table.require_rep(r)) for r in parts], dim=1)
 
 
+def training_sd(x_train: torch.Tensor) -> torch.Tensor:
+    """The per-feature sd that :func:`standardize` divides by: float64, ddof 0, 1 where it is 0."""
+    sd = x_train.to(torch.float64).std(dim=0, correction=0)
+    return torch.where(sd > 0, sd, torch.ones_like(sd))
+
+
 def standardize(x_train: torch.Tensor, *others: torch.Tensor) -> list[torch.Tensor]:
     """(x − mean) / sd with training statistics (sd with ddof 0), in float64.
 
     A feature constant on the training rows has sd 0; it is centred only (its sd set
     to 1), since it carries nothing a linear model could use.
     """
-    x64 = x_train.to(torch.float64)
-    mu = x64.mean(dim=0)
-    sd = x64.std(dim=0, correction=0)
-    sd = torch.where(sd > 0, sd, torch.ones_like(sd))
+    mu = x_train.to(torch.float64).mean(dim=0)
+    sd = training_sd(x_train)
     return [(x.to(torch.float64) - mu) / sd for x in (x_train, *others)]
 
 
@@ -279,15 +283,21 @@ def _logistic_path(
 
 @dataclasses.dataclass
 class _Fold:
-    """One cross-validation fold of the logistic path: eigen coordinates and the running warm start."""
+    """One cross-validation fold of the logistic path: its coordinates and the running warm start."""
 
-    lam: torch.Tensor  # [r] eigenvalues of the standardised training Gram
-    z_fit: torch.Tensor  # [n, r] training coordinates (Zᵀ Z = diag(λ))
+    lam: torch.Tensor  # [r] diag(Zᵀ Z) of the fitting rows (their eigenvalues where Zᵀ Z is diagonal)
+    z_fit: torch.Tensor  # [n, r] fitting coordinates
     z_val: torch.Tensor  # [m, r] validation coordinates
     y_fit: torch.Tensor
     y_val: torch.Tensor
+    penalty: torch.Tensor | None = None  # [r, r] P of the penalty α/2 wᵀ P w; None: the identity
     init: tuple[torch.Tensor, torch.Tensor] | None = None
     prev: tuple[torch.Tensor, torch.Tensor] | None = None  # the solution one strength before ``init``
+    z_fit_t: torch.Tensor | None = dataclasses.field(default=None, repr=False)  # z_fitᵀ, contiguous, made once
+
+    def __post_init__(self) -> None:
+        if self.z_fit_t is None:
+            self.z_fit_t = self.z_fit.T.contiguous()
 
     def start(self) -> tuple[torch.Tensor, torch.Tensor] | None:
         """The next strength's starting point: the path extrapolated linearly in log α from its last two solutions
@@ -301,37 +311,42 @@ class _Fold:
 def logistic_fit_preconditioned(
     z: torch.Tensor, lam: torch.Tensor, y: torch.Tensor, n_classes: int, alpha: float, *, tol: float = 1e-4,
     max_iter: int = 100, init: tuple[torch.Tensor, torch.Tensor] | None = None,
+    penalty: torch.Tensor | None = None, z_t: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, bool, int]:
     """The L2 multinomial logistic fit of :func:`_logistic_fit`, solved in curvature-scaled coordinates.
 
-    In the eigen coordinates (Zᵀ Z = diag(λ)) the objective's Hessian at the start is
-    about diag(λ / C + α) / n per class; with w_i = v_i / h_i, h_i = sqrt((λ_i / C + α) / n),
-    L-BFGS starts on a problem of condition about 1 instead of λ_max / α. The optimum
-    is the same (a change of variables); the fit stops when every component of the
-    gradient in v is at most ``tol`` (a stated distance to the optimum in
-    curvature units) or after ``max_iter`` iterations.
+    Minimises Σ_i CE(z_i W + b, y_i) + α/2 tr(Wᵀ P W), with P the identity unless ``penalty``
+    is given. ``lam`` is diag(Zᵀ Z) (in the eigen coordinates, Zᵀ Z = diag(λ)); the
+    objective's Hessian at the start is about diag(λ / C + α P_ii) / n per class, and with
+    w_i = v_i / h_i, h_i = sqrt((λ_i / C + α P_ii) / n), L-BFGS starts on a problem of
+    condition about 1 instead of λ_max / α. The optimum is the same (a change of variables);
+    the fit stops when every component of the gradient in v is at most ``tol`` (a stated
+    distance to the optimum in curvature units) or after ``max_iter`` iterations. ``z_t``
+    is zᵀ as a contiguous copy, when the caller holds one across fits.
 
     Returns:
         (W [r, C], b [C], converged, iterations) in the original coordinates.
     """
     n, r = z.shape
-    h = torch.sqrt((lam.to(torch.float64) / n_classes + alpha) / n)  # (r,)
-    zp = z / h  # coordinates of v
-    # The gradient's product reads zp's columns: from a contiguous copy of zpᵀ it runs ~4× faster than from the
+    p_diag = 1.0 if penalty is None else torch.diagonal(penalty)
+    h = torch.sqrt((lam.to(torch.float64) / n_classes + alpha * p_diag) / n)[:, None]  # (r, 1)
+    # The gradient's product reads z's columns: from a contiguous copy of zᵀ it runs ~4× faster than from the
     # transposed view (a narrow product, C columns, measured at 2,458 × 1,024).
-    zpt = zp.T.contiguous()
-    pen = alpha / (h * h)  # penalty of each v coordinate: α/2 Σ pen_i v_i² equals α/2 ||w||²
-    v = torch.zeros(r, n_classes, dtype=torch.float64) if init is None else init[0] * h[:, None]
+    zt = z.T.contiguous() if z_t is None else z_t
+    v = torch.zeros(r, n_classes, dtype=torch.float64) if init is None else init[0] * h
     b = torch.zeros(n_classes, dtype=torch.float64) if init is None else init[1].clone()
     onehot = torch.nn.functional.one_hot(y, n_classes).to(torch.float64)
     opt = torch.optim.LBFGS([v, b], lr=1.0, max_iter=max_iter, history_size=20, tolerance_grad=tol,
                             tolerance_change=1e-14, line_search_fn="strong_wolfe")  # fmt: skip
 
     def closure() -> torch.Tensor:
-        logp = torch.log_softmax(zp @ v + b, dim=1)
-        loss = (-(onehot * logp).sum() + 0.5 * (pen[:, None] * v * v).sum()) / n
+        # The scaling acts on the small W (r × C), never on z: no copy of the data per fit.
+        w = v / h
+        pw = w if penalty is None else penalty @ w
+        logp = torch.log_softmax(z @ w + b, dim=1)
+        loss = (-(onehot * logp).sum() + 0.5 * alpha * (w * pw).sum()) / n
         resid = (logp.exp() - onehot) / n
-        v.grad = zpt @ resid + (pen[:, None] / n) * v
+        v.grad = (zt @ resid + (alpha / n) * pw) / h
         b.grad = resid.sum(dim=0)
         return loss
 
@@ -339,7 +354,41 @@ def logistic_fit_preconditioned(
     iters = int(opt.state[opt._params[0]].get("n_iter", 0))
     closure()
     converged = bool(torch.cat([v.grad.flatten(), b.grad]).abs().max() <= tol)
-    return v / h[:, None], b.detach().clone(), converged, iters
+    return v / h, b.detach().clone(), converged, iters
+
+
+def split_folds(
+    z: torch.Tensor, q: torch.Tensor, x_tr: torch.Tensor, y_tr: torch.Tensor,
+    fold_masks: Sequence[tuple[torch.Tensor, torch.Tensor]],
+) -> list[_Fold]:
+    """The logistic path's folds in ONE eigenbasis of the split's standardised training features (D <= n).
+
+    A fold standardises with its own fitting rows (mean μ_k, sd σ_k), the split with all its
+    training rows (μ_s, σ_s). With s = σ_k / σ_s, x̃ = (x − μ_k)/σ_k = xs · diag(1/s) + c for the
+    split's standardised xs and a constant row c, so the fold's model x̃ W + b equals
+    xs W' + b' with W' = diag(1/s) W, b' = b + c W, and ||W||² = ||diag(s) W'||². In the
+    split's eigen coordinates z = xs Q (Q orthogonal, all D columns), centred on the fold's
+    fitting rows (a shift the intercept takes), the fold's problem is therefore exactly the
+    logistic fit on z's fitting rows with penalty P = (diag(s) Q)ᵀ (diag(s) Q),
+    which is the identity where the fold's sd equal the split's. One Gram, one eigendecomposition
+    and one coordinate product serve every fold, instead of one of each per fold.
+
+    Args:
+        z: [n, D] the split's training coordinates xs Q.
+        q: [D, D] the eigenvectors of xsᵀ xs, all of them.
+        x_tr: [n, D] the split's training features (raw).
+        y_tr: [n] their classes.
+        fold_masks: (fitting, validation) boolean masks over x_tr's rows, per fold.
+    """
+    sd = training_sd(x_tr)
+    folds = []
+    for fit, val in fold_masks:
+        sq = q * (training_sd(x_tr[fit]) / sd)[:, None]  # diag(s) Q
+        mean = z[fit].mean(dim=0)  # centred on the fitting rows, as the fold's own features are: the intercept
+        z_fit = z[fit] - mean  # takes the shift, and diag(Zᵀ Z) is the weights' curvature, not the mean's
+        folds.append(_Fold((z_fit * z_fit).sum(dim=0), z_fit, z[val] - mean, y_tr[fit], y_tr[val],
+                           penalty=sq.T @ sq))  # fmt: skip
+    return folds
 
 
 def _cv_path(folds: list[_Fold], n_classes: int, alphas: Sequence[float], tol: float,
@@ -356,7 +405,8 @@ def _cv_path(folds: list[_Fold], n_classes: int, alphas: Sequence[float], tol: f
         total = 0.0
         for f in folds:
             w, b, ok, _ = logistic_fit_preconditioned(f.z_fit, f.lam, f.y_fit, n_classes, alphas[i], tol=tol,
-                                                      max_iter=max_iter, init=f.start())  # fmt: skip
+                                                      max_iter=max_iter, init=f.start(), penalty=f.penalty,
+                                                      z_t=f.z_fit_t)  # fmt: skip
             f.prev, f.init = f.init, (w, b)
             short += not ok
             logp = torch.log_softmax(f.z_val @ w + b, dim=1)
@@ -407,13 +457,22 @@ def nuisance_probe(table: RepresentationTable, rep: str = "z", cfg: ProbeConfig 
             best = int(torch.argmin(loss))
             logp = _logistic_path(x[tr], y[tr], x[te], n_classes, [cfg.alphas[best]], cfg.max_iter)[0]
         else:
-            folds = []
-            for fit, val in _fold_rows(episode, tr, s, cfg.cv_folds):
-                lam, (z_fit, z_val) = eigen_coordinates(*standardize(x[fit], x[val]))
-                folds.append(_Fold(lam, z_fit, z_val, y[fit], y[val]))
+            masks = _fold_rows(episode, tr, s, cfg.cv_folds)
+            xs_tr, xs_te = standardize(x[tr], x[te])
+            if x.shape[1] <= min(int(fit.sum()) for fit, _ in masks):  # primal: the split's eigenbasis serves all
+                lam, q = torch.linalg.eigh(xs_tr.T @ xs_tr)
+                z_tr, z_te = xs_tr @ q, xs_te @ q
+                folds = split_folds(z_tr, q, x[tr], y[tr], [(fit[tr], val[tr]) for fit, val in masks])
+                keep = lam > lam.max().clamp_min(0) * 1e-12  # the final fit drops the null directions
+                lam, z_tr, z_te = lam[keep], z_tr[:, keep], z_te[:, keep]
+            else:  # dual: each fold's L2 solution lies in the span of its own fitting rows
+                folds = []
+                for fit, val in masks:
+                    lam, (z_fit, z_val) = eigen_coordinates(*standardize(x[fit], x[val]))
+                    folds.append(_Fold(lam, z_fit, z_val, y[fit], y[val]))
+                lam, (z_tr, z_te) = eigen_coordinates(xs_tr, xs_te)
             loss, path = _cv_path(folds, n_classes, cfg.alphas, cfg.tol, cfg.max_iter)
             best = int(torch.argmin(loss))
-            lam, (z_tr, z_te) = eigen_coordinates(*standardize(x[tr], x[te]))
             w, b, ok, _ = logistic_fit_preconditioned(z_tr, lam, y[tr], n_classes, cfg.alphas[best], tol=cfg.tol,
                                                       max_iter=cfg.max_iter)  # fmt: skip
             path["fits_short_of_tol"] += not ok

@@ -222,3 +222,68 @@ def test_probe_solver_settings_are_checked():
         ProbeConfig(solver="newton")
     with pytest.raises(UserInputError, match="probe tolerance must be > 0, got 0"):
         ProbeConfig(tol=0)
+
+
+def test_one_split_eigenbasis_poses_each_folds_own_problem():
+    """split_folds: a fold's fit in the split's eigen coordinates (centred on its fitting rows), with penalty
+    (diag(s) Q)ᵀ (diag(s) Q), is the fit on the fold's own standardised features x̃: with W = diag(s) Q w the
+    logits are the same, ||W||² = wᵀ P w, and W meets the fold's own optimality condition x̃ᵀ(P − Y) + α W = 0."""
+    from copper_probe.metrics.probes import (
+        logistic_fit_preconditioned,
+        split_folds,
+        standardize,
+        training_sd,
+    )
+
+    g = torch.Generator().manual_seed(3)
+    n, d, c = 240, 12, 3
+    x = torch.randn(n, d, generator=g, dtype=torch.float64) * torch.logspace(0, 1.5, d, dtype=torch.float64) + 5.0
+    x[:, 0] = 2.0  # constant everywhere: sd set to 1 in split and fold alike
+    x[:120, 1] = -1.0  # constant on the first fold's fitting rows only: its sd there is set to 1, the split's is not
+    y = torch.argmax(x[:, 2:5] + torch.randn(n, c, generator=g, dtype=torch.float64), dim=1)
+    fit = torch.arange(n) < 120
+    masks = [(fit, ~fit), (~fit, fit)]
+    (xs,) = standardize(x)
+    _, q = torch.linalg.eigh(xs.T @ xs)
+    folds = split_folds(xs @ q, q, x, y, masks)
+    for f, (fm, vm) in zip(folds, masks):
+        xt_fit, xt_val = standardize(x[fm], x[vm])
+        s = training_sd(x[fm]) / training_sd(x)
+        torch.testing.assert_close(f.penalty, (s[:, None] * q).T @ (s[:, None] * q), rtol=0, atol=0)
+        for alpha in (0.1, 10.0):
+            w, b, ok, _ = logistic_fit_preconditioned(f.z_fit, f.lam, f.y_fit, c, alpha, tol=1e-7, max_iter=5000,
+                                                      penalty=f.penalty, z_t=f.z_fit_t)  # fmt: skip
+            assert ok
+            big_w = s[:, None] * (q @ w)  # the fold's own weights
+            torch.testing.assert_close(xt_fit @ big_w, f.z_fit @ w, rtol=0, atol=1e-9)
+            torch.testing.assert_close(xt_val @ big_w, f.z_val @ w, rtol=0, atol=1e-9)
+            assert abs(float((w * (f.penalty @ w)).sum() - (big_w * big_w).sum())) < 1e-9 * float((big_w**2).sum())
+            resid = torch.softmax(xt_fit @ big_w + b, dim=1) - torch.nn.functional.one_hot(f.y_fit, c)
+            assert float((xt_fit.T @ resid + alpha * big_w).abs().max()) < 1e-6 * n
+            assert float(resid.sum(dim=0).abs().max()) < 1e-6 * n
+
+
+def test_nuisance_probe_with_one_split_eigenbasis_chooses_as_with_each_folds_own():
+    """The shared route against per-fold eigen coordinates (the dual route's way), fitted to a tight tolerance:
+    the same strengths and balanced accuracies, and the shared route is the one nuisance_probe takes (D <= n)."""
+    import copper_probe.metrics.probes as probes
+
+    def per_fold(z, q, x_tr, y_tr, masks):
+        out = []
+        for fit, val in masks:
+            lam, (z_fit, z_val) = probes.eigen_coordinates(*probes.standardize(x_tr[fit], x_tr[val]))
+            out.append(probes._Fold(lam, z_fit, z_val, y_tr[fit], y_tr[val]))
+        return out
+
+    table = _nuisance_table(False, n_eps=10)
+    cfg = ProbeConfig(n_splits=2, alphas=(1e-2, 1e-1, 1.0, 10.0, 1e2), tol=1e-7, max_iter=5000)
+    shared = nuisance_probe(table, "z", cfg)
+    real = probes.split_folds
+    try:
+        probes.split_folds = per_fold
+        reference = nuisance_probe(table, "z", cfg)
+    finally:
+        probes.split_folds = real
+    assert [(d["alpha"], d["balanced_accuracy"]) for d in shared["splits"]] == \
+        [(d["alpha"], d["balanced_accuracy"]) for d in reference["splits"]]
+    assert all(d["fits_short_of_tol"] == 0 for d in shared["splits"])
