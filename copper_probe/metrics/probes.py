@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 from collections.abc import Sequence
 from typing import Any
 
@@ -282,22 +283,213 @@ def _logistic_path(
 
 
 @dataclasses.dataclass
-class _Fold:
-    """One cross-validation fold of the logistic path: its coordinates and the running warm start."""
+class _Problem:
+    """One L2 multinomial logistic fit on (some of) the rows of shared coordinates z [n, r].
 
-    lam: torch.Tensor  # [r] diag(Zᵀ Z) of the fitting rows (their eigenvalues where Zᵀ Z is diagonal)
-    z_fit: torch.Tensor  # [n, r] fitting coordinates
-    z_val: torch.Tensor  # [m, r] validation coordinates
-    y_fit: torch.Tensor
+    The model of row i is (z_i − mean) W + b; the objective
+    [Σ_i m_i CE((z_i − mean) W + b, y_i) + α/2 tr(Wᵀ P W)] / Σ_i m_i, with m the 0/1 ``rows``
+    mask (all rows where None), ``mean`` zero where None and P the identity where ``penalty`` is None.
+    """
+
+    lam: torch.Tensor  # [r] diag of the centred fitting rows' Gram: the weights' curvature scale
+    rows: torch.Tensor | None = None  # [n] bool: the fitting rows
+    mean: torch.Tensor | None = None  # [r]
+    penalty: torch.Tensor | None = None  # [r, r]
+    init: tuple[torch.Tensor, torch.Tensor] | None = None
+
+
+class _LBFGS:
+    """L-BFGS state of one problem in curvature-scaled coordinates x = (v, b), v = W h (flattened).
+
+    Steps are accepted on the Armijo condition, backtracking by safeguarded quadratic interpolation; the
+    objective is convex, so every accepted pair has sᵀy >= 0 and pairs with sᵀy below 1e-10 sᵀs are skipped.
+    """
+
+    HISTORY = 20
+    C1 = 1e-4
+
+    def __init__(self, x: torch.Tensor, tol: float, max_iter: int) -> None:
+        self.x, self.tol, self.max_iter = x, tol, max_iter
+        self.s: list[torch.Tensor] = []
+        self.y: list[torch.Tensor] = []
+        self.rho: list[float] = []
+        self.iters, self.evals, self.done, self.converged = 0, 0, False, False
+        self.f = self.g = self.d = None
+        self.t, self.gtd = 1.0, 0.0
+
+    def trial(self) -> torch.Tensor:
+        return self.x if self.f is None else self.x + self.t * self.d
+
+    def _direction(self) -> None:
+        q = -self.g
+        alphas = []
+        for s, y, rho in zip(reversed(self.s), reversed(self.y), reversed(self.rho), strict=True):
+            a = rho * float(s @ q)
+            alphas.append(a)
+            q = q - a * y
+        if self.s:
+            q = q * (float(self.s[-1] @ self.y[-1]) / float(self.y[-1] @ self.y[-1]))
+        for s, y, rho, a in zip(self.s, self.y, self.rho, reversed(alphas), strict=True):
+            q = q + (a - rho * float(y @ q)) * s
+        self.d, self.gtd, self.t = q, float(self.g @ q), 1.0
+        if not self.gtd < 0:  # not a descent direction (rounding): restart from the gradient
+            self.s, self.y, self.rho = [], [], []
+            self.d, self.gtd = -self.g, -float(self.g @ self.g)
+
+    def _stop_if_stationary(self) -> bool:
+        if float(self.g.abs().max()) <= self.tol:
+            self.done = self.converged = True
+        elif self.iters >= self.max_iter or self.evals >= self.max_iter * 5 // 4 + 1:
+            self.done = True
+        return self.done
+
+    def update(self, f: float, g: torch.Tensor) -> None:
+        """Take the objective and gradient at :meth:`trial`'s point."""
+        self.evals += 1
+        if self.f is None:  # the starting point
+            self.f, self.g = f, g
+            if not self._stop_if_stationary():
+                self.d, self.gtd, self.t = -g, -float(g @ g), 1.0
+            return
+        if math.isfinite(f) and f <= self.f + self.C1 * self.t * self.gtd:  # accepted
+            s, yv = self.t * self.d, g - self.g
+            sy = float(s @ yv)
+            if sy > 1e-10 * float(s @ s):
+                if len(self.s) == self.HISTORY:
+                    del self.s[0], self.y[0], self.rho[0]
+                self.s.append(s), self.y.append(yv), self.rho.append(1.0 / sy)
+            change = abs(self.f - f)
+            self.x, self.f, self.g = self.x + s, f, g
+            self.iters += 1
+            if self._stop_if_stationary():
+                return
+            if change <= 1e-14 * max(1.0, abs(f)) and float(s.abs().max()) <= 1e-14:
+                self.done = True  # no progress left at this precision
+                return
+            self._direction()
+            return
+        # Backtrack: the minimiser of the quadratic through f(0), f'(0) and f(t), kept in [0.1 t, 0.5 t].
+        denom = 2.0 * (f - self.f - self.t * self.gtd) if math.isfinite(f) else math.inf
+        t_q = -self.gtd * self.t * self.t / denom if denom > 0 else 0.5 * self.t
+        self.t = min(max(t_q, 0.1 * self.t), 0.5 * self.t)
+        if self.t * float(self.d.abs().max()) <= 1e-16 or self.evals >= self.max_iter * 5 // 4 + 1:
+            self.done = True
+
+
+def _logistic_fits(
+    z: torch.Tensor, z_t: torch.Tensor, y: torch.Tensor, n_classes: int, alpha: float,
+    problems: Sequence[_Problem], *, tol: float, max_iter: int,
+) -> list[tuple[torch.Tensor, torch.Tensor, bool, int]]:
+    """Fit several L2 logistic problems that share the coordinates z [n, r] (``z_t`` = zᵀ, contiguous) at once.
+
+    Each problem is solved as :func:`logistic_fit_preconditioned` describes (curvature-scaled coordinates,
+    stop when every gradient component is at most ``tol`` or after ``max_iter`` iterations), by its own
+    L-BFGS; their objective evaluations are batched, so that one pass over z (one product with the
+    problems' weights side by side, one with their residuals) serves them all. A problem drops out of the
+    batch as it stops. Returns (W [r, C], b [C], converged, iterations) per problem, in the original coordinates.
+    """
+    n, r = z.shape
+    c = n_classes
+    onehot = torch.nn.functional.one_hot(y, c).to(torch.float64)  # (n, C)
+    hs, masks, counts, means, solvers = [], [], [], [], []
+    for p in problems:
+        p_diag = 1.0 if p.penalty is None else torch.diagonal(p.penalty)
+        rows = float(n) if p.rows is None else float(p.rows.sum())
+        h = torch.sqrt((p.lam.to(torch.float64) / c + alpha * p_diag) / rows)[:, None]  # (r, 1)
+        hs.append(h)
+        masks.append(None if p.rows is None else p.rows.to(torch.float64))
+        counts.append(rows)
+        means.append(p.mean)
+        v0 = torch.zeros(r, c, dtype=torch.float64) if p.init is None else p.init[0] * h
+        b0 = torch.zeros(c, dtype=torch.float64) if p.init is None else p.init[1]
+        solvers.append(_LBFGS(torch.cat([v0.flatten(), b0.flatten()]), tol, max_iter))
+
+    def evaluate(active: list[int]) -> None:
+        k = len(active)
+        xs = [solvers[j].trial() for j in active]
+        ws = [x[: r * c].view(r, c) / hs[j] for x, j in zip(xs, active, strict=True)]
+        bs = [x[r * c:] for x in xs]
+        # Intercepts of the uncentred rows: (z − μ) W + b = z W + (b − μ W).
+        b_eff = torch.stack([b if means[j] is None else b - means[j] @ w
+                             for b, w, j in zip(bs, ws, active, strict=True)])  # (k, C)  # fmt: skip
+        logits = (z @ torch.cat(ws, dim=1)).view(n, k, c) + b_eff
+        logp = torch.log_softmax(logits, dim=2)
+        resid = logp.exp() - onehot[:, None, :]
+        ce = -(logp * onehot[:, None, :]).sum(dim=2)  # (n, k)
+        for i, j in enumerate(active):
+            if masks[j] is not None:
+                resid[:, i] *= masks[j][:, None]
+                ce[:, i] *= masks[j]
+        scale = torch.tensor([1.0 / counts[j] for j in active], dtype=torch.float64)
+        resid *= scale[None, :, None]
+        grads = (z_t @ resid.view(n, k * c)).view(r, k, c)
+        rsum = resid.sum(dim=0)  # (k, C)
+        for i, j in enumerate(active):
+            w, p = ws[i], problems[j]
+            pw = w if p.penalty is None else p.penalty @ w
+            gw = grads[:, i]
+            if means[j] is not None:
+                gw = gw - means[j][:, None] * rsum[i][None, :]
+            gw = gw + (alpha / counts[j]) * pw
+            f = (float(ce[:, i].sum()) + 0.5 * alpha * float((w * pw).sum())) / counts[j]
+            solvers[j].update(f, torch.cat([(gw / hs[j]).flatten(), rsum[i]]))
+
+    active = list(range(len(problems)))
+    while active:
+        evaluate(active)
+        active = [j for j in active if not solvers[j].done]
+    return [(s.x[: r * c].view(r, c) / h, s.x[r * c:].clone(), s.converged, s.iters)
+            for s, h in zip(solvers, hs, strict=True)]  # fmt: skip
+
+
+@dataclasses.dataclass(frozen=True)
+class _Shared:
+    """Coordinates that several folds fit subsets of: z [n, r], zᵀ (contiguous, made once) and the classes."""
+
+    z: torch.Tensor
+    z_t: torch.Tensor
+    y: torch.Tensor
+
+
+@dataclasses.dataclass
+class _Fold:
+    """One cross-validation fold of the logistic path: its coordinates and the running warm start.
+
+    Either its own fitting coordinates (``z_fit``, ``y_fit``), or ``shared`` ones with the fitting
+    ``rows`` and their coordinate ``mean`` (the fold's model is then (z − mean) W + b on those rows).
+    """
+
+    lam: torch.Tensor  # [r] diag(Zᵀ Z) of the centred fitting rows (their eigenvalues where Zᵀ Z is diagonal)
+    z_fit: torch.Tensor | None  # [n, r] fitting coordinates (None: taken from ``shared``)
+    z_val: torch.Tensor  # [m, r] validation coordinates, centred as the fitting ones
+    y_fit: torch.Tensor | None
     y_val: torch.Tensor
     penalty: torch.Tensor | None = None  # [r, r] P of the penalty α/2 wᵀ P w; None: the identity
     init: tuple[torch.Tensor, torch.Tensor] | None = None
     prev: tuple[torch.Tensor, torch.Tensor] | None = None  # the solution one strength before ``init``
     z_fit_t: torch.Tensor | None = dataclasses.field(default=None, repr=False)  # z_fitᵀ, contiguous, made once
+    shared: _Shared | None = dataclasses.field(default=None, repr=False)
+    rows: torch.Tensor | None = None  # [n] bool over ``shared``'s rows
+    mean: torch.Tensor | None = None  # [r]
 
     def __post_init__(self) -> None:
-        if self.z_fit_t is None:
-            self.z_fit_t = self.z_fit.T.contiguous()
+        if self.shared is None:
+            if self.z_fit is None or self.y_fit is None:
+                raise ValueError("a fold needs its fitting coordinates or shared ones")
+            if self.z_fit_t is None:
+                self.z_fit_t = self.z_fit.T.contiguous()
+            self.shared = _Shared(self.z_fit, self.z_fit_t, self.y_fit)
+        elif self.rows is None or self.mean is None:
+            raise ValueError("a fold on shared coordinates needs its fitting rows and their mean")
+
+    def fitting(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """(centred fitting coordinates, their classes), made on demand where they are shared."""
+        if self.rows is None:
+            return self.shared.z, self.shared.y
+        return self.shared.z[self.rows] - self.mean, self.shared.y[self.rows]
+
+    def problem(self) -> _Problem:
+        return _Problem(self.lam, self.rows, self.mean, self.penalty, self.start())
 
     def start(self) -> tuple[torch.Tensor, torch.Tensor] | None:
         """The next strength's starting point: the path extrapolated linearly in log α from its last two solutions
@@ -321,45 +513,20 @@ def logistic_fit_preconditioned(
     w_i = v_i / h_i, h_i = sqrt((λ_i / C + α P_ii) / n), L-BFGS starts on a problem of
     condition about 1 instead of λ_max / α. The optimum is the same (a change of variables);
     the fit stops when every component of the gradient in v is at most ``tol`` (a stated
-    distance to the optimum in curvature units) or after ``max_iter`` iterations. ``z_t``
+    distance to the optimum in curvature units) or after ``max_iter`` iterations, by :class:`_LBFGS`. ``z_t``
     is zᵀ as a contiguous copy, when the caller holds one across fits.
 
     Returns:
         (W [r, C], b [C], converged, iterations) in the original coordinates.
     """
-    n, r = z.shape
-    p_diag = 1.0 if penalty is None else torch.diagonal(penalty)
-    h = torch.sqrt((lam.to(torch.float64) / n_classes + alpha * p_diag) / n)[:, None]  # (r, 1)
-    # The gradient's product reads z's columns: from a contiguous copy of zᵀ it runs ~4× faster than from the
-    # transposed view (a narrow product, C columns, measured at 2,458 × 1,024).
     zt = z.T.contiguous() if z_t is None else z_t
-    v = torch.zeros(r, n_classes, dtype=torch.float64) if init is None else init[0] * h
-    b = torch.zeros(n_classes, dtype=torch.float64) if init is None else init[1].clone()
-    onehot = torch.nn.functional.one_hot(y, n_classes).to(torch.float64)
-    opt = torch.optim.LBFGS([v, b], lr=1.0, max_iter=max_iter, history_size=20, tolerance_grad=tol,
-                            tolerance_change=1e-14, line_search_fn="strong_wolfe")  # fmt: skip
-
-    def closure() -> torch.Tensor:
-        # The scaling acts on the small W (r × C), never on z: no copy of the data per fit.
-        w = v / h
-        pw = w if penalty is None else penalty @ w
-        logp = torch.log_softmax(z @ w + b, dim=1)
-        loss = (-(onehot * logp).sum() + 0.5 * alpha * (w * pw).sum()) / n
-        resid = (logp.exp() - onehot) / n
-        v.grad = (zt @ resid + (alpha / n) * pw) / h
-        b.grad = resid.sum(dim=0)
-        return loss
-
-    opt.step(closure)
-    iters = int(opt.state[opt._params[0]].get("n_iter", 0))
-    closure()
-    converged = bool(torch.cat([v.grad.flatten(), b.grad]).abs().max() <= tol)
-    return v / h, b.detach().clone(), converged, iters
+    return _logistic_fits(z, zt, y, n_classes, alpha, [_Problem(lam, penalty=penalty, init=init)], tol=tol,
+                          max_iter=max_iter)[0]  # fmt: skip
 
 
 def split_folds(
     z: torch.Tensor, q: torch.Tensor, x_tr: torch.Tensor, y_tr: torch.Tensor,
-    fold_masks: Sequence[tuple[torch.Tensor, torch.Tensor]],
+    fold_masks: Sequence[tuple[torch.Tensor, torch.Tensor]], z_t: torch.Tensor | None = None,
 ) -> list[_Fold]:
     """The logistic path's folds in ONE eigenbasis of the split's standardised training features (D <= n).
 
@@ -371,7 +538,8 @@ def split_folds(
     fitting rows (a shift the intercept takes), the fold's problem is therefore exactly the
     logistic fit on z's fitting rows with penalty P = (diag(s) Q)ᵀ (diag(s) Q),
     which is the identity where the fold's sd equal the split's. One Gram, one eigendecomposition
-    and one coordinate product serve every fold, instead of one of each per fold.
+    and one coordinate product serve every fold, instead of one of each per fold, and the folds
+    keep no copies of their rows: their fits read the split's z together (:func:`_logistic_fits`).
 
     Args:
         z: [n, D] the split's training coordinates xs Q.
@@ -379,15 +547,18 @@ def split_folds(
         x_tr: [n, D] the split's training features (raw).
         y_tr: [n] their classes.
         fold_masks: (fitting, validation) boolean masks over x_tr's rows, per fold.
+        z_t: zᵀ, contiguous, where the caller holds it (else made here).
     """
     sd = training_sd(x_tr)
+    shared = _Shared(z, z.T.contiguous() if z_t is None else z_t, y_tr)
     folds = []
     for fit, val in fold_masks:
         sq = q * (training_sd(x_tr[fit]) / sd)[:, None]  # diag(s) Q
         mean = z[fit].mean(dim=0)  # centred on the fitting rows, as the fold's own features are: the intercept
-        z_fit = z[fit] - mean  # takes the shift, and diag(Zᵀ Z) is the weights' curvature, not the mean's
-        folds.append(_Fold((z_fit * z_fit).sum(dim=0), z_fit, z[val] - mean, y_tr[fit], y_tr[val],
-                           penalty=sq.T @ sq))  # fmt: skip
+        # takes the shift, and diag(Zᵀ Z) of the centred rows is the weights' curvature, not the mean's.
+        lam = (z[fit] * z[fit]).sum(dim=0) - fit.sum() * mean * mean
+        folds.append(_Fold(lam, None, z[val] - mean, None, y_tr[val], penalty=sq.T @ sq, shared=shared,
+                           rows=fit, mean=mean))  # fmt: skip
     return folds
 
 
@@ -403,10 +574,17 @@ def _cv_path(folds: list[_Fold], n_classes: int, alphas: Sequence[float], tol: f
     best, since, fitted, short = float("inf"), 0, [], 0
     for i in sorted(range(len(alphas)), key=lambda i: -alphas[i]):
         total = 0.0
+        groups: dict[int, list[_Fold]] = {}
+        for f in folds:  # folds on the same coordinates are fitted together, one pass over them per evaluation
+            groups.setdefault(id(f.shared), []).append(f)
+        solved = {}
+        for group in groups.values():
+            sh = group[0].shared
+            fits = _logistic_fits(sh.z, sh.z_t, sh.y, n_classes, alphas[i], [f.problem() for f in group], tol=tol,
+                                  max_iter=max_iter)  # fmt: skip
+            solved.update({id(f): fit for f, fit in zip(group, fits, strict=True)})
         for f in folds:
-            w, b, ok, _ = logistic_fit_preconditioned(f.z_fit, f.lam, f.y_fit, n_classes, alphas[i], tol=tol,
-                                                      max_iter=max_iter, init=f.start(), penalty=f.penalty,
-                                                      z_t=f.z_fit_t)  # fmt: skip
+            w, b, ok, _ = solved[id(f)]
             f.prev, f.init = f.init, (w, b)
             short += not ok
             logp = torch.log_softmax(f.z_val @ w + b, dim=1)
@@ -462,19 +640,23 @@ def nuisance_probe(table: RepresentationTable, rep: str = "z", cfg: ProbeConfig 
             if x.shape[1] <= min(int(fit.sum()) for fit, _ in masks):  # primal: the split's eigenbasis serves all
                 lam, q = torch.linalg.eigh(xs_tr.T @ xs_tr)
                 z_tr, z_te = xs_tr @ q, xs_te @ q
-                folds = split_folds(z_tr, q, x[tr], y[tr], [(fit[tr], val[tr]) for fit, val in masks])
+                final_t = z_tr.T.contiguous()
+                folds = split_folds(z_tr, q, x[tr], y[tr], [(fit[tr], val[tr]) for fit, val in masks], z_t=final_t)
                 keep = lam > lam.max().clamp_min(0) * 1e-12  # the final fit drops the null directions
-                lam, z_tr, z_te = lam[keep], z_tr[:, keep], z_te[:, keep]
+                if not bool(keep.all()):
+                    lam, z_tr, z_te = lam[keep], z_tr[:, keep], z_te[:, keep]
+                    final_t = None
             else:  # dual: each fold's L2 solution lies in the span of its own fitting rows
                 folds = []
                 for fit, val in masks:
                     lam, (z_fit, z_val) = eigen_coordinates(*standardize(x[fit], x[val]))
                     folds.append(_Fold(lam, z_fit, z_val, y[fit], y[val]))
                 lam, (z_tr, z_te) = eigen_coordinates(xs_tr, xs_te)
+                final_t = None
             loss, path = _cv_path(folds, n_classes, cfg.alphas, cfg.tol, cfg.max_iter)
             best = int(torch.argmin(loss))
             w, b, ok, _ = logistic_fit_preconditioned(z_tr, lam, y[tr], n_classes, cfg.alphas[best], tol=cfg.tol,
-                                                      max_iter=cfg.max_iter)  # fmt: skip
+                                                      max_iter=cfg.max_iter, z_t=final_t)  # fmt: skip
             path["fits_short_of_tol"] += not ok
             logp = torch.log_softmax(z_te @ w + b, dim=1)
         acc = balanced_accuracy(y[te], logp.argmax(dim=1))

@@ -248,17 +248,18 @@ def test_one_split_eigenbasis_poses_each_folds_own_problem():
     folds = split_folds(xs @ q, q, x, y, masks)
     for f, (fm, vm) in zip(folds, masks):
         xt_fit, xt_val = standardize(x[fm], x[vm])
+        z_fit, y_fit = f.fitting()
         s = training_sd(x[fm]) / training_sd(x)
         torch.testing.assert_close(f.penalty, (s[:, None] * q).T @ (s[:, None] * q), rtol=0, atol=0)
         for alpha in (0.1, 10.0):
-            w, b, ok, _ = logistic_fit_preconditioned(f.z_fit, f.lam, f.y_fit, c, alpha, tol=1e-7, max_iter=5000,
-                                                      penalty=f.penalty, z_t=f.z_fit_t)  # fmt: skip
+            w, b, ok, _ = logistic_fit_preconditioned(z_fit, f.lam, y_fit, c, alpha, tol=1e-7, max_iter=5000,
+                                                      penalty=f.penalty)  # fmt: skip
             assert ok
             big_w = s[:, None] * (q @ w)  # the fold's own weights
-            torch.testing.assert_close(xt_fit @ big_w, f.z_fit @ w, rtol=0, atol=1e-9)
+            torch.testing.assert_close(xt_fit @ big_w, z_fit @ w, rtol=0, atol=1e-9)
             torch.testing.assert_close(xt_val @ big_w, f.z_val @ w, rtol=0, atol=1e-9)
             assert abs(float((w * (f.penalty @ w)).sum() - (big_w * big_w).sum())) < 1e-9 * float((big_w**2).sum())
-            resid = torch.softmax(xt_fit @ big_w + b, dim=1) - torch.nn.functional.one_hot(f.y_fit, c)
+            resid = torch.softmax(xt_fit @ big_w + b, dim=1) - torch.nn.functional.one_hot(y_fit, c)
             assert float((xt_fit.T @ resid + alpha * big_w).abs().max()) < 1e-6 * n
             assert float(resid.sum(dim=0).abs().max()) < 1e-6 * n
 
@@ -268,7 +269,7 @@ def test_nuisance_probe_with_one_split_eigenbasis_chooses_as_with_each_folds_own
     the same strengths and balanced accuracies, and the shared route is the one nuisance_probe takes (D <= n)."""
     import copper_probe.metrics.probes as probes
 
-    def per_fold(z, q, x_tr, y_tr, masks):
+    def per_fold(z, q, x_tr, y_tr, masks, z_t=None):
         out = []
         for fit, val in masks:
             lam, (z_fit, z_val) = probes.eigen_coordinates(*probes.standardize(x_tr[fit], x_tr[val]))
@@ -287,3 +288,55 @@ def test_nuisance_probe_with_one_split_eigenbasis_chooses_as_with_each_folds_own
     assert [(d["alpha"], d["balanced_accuracy"]) for d in shared["splits"]] == \
         [(d["alpha"], d["balanced_accuracy"]) for d in reference["splits"]]
     assert all(d["fits_short_of_tol"] == 0 for d in shared["splits"])
+
+
+def test_fits_batched_on_shared_coordinates_equal_each_fit_alone():
+    """_logistic_fits: problems on subsets of one z (rows, their mean, a penalty), fitted together, reach the
+    same optima as each fitted alone on its own centred rows; each stops on its own (different iterations)."""
+    from copper_probe.metrics.probes import (
+        _logistic_fits,
+        _Problem,
+        logistic_fit_preconditioned,
+    )
+
+    g = torch.Generator().manual_seed(5)
+    n, r, c = 300, 10, 4
+    z = torch.randn(n, r, generator=g, dtype=torch.float64) * torch.logspace(0, 1, r, dtype=torch.float64) + 0.3
+    y = torch.argmax(z[:, :c] + torch.randn(n, c, generator=g, dtype=torch.float64), dim=1)
+    a = torch.randn(r, r, generator=g, dtype=torch.float64)
+    problems = []
+    for k in range(3):
+        rows = torch.arange(n) % 3 != k
+        mean = z[rows].mean(dim=0)
+        zc = z[rows] - mean
+        pen = None if k == 0 else torch.eye(r, dtype=torch.float64) + 0.1 * k * a.T @ a
+        problems.append(_Problem((zc * zc).sum(dim=0), rows, mean, pen))
+    problems.append(_Problem((z * z).sum(dim=0)))  # all rows, uncentred
+    alpha = 3.0
+    together = _logistic_fits(z, z.T.contiguous(), y, c, alpha, problems, tol=1e-9, max_iter=5000)
+    iterations = set()
+    for p, (w, b, ok, it) in zip(problems, together, strict=True):
+        zc = z if p.rows is None else z[p.rows] - p.mean
+        yc = y if p.rows is None else y[p.rows]
+        w0, b0, ok0, it0 = logistic_fit_preconditioned(zc, p.lam, yc, c, alpha, tol=1e-9, max_iter=5000,
+                                                        penalty=p.penalty)  # fmt: skip
+        assert ok and ok0  # (their iterations differ by rounding: uncentred rows, masked, against centred copies)
+        torch.testing.assert_close(w, w0, rtol=0, atol=1e-6)
+        torch.testing.assert_close(b, b0, rtol=0, atol=1e-6)
+        # and at the optimum of its own objective: zcᵀ(P − Y) + α P_pen W = 0, Σ(P − Y) = 0
+        resid = torch.softmax(zc @ w + b, dim=1) - torch.nn.functional.one_hot(yc, c)
+        pw = w if p.penalty is None else p.penalty @ w
+        assert float((zc.T @ resid + alpha * pw).abs().max()) < 1e-6 * zc.shape[0]
+        assert float(resid.sum(dim=0).abs().max()) < 1e-6 * zc.shape[0]
+        iterations.add(it)
+    assert len(iterations) > 1
+
+
+def test_fits_report_a_fit_stopped_by_its_iteration_cap():
+    from copper_probe.metrics.probes import logistic_fit_preconditioned
+
+    z, lam, y = _logistic_problem()
+    w, b, ok, iters = logistic_fit_preconditioned(z, lam, y, 4, 1e-3, tol=1e-12, max_iter=3)
+    assert not ok and iters == 3
+    w, b, ok, iters = logistic_fit_preconditioned(z, lam, y, 4, 1e-3, tol=1e-6, max_iter=5000)
+    assert ok and 3 < iters < 5000
