@@ -282,27 +282,48 @@ def _logistic_path(
     return [out[i] for i in range(len(alphas))]
 
 
+@dataclasses.dataclass(frozen=True)
+class _Factored:
+    """A penalty matrix P = Qᵀ diag(s²) Q held as its factors; problems with one Q share its products."""
+
+    q: torch.Tensor  # [D, r]
+    q_t: torch.Tensor  # [r, D] Qᵀ, contiguous
+    s2: torch.Tensor  # [D]
+
+    def matrix(self) -> torch.Tensor:
+        return self.q.T @ (self.s2[:, None] * self.q)
+
+    def diagonal(self) -> torch.Tensor:
+        return (self.q * self.q).T @ self.s2
+
+
 @dataclasses.dataclass
 class _Problem:
     """One L2 multinomial logistic fit on (some of) the rows of shared coordinates z [n, r].
 
     The model of row i is (z_i − mean) W + b; the objective
     [Σ_i m_i CE((z_i − mean) W + b, y_i) + α/2 tr(Wᵀ P W)] / Σ_i m_i, with m the 0/1 ``rows``
-    mask (all rows where None), ``mean`` zero where None and P the identity where ``penalty`` is None.
+    mask (all rows where None), ``mean`` zero where None and P the identity where ``penalty`` is None
+    (a matrix, or its factors).
     """
 
     lam: torch.Tensor  # [r] diag of the centred fitting rows' Gram: the weights' curvature scale
     rows: torch.Tensor | None = None  # [n] bool: the fitting rows
     mean: torch.Tensor | None = None  # [r]
-    penalty: torch.Tensor | None = None  # [r, r]
+    penalty: torch.Tensor | _Factored | None = None  # [r, r]
     init: tuple[torch.Tensor, torch.Tensor] | None = None
 
 
 class _LBFGS:
     """L-BFGS state of one problem in curvature-scaled coordinates x = (v, b), v = W h (flattened).
 
-    Steps are accepted on the Armijo condition, backtracking by safeguarded quadratic interpolation; the
-    objective is convex, so every accepted pair has sᵀy >= 0 and pairs with sᵀy below 1e-10 sᵀs are skipped.
+    The direction is the two-loop recursion's, computed in the compact form of the inverse
+    Hessian (Byrd, Nocedal and Schnabel 1994): with the m stored pairs as rows of S and Y,
+    R = triu(S Yᵀ), D = diag(S Yᵀ) and γ = sᵀy / yᵀy of the newest pair,
+    H g = γ g + uᵀS − γ pᵀY, p = R⁻¹ S g, u = R⁻ᵀ (D p + γ Y Yᵀ p − γ Y g),
+    a few dense products instead of 4m vector operations. Steps are accepted on the Armijo
+    condition, backtracking by safeguarded quadratic interpolation; the objective is convex, so
+    every accepted pair has sᵀy >= 0, and pairs with sᵀy at most 1e-10 sᵀs are skipped.
     """
 
     HISTORY = 20
@@ -312,7 +333,6 @@ class _LBFGS:
         self.x, self.tol, self.max_iter = x, tol, max_iter
         self.s: list[torch.Tensor] = []
         self.y: list[torch.Tensor] = []
-        self.rho: list[float] = []
         self.iters, self.evals, self.done, self.converged = 0, 0, False, False
         self.f = self.g = self.d = None
         self.t, self.gtd = 1.0, 0.0
@@ -321,20 +341,23 @@ class _LBFGS:
         return self.x if self.f is None else self.x + self.t * self.d
 
     def _direction(self) -> None:
-        q = -self.g
-        alphas = []
-        for s, y, rho in zip(reversed(self.s), reversed(self.y), reversed(self.rho), strict=True):
-            a = rho * float(s @ q)
-            alphas.append(a)
-            q = q - a * y
+        g = self.g
         if self.s:
-            q = q * (float(self.s[-1] @ self.y[-1]) / float(self.y[-1] @ self.y[-1]))
-        for s, y, rho, a in zip(self.s, self.y, self.rho, reversed(alphas), strict=True):
-            q = q + (a - rho * float(y @ q)) * s
-        self.d, self.gtd, self.t = q, float(self.g @ q), 1.0
+            s, y = torch.stack(self.s), torch.stack(self.y)  # (m, dim), oldest first
+            sy = s @ y.T
+            gamma = float(sy[-1, -1] / (y[-1] @ y[-1]))
+            r = torch.triu(sy)
+            p = torch.linalg.solve_triangular(r, (s @ g)[:, None], upper=True)
+            rhs = torch.diagonal(sy)[:, None] * p + gamma * (y @ (y.T @ p)) - gamma * (y @ g)[:, None]
+            u = torch.linalg.solve_triangular(r.T, rhs, upper=False)
+            hg = gamma * g + (u.T @ s)[0] - gamma * (p.T @ y)[0]
+            self.d = -hg
+        else:
+            self.d = -g
+        self.gtd, self.t = float(g @ self.d), 1.0
         if not self.gtd < 0:  # not a descent direction (rounding): restart from the gradient
-            self.s, self.y, self.rho = [], [], []
-            self.d, self.gtd = -self.g, -float(self.g @ self.g)
+            self.s, self.y = [], []
+            self.d, self.gtd = -g, -float(g @ g)
 
     def _stop_if_stationary(self) -> bool:
         if float(self.g.abs().max()) <= self.tol:
@@ -349,15 +372,14 @@ class _LBFGS:
         if self.f is None:  # the starting point
             self.f, self.g = f, g
             if not self._stop_if_stationary():
-                self.d, self.gtd, self.t = -g, -float(g @ g), 1.0
+                self._direction()
             return
         if math.isfinite(f) and f <= self.f + self.C1 * self.t * self.gtd:  # accepted
             s, yv = self.t * self.d, g - self.g
-            sy = float(s @ yv)
-            if sy > 1e-10 * float(s @ s):
+            if float(s @ yv) > 1e-10 * float(s @ s):
                 if len(self.s) == self.HISTORY:
-                    del self.s[0], self.y[0], self.rho[0]
-                self.s.append(s), self.y.append(yv), self.rho.append(1.0 / sy)
+                    del self.s[0], self.y[0]
+                self.s.append(s), self.y.append(yv)
             change = abs(self.f - f)
             self.x, self.f, self.g = self.x + s, f, g
             self.iters += 1
@@ -376,6 +398,26 @@ class _LBFGS:
             self.done = True
 
 
+def _penalised(ws: list[torch.Tensor], penalties: list[torch.Tensor | _Factored | None]) -> list[torch.Tensor]:
+    """P W for each problem; factored penalties on one Q take two products with Q for all of them together."""
+    out: list[torch.Tensor | None] = [None] * len(ws)
+    groups: dict[int, list[int]] = {}
+    for i, (w, pen) in enumerate(zip(ws, penalties, strict=True)):
+        if isinstance(pen, _Factored):
+            groups.setdefault(id(pen.q), []).append(i)
+        else:
+            out[i] = w if pen is None else pen @ w
+    for idx in groups.values():
+        f0 = penalties[idx[0]]
+        c = ws[idx[0]].shape[1]
+        qw = f0.q @ torch.cat([ws[i] for i in idx], dim=1)  # (D, k C)
+        qw = qw * torch.cat([penalties[i].s2[:, None].expand(-1, c) for i in idx], dim=1)
+        pw = f0.q_t @ qw
+        for j, i in enumerate(idx):
+            out[i] = pw[:, j * c:(j + 1) * c]
+    return out
+
+
 def _logistic_fits(
     z: torch.Tensor, z_t: torch.Tensor, y: torch.Tensor, n_classes: int, alpha: float,
     problems: Sequence[_Problem], *, tol: float, max_iter: int,
@@ -391,15 +433,17 @@ def _logistic_fits(
     n, r = z.shape
     c = n_classes
     onehot = torch.nn.functional.one_hot(y, c).to(torch.float64)  # (n, C)
-    hs, masks, counts, means, solvers = [], [], [], [], []
+    hs, masks, counts, solvers = [], [], [], []
     for p in problems:
-        p_diag = 1.0 if p.penalty is None else torch.diagonal(p.penalty)
+        if p.penalty is None:
+            p_diag = 1.0
+        else:
+            p_diag = p.penalty.diagonal() if isinstance(p.penalty, _Factored) else torch.diagonal(p.penalty)
         rows = float(n) if p.rows is None else float(p.rows.sum())
         h = torch.sqrt((p.lam.to(torch.float64) / c + alpha * p_diag) / rows)[:, None]  # (r, 1)
         hs.append(h)
         masks.append(None if p.rows is None else p.rows.to(torch.float64))
         counts.append(rows)
-        means.append(p.mean)
         v0 = torch.zeros(r, c, dtype=torch.float64) if p.init is None else p.init[0] * h
         b0 = torch.zeros(c, dtype=torch.float64) if p.init is None else p.init[1]
         solvers.append(_LBFGS(torch.cat([v0.flatten(), b0.flatten()]), tol, max_iter))
@@ -409,29 +453,24 @@ def _logistic_fits(
         xs = [solvers[j].trial() for j in active]
         ws = [x[: r * c].view(r, c) / hs[j] for x, j in zip(xs, active, strict=True)]
         bs = [x[r * c:] for x in xs]
+        means = [problems[j].mean for j in active]
         # Intercepts of the uncentred rows: (z − μ) W + b = z W + (b − μ W).
-        b_eff = torch.stack([b if means[j] is None else b - means[j] @ w
-                             for b, w, j in zip(bs, ws, active, strict=True)])  # (k, C)  # fmt: skip
-        logits = (z @ torch.cat(ws, dim=1)).view(n, k, c) + b_eff
-        logp = torch.log_softmax(logits, dim=2)
+        b_eff = torch.stack([b if mu is None else b - mu @ w for b, w, mu in zip(bs, ws, means, strict=True)])
+        logp = torch.log_softmax((z @ torch.cat(ws, dim=1)).view(n, k, c) + b_eff, dim=2)
         resid = logp.exp() - onehot[:, None, :]
         ce = -(logp * onehot[:, None, :]).sum(dim=2)  # (n, k)
-        for i, j in enumerate(active):
-            if masks[j] is not None:
-                resid[:, i] *= masks[j][:, None]
-                ce[:, i] *= masks[j]
-        scale = torch.tensor([1.0 / counts[j] for j in active], dtype=torch.float64)
-        resid *= scale[None, :, None]
+        weight = torch.stack([torch.full((n,), 1.0 / counts[j], dtype=torch.float64) if masks[j] is None
+                              else masks[j] / counts[j] for j in active], dim=1)  # (n, k)  # fmt: skip
+        resid *= weight[:, :, None]
+        ce_sum = (ce * weight).sum(dim=0)  # (k,) already divided by the row counts
         grads = (z_t @ resid.view(n, k * c)).view(r, k, c)
         rsum = resid.sum(dim=0)  # (k, C)
+        pws = _penalised(ws, [problems[j].penalty for j in active])
         for i, j in enumerate(active):
-            w, p = ws[i], problems[j]
-            pw = w if p.penalty is None else p.penalty @ w
-            gw = grads[:, i]
-            if means[j] is not None:
-                gw = gw - means[j][:, None] * rsum[i][None, :]
+            w, pw, mu = ws[i], pws[i], means[i]
+            gw = grads[:, i] if mu is None else grads[:, i] - mu[:, None] * rsum[i][None, :]
             gw = gw + (alpha / counts[j]) * pw
-            f = (float(ce[:, i].sum()) + 0.5 * alpha * float((w * pw).sum())) / counts[j]
+            f = float(ce_sum[i]) + 0.5 * alpha * float((w * pw).sum()) / counts[j]
             solvers[j].update(f, torch.cat([(gw / hs[j]).flatten(), rsum[i]]))
 
     active = list(range(len(problems)))
@@ -464,7 +503,7 @@ class _Fold:
     z_val: torch.Tensor  # [m, r] validation coordinates, centred as the fitting ones
     y_fit: torch.Tensor | None
     y_val: torch.Tensor
-    penalty: torch.Tensor | None = None  # [r, r] P of the penalty α/2 wᵀ P w; None: the identity
+    penalty: torch.Tensor | _Factored | None = None  # [r, r] P of the penalty α/2 wᵀ P w; None: the identity
     init: tuple[torch.Tensor, torch.Tensor] | None = None
     prev: tuple[torch.Tensor, torch.Tensor] | None = None  # the solution one strength before ``init``
     z_fit_t: torch.Tensor | None = dataclasses.field(default=None, repr=False)  # z_fitᵀ, contiguous, made once
@@ -537,7 +576,9 @@ def split_folds(
     split's eigen coordinates z = xs Q (Q orthogonal, all D columns), centred on the fold's
     fitting rows (a shift the intercept takes), the fold's problem is therefore exactly the
     logistic fit on z's fitting rows with penalty P = (diag(s) Q)ᵀ (diag(s) Q),
-    which is the identity where the fold's sd equal the split's. One Gram, one eigendecomposition
+    which is the identity where the fold's sd equal the split's; it is held as its factors Q and s²
+    (:class:`_Factored`), so that the folds' penalty products P W share their products with Q.
+    One Gram, one eigendecomposition
     and one coordinate product serve every fold, instead of one of each per fold, and the folds
     keep no copies of their rows: their fits read the split's z together (:func:`_logistic_fits`).
 
@@ -551,13 +592,14 @@ def split_folds(
     """
     sd = training_sd(x_tr)
     shared = _Shared(z, z.T.contiguous() if z_t is None else z_t, y_tr)
+    q_t = q.T.contiguous()
     folds = []
     for fit, val in fold_masks:
-        sq = q * (training_sd(x_tr[fit]) / sd)[:, None]  # diag(s) Q
+        s2 = (training_sd(x_tr[fit]) / sd) ** 2
         mean = z[fit].mean(dim=0)  # centred on the fitting rows, as the fold's own features are: the intercept
         # takes the shift, and diag(Zᵀ Z) of the centred rows is the weights' curvature, not the mean's.
         lam = (z[fit] * z[fit]).sum(dim=0) - fit.sum() * mean * mean
-        folds.append(_Fold(lam, None, z[val] - mean, None, y_tr[val], penalty=sq.T @ sq, shared=shared,
+        folds.append(_Fold(lam, None, z[val] - mean, None, y_tr[val], penalty=_Factored(q, q_t, s2), shared=shared,
                            rows=fit, mean=mean))  # fmt: skip
     return folds
 

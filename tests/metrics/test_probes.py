@@ -250,7 +250,8 @@ def test_one_split_eigenbasis_poses_each_folds_own_problem():
         xt_fit, xt_val = standardize(x[fm], x[vm])
         z_fit, y_fit = f.fitting()
         s = training_sd(x[fm]) / training_sd(x)
-        torch.testing.assert_close(f.penalty, (s[:, None] * q).T @ (s[:, None] * q), rtol=0, atol=0)
+        torch.testing.assert_close(f.penalty.matrix(), (s[:, None] * q).T @ (s[:, None] * q), rtol=0, atol=1e-12)
+        torch.testing.assert_close(f.penalty.diagonal(), torch.diagonal(f.penalty.matrix()), rtol=0, atol=1e-12)
         for alpha in (0.1, 10.0):
             w, b, ok, _ = logistic_fit_preconditioned(z_fit, f.lam, y_fit, c, alpha, tol=1e-7, max_iter=5000,
                                                       penalty=f.penalty)  # fmt: skip
@@ -258,7 +259,7 @@ def test_one_split_eigenbasis_poses_each_folds_own_problem():
             big_w = s[:, None] * (q @ w)  # the fold's own weights
             torch.testing.assert_close(xt_fit @ big_w, z_fit @ w, rtol=0, atol=1e-9)
             torch.testing.assert_close(xt_val @ big_w, f.z_val @ w, rtol=0, atol=1e-9)
-            assert abs(float((w * (f.penalty @ w)).sum() - (big_w * big_w).sum())) < 1e-9 * float((big_w**2).sum())
+            assert abs(float((w * (f.penalty.matrix() @ w)).sum() - (big_w * big_w).sum())) < 1e-9 * float((big_w**2).sum())
             resid = torch.softmax(xt_fit @ big_w + b, dim=1) - torch.nn.functional.one_hot(y_fit, c)
             assert float((xt_fit.T @ resid + alpha * big_w).abs().max()) < 1e-6 * n
             assert float(resid.sum(dim=0).abs().max()) < 1e-6 * n
@@ -340,3 +341,46 @@ def test_fits_report_a_fit_stopped_by_its_iteration_cap():
     assert not ok and iters == 3
     w, b, ok, iters = logistic_fit_preconditioned(z, lam, y, 4, 1e-3, tol=1e-6, max_iter=5000)
     assert ok and 3 < iters < 5000
+
+
+def test_lbfgs_compact_direction_is_the_two_loop_recursions():
+    from copper_probe.metrics.probes import _LBFGS
+
+    g = torch.Generator().manual_seed(11)
+    dim, m = 40, 7
+    a = torch.randn(dim, dim, generator=g, dtype=torch.float64)
+    hess = a @ a.T + torch.eye(dim, dtype=torch.float64)  # pairs of a convex quadratic: y = H s, sᵀy > 0
+    opt = _LBFGS(torch.zeros(dim, dtype=torch.float64), 1e-8, 100)
+    opt.s = [torch.randn(dim, generator=g, dtype=torch.float64) for _ in range(m)]
+    opt.y = [hess @ s for s in opt.s]
+    opt.g = torch.randn(dim, generator=g, dtype=torch.float64)
+    opt._direction()
+    q, alphas = opt.g.clone(), []  # the textbook two-loop recursion (Nocedal & Wright, Algorithm 7.4)
+    for s, y in zip(reversed(opt.s), reversed(opt.y)):
+        alphas.append(float(s @ q) / float(y @ s))
+        q -= alphas[-1] * y
+    q *= float(opt.s[-1] @ opt.y[-1]) / float(opt.y[-1] @ opt.y[-1])
+    for s, y, al in zip(opt.s, opt.y, reversed(alphas)):
+        q += (al - float(y @ q) / float(y @ s)) * s
+    torch.testing.assert_close(opt.d, -q, rtol=1e-10, atol=1e-12)
+    assert opt.gtd < 0 and opt.t == 1.0
+
+
+def test_factored_penalties_on_one_basis_equal_their_matrices():
+    from copper_probe.metrics.probes import _Factored, _logistic_fits, _Problem
+
+    g = torch.Generator().manual_seed(8)
+    n, r, c = 200, 8, 3
+    z = torch.randn(n, r, generator=g, dtype=torch.float64)
+    y = torch.argmax(z[:, :c] + torch.randn(n, c, generator=g, dtype=torch.float64), dim=1)
+    q, _ = torch.linalg.qr(torch.randn(r, r, generator=g, dtype=torch.float64))
+    factors = [_Factored(q, q.T.contiguous(), torch.rand(r, generator=g, dtype=torch.float64) + 0.5) for _ in range(2)]
+    lam = (z * z).sum(dim=0)
+    factored = _logistic_fits(z, z.T.contiguous(), y, c, 2.0, [_Problem(lam, penalty=f) for f in factors],
+                              tol=1e-9, max_iter=5000)  # fmt: skip
+    dense = _logistic_fits(z, z.T.contiguous(), y, c, 2.0, [_Problem(lam, penalty=f.matrix()) for f in factors],
+                           tol=1e-9, max_iter=5000)  # fmt: skip
+    for (w, b, ok, _), (w0, b0, ok0, _) in zip(factored, dense):
+        assert ok and ok0
+        torch.testing.assert_close(w, w0, rtol=0, atol=1e-7)
+        torch.testing.assert_close(b, b0, rtol=0, atol=1e-7)
