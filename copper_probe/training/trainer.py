@@ -526,6 +526,28 @@ def train(dataset: str | Path, out: str | Path, tcfg: TrainConfig, *, resume: bo
         logger.info("resuming %s at step %d of %d", out, step, tcfg.steps)
     n = data.num_frames
     weights = frame_weights(data.frame, tcfg)
+    dataset_rec = {**dataset_record(ds.root), "episodes": len(ds.episodes), "cameras": keys,
+                   "heldout_sha256": {str(e): episode_sha256(ds, e, keys) for e in held}}  # fmt: skip
+
+    def record_at(step: int) -> dict[str, Any]:
+        return {
+            "format": "copper_probe.training",
+            "train_config": dataclasses.asdict(tcfg),
+            "dataset": dataset_rec,
+            "train_episodes": train_eps,
+            "heldout_episodes": held,
+            "instructions": all_instructions,
+            "text_encoder": {"kind": "word-table", "seed": tcfg.text_seed, "file": TEXT_EMBEDDINGS_FILE},
+            "world_encoder": world_record(cfg),
+            "frames": n,
+            "steps_done": step,
+            "complete": step >= tcfg.steps,
+            "torch_version": torch.__version__,
+            "torch_threads": torch.get_num_threads(),
+            "parameters": sum(p.numel() for p in params),
+            "log": log,
+        }
+
     bar = tqdm(total=tcfg.steps, initial=step, desc=f"train {tcfg.variant}{busy_note()}", unit="step", disable=not show_progress)
     t0 = time.perf_counter()
     done_here = 0
@@ -559,28 +581,13 @@ def train(dataset: str | Path, out: str | Path, tcfg: TrainConfig, *, resume: bo
         stopping = stop_after is not None and done_here >= stop_after
         if step % tcfg.checkpoint_every == 0 or step == tcfg.steps or stopping:
             _write_checkpoint(out, _trained(cfg), policy, data.normalization)
+            # Every checkpoint is a complete folder that evaluate and extract take (``steps_done`` says where).
+            atomic_write_text(out / TRAINING_FILE, json.dumps(record_at(step), indent=2, sort_keys=True) + "\n")
             _save_resume(out, step, policy, opt, gen, log, window, identity)
         if stopping:
             break
     bar.close()
-    record = {
-        "format": "copper_probe.training",
-        "train_config": dataclasses.asdict(tcfg),
-        "dataset": {**dataset_record(ds.root), "episodes": len(ds.episodes), "cameras": keys,
-                    "heldout_sha256": {str(e): episode_sha256(ds, e, keys) for e in held}},  # fmt: skip
-        "train_episodes": train_eps,
-        "heldout_episodes": held,
-        "instructions": all_instructions,
-        "text_encoder": {"kind": "word-table", "seed": tcfg.text_seed, "file": TEXT_EMBEDDINGS_FILE},
-        "world_encoder": world_record(cfg),
-        "frames": n,
-        "steps_done": step,
-        "complete": step >= tcfg.steps,
-        "torch_version": torch.__version__,
-        "torch_threads": torch.get_num_threads(),
-        "parameters": sum(p.numel() for p in params),
-        "log": log,
-    }
+    record = record_at(step)
     atomic_write_text(out / TRAINING_FILE, json.dumps(record, indent=2, sort_keys=True) + "\n")
     elapsed = time.perf_counter() - t0
     logger.info("trained %s to step %d in %.1f s (this call, %.2f steps/s)", tcfg.variant, step, elapsed,

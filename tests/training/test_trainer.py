@@ -69,6 +69,23 @@ def test_interrupted_run_resumes_to_the_uninterrupted_result(sim_ds, tmp_path):
     assert _files(tmp_path / "whole") == _files(tmp_path / "parts")
 
 
+def test_every_checkpoint_carries_its_training_record(sim_ds, tmp_path):
+    """A run's folder is complete at each checkpoint: training.json says how far it got, with the log so far."""
+    import json
+
+    part = train(sim_ds, tmp_path / "r", _cfg(), stop_after=4)  # stops at the checkpoint of step 4 (every 2)
+    on_disk = json.loads((tmp_path / "r" / "training.json").read_text())
+    assert on_disk == json.loads(json.dumps(part))
+    assert on_disk["steps_done"] == 4 and not on_disk["complete"] and [e["step"] for e in on_disk["log"]] == [2, 4]
+    record = tmp_path / "w" / "training.json"
+    seen = []  # what the folder says while a run goes on (a step's log entry comes before its checkpoint)
+    done = train(sim_ds, tmp_path / "w", _cfg(),
+                 on_log=lambda e: seen.append(json.loads(record.read_text())["steps_done"] if record.is_file() else None))
+    assert seen == [None, 2, 4]
+    final = json.loads(record.read_text())
+    assert final["steps_done"] == 6 and final["complete"] and final == json.loads(json.dumps(done))
+
+
 def test_resume_with_other_settings_is_refused(sim_ds, tmp_path):
     train(sim_ds, tmp_path / "r", _cfg(), stop_after=2)
     with pytest.raises(UserInputError, match=r"other settings \(train_config differ\).*--overwrite"):
