@@ -5,6 +5,8 @@
 #   EPISODES=N       expert episodes per task (default 100, the shipped set)
 #   WORLD_POOL=PX    train with --world-pool PX (default 0: the shipped orthogonal pixel source)
 #   TRAIN_FLAGS="…"  further copper-probe train flags for every variant, e.g. "--state-dropout 0.5"
+#   LANES=1|2        runs at a time (default 2, one core each); with --hold-world at 400 episodes per task a
+#                    run holds ~16 GB, so on a 24 GB machine use LANES=1 TRAIN_FLAGS="… --hold-world"
 # Every step is resumable: rerun the script after an interruption and each run continues from
 # its last checkpoint (simulation is skipped once the dataset exists).
 set -euo pipefail
@@ -31,9 +33,13 @@ train() {  # VARIANT [STEPS]
 }
 # Two lanes, one core each. The state-only reference sees no image, so more steps cannot give it vision:
 # it trains 2000 steps (its loss has flattened by then); every variant trains $steps.
-(train full && train no_future_no_vision && train state_only 2000) &
-(train no_future && train no_vision && train no_world) &
-wait
+if [ "${LANES:-2}" = 1 ]; then
+  train full && train no_future && train no_vision && train no_future_no_vision && train no_world && train state_only 2000
+else
+  (train full && train no_future_no_vision && train state_only 2000) &
+  (train no_future && train no_vision && train no_world) &
+  wait
+fi
 # Ship what extraction needs (not the optimizer state under resume/).
 dest="$here/../copper_probe/assets/variants"
 for v in full no_future no_vision no_future_no_vision no_world state_only; do
