@@ -331,6 +331,7 @@ class _LBFGS:
 
     def __init__(self, x: torch.Tensor, tol: float, max_iter: int) -> None:
         self.x, self.tol, self.max_iter = x, tol, max_iter
+        self.max_evals = max_iter * 5 // 4 + 1  # objective evaluations, line-search trials included
         self.s: list[torch.Tensor] = []
         self.y: list[torch.Tensor] = []
         self.iters, self.evals, self.done, self.converged = 0, 0, False, False
@@ -362,7 +363,7 @@ class _LBFGS:
     def _stop_if_stationary(self) -> bool:
         if float(self.g.abs().max()) <= self.tol:
             self.done = self.converged = True
-        elif self.iters >= self.max_iter or self.evals >= self.max_iter * 5 // 4 + 1:
+        elif self.iters >= self.max_iter or self.evals >= self.max_evals:
             self.done = True
         return self.done
 
@@ -394,7 +395,7 @@ class _LBFGS:
         denom = 2.0 * (f - self.f - self.t * self.gtd) if math.isfinite(f) else math.inf
         t_q = -self.gtd * self.t * self.t / denom if denom > 0 else 0.5 * self.t
         self.t = min(max(t_q, 0.1 * self.t), 0.5 * self.t)
-        if self.t * float(self.d.abs().max()) <= 1e-16 or self.evals >= self.max_iter * 5 // 4 + 1:
+        if self.t * float(self.d.abs().max()) <= 1e-16 or self.evals >= self.max_evals:
             self.done = True
 
 
@@ -506,7 +507,6 @@ class _Fold:
     penalty: torch.Tensor | _Factored | None = None  # [r, r] P of the penalty α/2 wᵀ P w; None: the identity
     init: tuple[torch.Tensor, torch.Tensor] | None = None
     prev: tuple[torch.Tensor, torch.Tensor] | None = None  # the solution one strength before ``init``
-    z_fit_t: torch.Tensor | None = dataclasses.field(default=None, repr=False)  # z_fitᵀ, contiguous, made once
     shared: _Shared | None = dataclasses.field(default=None, repr=False)
     rows: torch.Tensor | None = None  # [n] bool over ``shared``'s rows
     mean: torch.Tensor | None = None  # [r]
@@ -515,9 +515,7 @@ class _Fold:
         if self.shared is None:
             if self.z_fit is None or self.y_fit is None:
                 raise ValueError("a fold needs its fitting coordinates or shared ones")
-            if self.z_fit_t is None:
-                self.z_fit_t = self.z_fit.T.contiguous()
-            self.shared = _Shared(self.z_fit, self.z_fit_t, self.y_fit)
+            self.shared = _Shared(self.z_fit, self.z_fit.T.contiguous(), self.y_fit)
         elif self.rows is None or self.mean is None:
             raise ValueError("a fold on shared coordinates needs its fitting rows and their mean")
 

@@ -384,3 +384,14 @@ def test_factored_penalties_on_one_basis_equal_their_matrices():
         assert ok and ok0
         torch.testing.assert_close(w, w0, rtol=0, atol=1e-7)
         torch.testing.assert_close(b, b0, rtol=0, atol=1e-7)
+
+
+def test_a_fold_without_coordinates_is_refused():
+    from copper_probe.metrics.probes import _Fold, _Shared
+
+    z = torch.zeros(4, 2, dtype=torch.float64)
+    y = torch.zeros(4, dtype=torch.int64)
+    with pytest.raises(ValueError, match="needs its fitting coordinates or shared ones"):
+        _Fold(torch.ones(2, dtype=torch.float64), None, z, None, y)
+    with pytest.raises(ValueError, match="needs its fitting rows and their mean"):
+        _Fold(torch.ones(2, dtype=torch.float64), None, z, None, y, shared=_Shared(z, z.T.contiguous(), y))
