@@ -55,6 +55,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--action-noise", type=float, default=0.0, metavar="SD",
                    help="sd in m of seeded offsets added to the executed actions while the recorded actions stay "
                    "the expert's (noise injection, DART; default 0)")  # fmt: skip
+    p.add_argument("--blue-size", type=float, default=0.04, metavar="M",
+                   help="side in m of the blue block's base, 0.04 to 0.1 (default 0.04: the 4 cm cube); a wider slab "
+                        "widens where stack_red_on_blue may set the red block down")  # fmt: skip
     p.add_argument("--policy", default=None, metavar="CKPT",
                    help="a checkpoint written by `copper-probe train` that drives further episodes while the expert "
                    "labels them (data aggregation, DAgger); needs --policy-episodes-per-task")  # fmt: skip
@@ -99,6 +102,7 @@ def run(args: argparse.Namespace) -> int:
         image_sizes=tuple(args.image_size),
         masks=args.masks,
         action_noise=args.action_noise,
+        blue_size=args.blue_size,
         policy=args.policy,
         policy_sha256=policy_sha,
         policy_episodes_per_task=args.policy_episodes_per_task,

@@ -33,7 +33,7 @@ from copper_probe.data.sim.env import make_env
 from copper_probe.data.sim.generate import episode_seed, simulate_episode
 from copper_probe.data.sim.physical import render_moved_camera, render_relit
 from copper_probe.data.sim.recipe import dataset_fingerprint, regenerate
-from copper_probe.data.sim.scene import LAYOUT_CAMERAS, TASKS
+from copper_probe.data.sim.scene import BLUE_SIZE_DEFAULT, LAYOUT_CAMERAS, TASKS
 from copper_probe.errors import UserInputError
 from copper_probe.extractors.cache import cache_root
 from copper_probe.io.features import file_sha256
@@ -177,6 +177,13 @@ class PolicyRunner:
     def variant(self) -> str:
         return str(self.cfg.variant)
 
+    @property
+    def blue_size(self) -> float:
+        """The side of the blue block's base in the world the checkpoint was trained in (its dataset's recipe;
+        the 4 cm cube where none is recorded), so closed loop runs in that world."""
+        recipe = (self.record.get("dataset") or {}).get("recipe") or {}
+        return float((recipe.get("simulate") or {}).get("blue_size", BLUE_SIZE_DEFAULT))
+
     @torch.inference_mode()
     def act(self, images: dict[str, np.ndarray], state: np.ndarray, instruction: str, seed: int,
             row_seeds: Sequence[int] | None = None) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
@@ -307,7 +314,8 @@ def heldout_episodes(runner: PolicyRunner, dataset: str | Path | None) -> Any:
         task = sim["tasks"][e // sim["episodes_per_task"]]
         i = e % sim["episodes_per_task"]
         ep = simulate_episode(task, sim["layout"], episode_seed(sim["seed"], task, i), frames=sim["frames"],
-                              fps=sim["fps"], image_sizes=sizes, action_noise=float(sim.get("action_noise", 0.0)))
+                              fps=sim["fps"], image_sizes=sizes, action_noise=float(sim.get("action_noise", 0.0)),
+                              blue_size=float(sim.get("blue_size", BLUE_SIZE_DEFAULT)))  # fmt: skip
         keys = [v.key for v in runner.cfg.views]
         images = {k: ep.episode[k] for k in keys}
         state, action = ep.episode["observation.state"], ep.episode["action"]
@@ -430,7 +438,7 @@ def closed_loop(runner: PolicyRunner, ecfg: EvalConfig, show_progress: bool = Fa
     results: dict[str, dict[str, list[dict[str, Any]]]] = {c: {} for c in ecfg.conditions}
     for cond, task in jobs:
         seeds = [episode_seed(ecfg.scene_seed, task, i) for i in range(ecfg.rollouts)]
-        envs = [make_env(task, layout, seed, image_sizes=sizes) for seed in seeds]
+        envs = [make_env(task, layout, seed, image_sizes=sizes, blue_size=runner.blue_size) for seed in seeds]
         try:
             runs = rollout_batch(envs, runner.act, ecfg, [ecfg.seed + 7919 * i for i in range(ecfg.rollouts)],
                                  condition=cond, episodes=list(range(ecfg.rollouts)))  # fmt: skip
@@ -460,6 +468,8 @@ def closed_loop(runner: PolicyRunner, ecfg: EvalConfig, show_progress: bool = Fa
         return out
 
     out: dict[str, Any] = {"layout": layout, "scene_seed": ecfg.scene_seed, **summary(results["clean"], None)}
+    if runner.blue_size != BLUE_SIZE_DEFAULT:
+        out["blue_size"] = runner.blue_size
     if len(ecfg.conditions) > 1:
         out["conditions"] = {c: summary(results[c], results["clean"] if c != "clean" else None)
                              for c in ecfg.conditions}  # fmt: skip

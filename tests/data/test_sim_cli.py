@@ -110,6 +110,8 @@ def test_overwrite_replaces_a_dataset(tmp_path, capsys):
         (["--tasks", "lift_cube", "--episodes-per-task", "1", "--image-size", "cam_high=63x80"],
          "video storage needs even image sizes"),
         (["--tasks", "lift_cube", "--episodes-per-task", "1", "--codec", "vp9"], "invalid choice: 'vp9'"),
+        (["--tasks", "lift_cube", "--episodes-per-task", "1", "--blue-size", "0.2"],
+         r"blue size: expected the side of the blue block's base from 0.04 to 0.1 m, got 0.2; pass e.g. --blue-size"),
     ],
 )
 def test_bad_arguments_exit_2_and_write_nothing(tmp_path, capsys, args, message):

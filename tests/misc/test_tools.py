@@ -117,3 +117,39 @@ def test_supervised_scenes_carry_the_target_objects_start_and_each_path_builds(s
     rows = supervised.run("pool", scenes, scenes, steps=2, pool=4, seed=0)
     again = supervised.run("pool", scenes, scenes, steps=2, pool=4, seed=0)
     assert rows == again and rows[-1]["step"] == 2 and all(np.isfinite(rows[-1]["new_r2_xy"]))
+
+
+@pytest.fixture(scope="module")
+def stack_tool():
+    return _load("stack_failures")
+
+
+def test_stack_outcomes_name_the_phase_reached(stack_tool):
+    log = {"grasped": False, "max_red_z": 0.02, "min_xy_lifted": None}
+    assert stack_tool.outcome(log, True, 0.06, 0.02) == "stacked"
+    assert stack_tool.outcome(log, False, 0.02, 0.02) == "no grasp"
+    log["grasped"] = True
+    assert stack_tool.outcome(log, False, 0.02, 0.02) == "not lifted"
+    log["max_red_z"] = 0.13
+    assert stack_tool.outcome(log, False, 0.13, 0.02) == "not brought over"
+    log["min_xy_lifted"] = 0.039
+    assert stack_tool.outcome(log, False, 0.02, 0.02) == "not brought over"
+    assert stack_tool.outcome(log, False, 0.02, 0.04) == "set down off the block"  # within an 8 cm slab's half-width
+    log["min_xy_lifted"] = 0.015
+    assert stack_tool.outcome(log, False, 0.02, 0.02) == "set down off the block"
+    assert stack_tool.outcome(log, False, 0.06, 0.02) == "other"  # on the block, still held
+
+
+def test_the_expert_driving_the_followed_loop_stacks(stack_tool):
+    from copper_probe.data.sim.env import make_env
+    from copper_probe.data.sim.expert import expert
+
+    with make_env("stack_red_on_blue", "robotwin", 3) as env:
+        log = stack_tool.follow(env)
+        policy = expert(env)
+        for _ in range(96):
+            env.step(policy.act())
+            if env.success():
+                break
+        assert env.success() and log["grasped"] and log["max_red_z"] > 0.1 and log["min_xy_lifted"] < 0.02
+        assert stack_tool.outcome(log, True, float(env.body_position("red_block")[2]), env.blue_half) == "stacked"

@@ -24,6 +24,8 @@ from copper_probe.data.sim.scene import (
     ARM_JOINTS,
     ARM_RANGES,
     BLOCK_HALF,
+    BLUE_SIZE_DEFAULT,
+    BLUE_SIZE_RANGE,
     CUBE_HALF,
     FINGER_JOINTS,
     FINGER_OPEN,
@@ -71,12 +73,19 @@ def _yaw_quat(yaw: float) -> np.ndarray:
 class SimEnv:
     """One task in one camera layout; see the module docstring for state and actions."""
 
-    def __init__(self, task: str, layout: Layout, seed: int, fps: int = 10) -> None:
+    def __init__(self, task: str, layout: Layout, seed: int, fps: int = 10, blue_size: float = BLUE_SIZE_DEFAULT) -> None:
         check_task(task)
         if not isinstance(seed, (int, np.integer)) or isinstance(seed, bool) or seed < 0:
             raise UserInputError(f"seed: expected a non-negative integer, got {seed!r}")
         if not isinstance(fps, int) or not 1 <= fps <= 50:
             raise UserInputError(f"fps: expected an integer from 1 to 50, got {fps!r}")
+        check_blue_size(blue_size)
+        self.blue_half = float(blue_size) / 2
+        # A wider blue block reaches further at any yaw (its half-diagonal grows by √2 × the extra half-width):
+        # keep its gaps to the others, and the push path, as wide as the default cube's.
+        self._wider = {b: (self.blue_half - BLOCK_HALF) * math.sqrt(2) if b == "blue_block" else 0.0 for b in _PLACED}
+        extra = np.array([self._wider[b] for b in _PLACED])
+        self._extra_gap = extra[:, None] + extra[None, :]
         mujoco = load_mujoco()
         self.mujoco = mujoco
         self.task = task
@@ -87,7 +96,7 @@ class SimEnv:
         self.fps = fps
         # Whole physics steps of at most 2 ms per frame, so a frame lasts exactly 1 / fps.
         self.substeps = math.ceil(1.0 / (fps * _TIMESTEP) - 1e-9)
-        self.model = mujoco.MjModel.from_xml_string(build_mjcf(layout))
+        self.model = mujoco.MjModel.from_xml_string(build_mjcf(layout, self.blue_half))
         self.model.opt.timestep = 1.0 / (fps * self.substeps)
         self.data = mujoco.MjData(self.model)
         m = self.model
@@ -161,13 +170,14 @@ class SimEnv:
                 placed[body] = xy
             points = np.array(list(placed.values()))  # [4, 2]
             gaps = np.linalg.norm(points[:, None] - points[None], axis=-1) + np.eye(len(points))
-            if gaps.min() < _MIN_GAP:
+            if (gaps - self._extra_gap).min() < _MIN_GAP:
                 continue
             if self.task == "push_red_left":
                 rx, ry = placed["red_block"]
                 if any(
-                    rx - 0.20 < x < rx + 0.10 and abs(y - ry) < 0.07 for b, (x, y) in placed.items() if b != "red_block"
-                ):
+                    rx - 0.20 < x < rx + 0.10 and abs(y - ry) < 0.07 + self._wider[b]
+                    for b, (x, y) in placed.items() if b != "red_block"
+                ):  # fmt: skip
                     continue
             return placed
         raise RuntimeError("could not place the objects apart; the sampling area is too small")
@@ -235,7 +245,7 @@ class SimEnv:
         if self.task == "stack_red_on_blue":
             red, blue = self.body_position("red_block"), self.body_position("blue_block")
             return bool(
-                np.linalg.norm(red[:2] - blue[:2]) < 0.02
+                np.linalg.norm(red[:2] - blue[:2]) < self.blue_half
                 and abs(red[2] - (blue[2] + 2 * BLOCK_HALF)) < 0.006
                 and abs(blue[2] - BLOCK_HALF) < 0.004
                 and self.gripper_contacts("red_block") == 0
@@ -292,6 +302,16 @@ class SimEnv:
         self.close()
 
 
+def check_blue_size(blue_size: Any) -> None:
+    """Refuse a blue-block side outside BLUE_SIZE_RANGE, in one line."""
+    lo, hi = BLUE_SIZE_RANGE
+    if isinstance(blue_size, bool) or not isinstance(blue_size, (int, float)) or not lo <= float(blue_size) <= hi:
+        raise UserInputError(
+            f"blue size: expected the side of the blue block's base from {lo:g} to {hi:g} m, got {blue_size!r}; "
+            f"pass e.g. --blue-size 0.08 (default {BLUE_SIZE_DEFAULT:g}, the 4 cm cube)"
+        )
+
+
 def make_env(
     task: str,
     layout: str = "robotwin",
@@ -299,11 +319,12 @@ def make_env(
     *,
     image_sizes: dict[str, tuple[int, int]] | None = None,
     fps: int = 10,
+    blue_size: float = BLUE_SIZE_DEFAULT,
 ) -> SimEnv:
     """The environment for ``task`` in camera layout ``layout`` ("robotwin" or "libero").
 
     ``image_sizes`` overrides (height, width) per camera name; ``seed`` fixes the
-    start configuration.
+    start configuration; ``blue_size`` is the side of the blue block's base (m).
     """
     check_task(task)
-    return SimEnv(task, make_layout(layout, image_sizes), seed, fps=fps)
+    return SimEnv(task, make_layout(layout, image_sizes), seed, fps=fps, blue_size=blue_size)

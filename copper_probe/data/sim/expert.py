@@ -204,7 +204,7 @@ class ReplanningExpert:
         # stack_red_on_blue
         red, blue = env.body_position("red_block"), env.body_position("blue_block")
         place = 3 * BLOCK_HALF + 0.004
-        on_blue = _xy_near(red, blue, 0.02) and abs(red[2] - (blue[2] + 2 * BLOCK_HALF)) < 0.006
+        on_blue = _xy_near(red, blue, env.blue_half) and abs(red[2] - (blue[2] + 2 * BLOCK_HALF)) < 0.006
         held = env.gripper_contacts("red_block") >= 2 and cmd[4] <= _CLOSED_CMD
         if on_blue and (not held or cmd[2] <= place + _NEAR_Z):
             if cmd[4] < _OPEN - 1e-6:

@@ -40,9 +40,9 @@ from copper_probe._atomic import (
     place_failure,
 )
 from copper_probe.data.lerobot_write import write_dataset
-from copper_probe.data.sim.env import MASK_CLASSES, make_env
+from copper_probe.data.sim.env import MASK_CLASSES, check_blue_size, make_env
 from copper_probe.data.sim.expert import ReplanningExpert, expert
-from copper_probe.data.sim.scene import LAYOUT_CAMERAS, TASKS, check_task, make_layout
+from copper_probe.data.sim.scene import BLUE_SIZE_DEFAULT, LAYOUT_CAMERAS, TASKS, check_task, make_layout
 from copper_probe.errors import UserInputError
 
 logger = logging.getLogger(__name__)
@@ -67,6 +67,7 @@ class SimulateConfig:
     policy_sha256: str | None = None  # SHA-256 of that checkpoint's model.safetensors
     policy_episodes_per_task: int = 0  # policy-driven, expert-labelled episodes of each task, after the expert's
     policy_execute: int = 8  # actions of each decoded chunk the policy executes before it decodes again
+    blue_size: float = BLUE_SIZE_DEFAULT  # side (m) of the blue block's base: the 4 cm cube, or a wider slab
 
     def __post_init__(self) -> None:
         if not self.tasks:
@@ -107,6 +108,7 @@ class SimulateConfig:
         if isinstance(self.policy_execute, bool) or not isinstance(self.policy_execute, int) \
                 or not 1 <= self.policy_execute <= 64:  # fmt: skip
             raise UserInputError(f"policy execute: expected an integer from 1 to 64, got {self.policy_execute!r}")
+        check_blue_size(self.blue_size)
         make_layout(self.layout, self.sizes())
 
     def sizes(self) -> dict[str, tuple[int, int]]:
@@ -126,6 +128,15 @@ class SimulatedEpisode:
 
 
 NOISE_SEGMENT = 8  # frames between two draws of the executed-action offset
+
+
+def config_record(config: SimulateConfig) -> dict[str, Any]:
+    """The settings as simulation.json records them: every field, less ``blue_size`` at its default (so the records
+    of datasets made before the setting existed, and their recipes, stay as they were)."""
+    out = asdict(config)
+    if out["blue_size"] == BLUE_SIZE_DEFAULT:
+        del out["blue_size"]
+    return out
 
 
 def episode_seed(seed: int, task: str, episode: int) -> int:
@@ -157,6 +168,7 @@ def simulate_episode(
     image_sizes: dict[str, tuple[int, int]] | None = None,
     masks: bool = False,
     action_noise: float = 0.0,
+    blue_size: float = BLUE_SIZE_DEFAULT,
 ) -> SimulatedEpisode:
     """Roll out the scripted expert for ``frames`` frames.
 
@@ -172,7 +184,7 @@ def simulate_episode(
     ``observation.state`` float32 [T, 5], ``action`` float32 [T, 5] and ``task``.
     """
 
-    with make_env(task, layout, seed, image_sizes=image_sizes, fps=fps) as env:
+    with make_env(task, layout, seed, image_sizes=image_sizes, fps=fps, blue_size=blue_size) as env:
         policy = expert(env)
         images: dict[str, list[np.ndarray]] = {cam: [] for cam in env.cameras}
         seg: dict[str, list[np.ndarray]] = {cam: [] for cam in env.cameras}
@@ -211,6 +223,7 @@ def driven_episode(
     image_sizes: dict[str, tuple[int, int]] | None = None,
     masks: bool = False,
     execute: int = 8,
+    blue_size: float = BLUE_SIZE_DEFAULT,
 ) -> SimulatedEpisode:
     """An episode the policy ``driver`` drives and the replanning expert labels (DAgger's data).
 
@@ -223,7 +236,7 @@ def driven_episode(
     goal held at any frame.
     """
 
-    with make_env(task, layout, seed, image_sizes=image_sizes, fps=fps) as env:
+    with make_env(task, layout, seed, image_sizes=image_sizes, fps=fps, blue_size=blue_size) as env:
         labeller = ReplanningExpert(env)
         images: dict[str, list[np.ndarray]] = {cam: [] for cam in env.cameras}
         seg: dict[str, list[np.ndarray]] = {cam: [] for cam in env.cameras}
@@ -263,7 +276,8 @@ def _set_driver(driver: Driver | None) -> None:
 
 def _simulate_job(job: tuple[SimulateConfig, str, int, str]) -> SimulatedEpisode:
     config, task, i, who = job
-    common = {"frames": config.frames, "fps": config.fps, "image_sizes": config.sizes(), "masks": config.masks}
+    common = {"frames": config.frames, "fps": config.fps, "image_sizes": config.sizes(), "masks": config.masks,
+              "blue_size": config.blue_size}
     seed = episode_seed(config.seed, task, i)
     if who == "policy":
         if _DRIVER is None:
@@ -407,7 +421,7 @@ def write_simulated_dataset(
             _write_masks(root, config, episodes)
         summary = {
             "toolkit_version": __version__,
-            "config": asdict(config),
+            "config": config_record(config),
             "storage": {"video": video, "codec": codec if video else None},
             "state_names": ["arm_x", "arm_y", "arm_z", "arm_yaw", "gripper"],
             "action_names": ["target_x", "target_y", "target_z", "target_yaw", "target_gripper"],

@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from copper_probe.data.sim.generate import SimulateConfig, write_simulated_dataset
+from copper_probe.data.sim.scene import BLUE_SIZE_DEFAULT
 from copper_probe.errors import UserInputError
 from copper_probe.io.features import file_sha256
 
@@ -54,6 +55,8 @@ def simulate_command(config: dict[str, Any], storage: dict[str, Any], out: str =
         args.append("--masks")
     if config.get("action_noise"):
         args += ["--action-noise", repr(float(config["action_noise"]))]
+    if config.get("blue_size", BLUE_SIZE_DEFAULT) != BLUE_SIZE_DEFAULT:
+        args += ["--blue-size", repr(float(config["blue_size"]))]
     if config.get("policy_episodes_per_task"):
         args += ["--policy", str(config["policy"]), "--policy-episodes-per-task", str(config["policy_episodes_per_task"]),
                  "--policy-execute", str(config.get("policy_execute", 8))]  # fmt: skip

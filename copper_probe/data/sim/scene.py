@@ -68,6 +68,10 @@ DEFAULT_IMAGE_SIZES: dict[str, tuple[int, int]] = {
 BLOCK_HALF = 0.02
 CUBE_HALF = 0.018
 PAD_RADIUS = 0.03
+# Side of the blue block's base (m): the default cube, or up to a 10 cm slab (``simulate --blue-size``), which
+# widens where the stacked red block may land. Its height stays 2 BLOCK_HALF.
+BLUE_SIZE_DEFAULT = 2 * BLOCK_HALF
+BLUE_SIZE_RANGE = (2 * BLOCK_HALF, 0.10)
 
 # Joint names in the state/action order, then the two finger joints.
 ARM_JOINTS: tuple[str, ...] = ("arm_x", "arm_y", "arm_z", "arm_yaw")
@@ -153,8 +157,8 @@ def _fmt(values: tuple[float, ...] | np.ndarray) -> str:
     return " ".join(f"{float(v):.6g}" for v in values)
 
 
-def build_mjcf(layout: Layout) -> str:
-    """The MJCF text of the scene with the cameras of ``layout``."""
+def build_mjcf(layout: Layout, blue_half: float = BLOCK_HALF) -> str:
+    """The MJCF text of the scene with the cameras of ``layout``; the blue block's base is 2 ``blue_half`` wide."""
     max_h = max(h for h, _ in layout.sizes)
     max_w = max(w for _, w in layout.sizes)
     fixed = "\n".join(
@@ -205,7 +209,7 @@ def build_mjcf(layout: Layout) -> str:
     </body>
     <body name="blue_block" pos="-0.1 0 {BLOCK_HALF}">
       <freejoint name="blue_block"/>
-      <geom name="blue_block" class="object" size="{BLOCK_HALF} {BLOCK_HALF} {BLOCK_HALF}" rgba="0.1 0.25 0.85 1"/>
+      <geom name="blue_block" class="object" size="{blue_half:.6g} {blue_half:.6g} {BLOCK_HALF}" rgba="0.1 0.25 0.85 1"/>
     </body>
     <body name="cube" pos="0 -0.08 {CUBE_HALF}">
       <freejoint name="cube"/>
