@@ -2,38 +2,42 @@
 # Rebuild the shipped variants from nothing: the training dataset, the five trained variants,
 # the state-only reference, and their closed-loop study.
 # Usage: tools/train_variants.sh [WORK_DIR]        (STEPS=8000 by default; deterministic at --threads 1)
-#   EPISODES=N       expert episodes per task (default 100, the shipped set)
-#   WORLD_POOL=PX    train with --world-pool PX (default 0: the shipped orthogonal pixel source)
-#   TRAIN_FLAGS="…"  further copper-probe train flags for every variant, e.g. "--state-dropout 0.5"
-#   LANES=1|2        runs at a time (default 2, one core each); with --hold-world at 400 episodes per task a
-#                    run holds ~16 GB, so on a 24 GB machine use LANES=1 TRAIN_FLAGS="… --hold-world"
+# The defaults are the shipped recipe; each can be changed:
+#   EPISODES=N       expert episodes per task (default 400)
+#   WORLD_POOL=PX    train with --world-pool PX (default 2: each patch as the means of its 2x2 pixel cells;
+#                    0 gives the fixed orthogonal pixel projection)
+#   BLUE_SIZE=M      side in m of the blue block's base (default 0.04, the 4 cm cube; simulate --blue-size)
+#   TRAIN_FLAGS="…"  further copper-probe train flags for every variant (default "--state-dropout 0.5 --hold-world")
+#   LANES=1|2        runs at a time (default 1). With --hold-world at 400 episodes per task a run holds ~16 GB,
+#                    so a 24 GB machine trains one at a time; without it (~9 GB) LANES=2 runs two, one core each.
 # Every step is resumable: rerun the script after an interruption and each run continues from
 # its last checkpoint (simulation is skipped once the dataset exists).
 set -euo pipefail
 export MUJOCO_GL="${MUJOCO_GL:-egl}"
 work="${1:-variants-build}"
 steps="${STEPS:-8000}"
-episodes="${EPISODES:-100}"
-pool="${WORLD_POOL:-0}"
-read -r -a extra <<< "${TRAIN_FLAGS:-}"
+episodes="${EPISODES:-400}"
+pool="${WORLD_POOL:-2}"
+blue="${BLUE_SIZE:-0.04}"
+read -r -a extra <<< "${TRAIN_FLAGS---state-dropout 0.5 --hold-world}"
 here="$(cd "$(dirname "$0")" && pwd)"
 mkdir -p "$work"
 if [ ! -f "$work/train_ds/simulation.json" ]; then
-  # 100 episodes per task; the arm executes the expert's commands plus seeded 1 cm offsets
+  # $episodes episodes per task; the arm executes the expert's commands plus seeded 1 cm offsets
   # (noise injection) while the recorded actions stay the expert's, so the data show how to
   # recover from states a policy's own errors lead to. Lossless PNG frames, so training sees
   # exactly what the closed loop renders.
   copper-probe simulate "$work/train_ds" --episodes-per-task "$episodes" --seed 7 \
     --image-size cam_high=112x128 --image-size cam_left_wrist=48x64 --image-size cam_right_wrist=48x64 \
-    --image --action-noise 0.01 --workers 2 --masks --overwrite
+    --image --action-noise 0.01 --workers 2 --masks --blue-size "$blue" --overwrite
 fi
 train() {  # VARIANT [STEPS]
   copper-probe train "$work/train_ds" --out "$work/$1" --variant "$1" --steps "${2:-$steps}" --seed 0 --threads 1 \
     --checkpoint-every 500 --world-pool "$pool" ${extra[@]+"${extra[@]}"} >> "$work/$1.log" 2>&1
 }
-# Two lanes, one core each. The state-only reference sees no image, so more steps cannot give it vision:
+# One lane, or two (one core each). The state-only reference sees no image, so more steps cannot give it vision:
 # it trains 2000 steps (its loss has flattened by then); every variant trains $steps.
-if [ "${LANES:-2}" = 1 ]; then
+if [ "${LANES:-1}" = 1 ]; then
   train full && train no_future && train no_vision && train no_future_no_vision && train no_world && train state_only 2000
 else
   (train full && train no_future_no_vision && train state_only 2000) &

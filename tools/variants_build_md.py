@@ -104,14 +104,20 @@ python tools/closed_loop_study.py build/study
    and {tc['world_position_dims']} channels of a fixed 2-D sin-cos
    code of the patch's place in its view (a pretrained ViT's tokens carry where they are; raw patches do not, and the
    compactor adds no position of its own). Text = frozen word table (seed {tc['text_seed']}). torch {full['torch_version']},
-   1 thread per run, two runs at a time on the 2-core machine.
+   1 thread per run. `--state-dropout {tc.get('state_dropout', 0):g}` shows that share of training samples the dataset's
+   mean state instead of their own, so the policy must find the arm and the objects in the images;
+   `--hold-world` (the same numbers, ~1.6× the steps/s, ~16 GB at 400 episodes per task) keeps the pooled pixel tokens in
+   memory, so the runs go one at a time on a 24 GB machine (`LANES=1`, the script's default).
 3. `copper-probe evaluate VARIANT --rollouts 10 --perturbations` for all six, and surgery in the loop on `full`
    (`tools/closed_loop_study.py` lists every command).
 
 Why the world changed for these variants: object yaws are drawn in ±30° (they were ±45°: a cube looks the same every
 quarter turn, so the old range put the grasp yaw's wrap point inside the distribution, two near-identical images asking
 for grasps 90° apart); the cameras are larger (cam_high 112×128, the two others 48×64) so that K ≥ 16. The tasks still
-depend on where the objects are (positions uniform over 26 × 20 cm).
+depend on where the objects are (positions uniform over 26 × 20 cm).""" + (
+        f" The blue block's base is {100 * sim['blue_size']:g} cm wide (`--blue-size {sim['blue_size']:g}`; the cube's is 4 cm), so "
+        "that stacking forgives a red block set down off the centre as the other tasks forgive their goals "
+        "(README, `simulate --blue-size`)." if sim.get("blue_size", 0.04) != 0.04 else "") + """
 
 | variant | trainable parameters | files | steps | steps/s (1 thread) | action loss (first → last log window) | prediction loss |
 |---|---|---|---|---|---|---|

@@ -141,6 +141,11 @@ def findings_markdown(checks: list[dict[str, Any]], evaluation: dict[str, Any] |
     return "\n".join(lines)
 
 
+# The clean closed-loop success a shipped `full` should reach for its representation findings to describe a policy
+# that does the tasks.
+ACTING_GOAL = 0.8
+
+
 def _acting_summary(evaluation: dict[str, Any]) -> str:
     """One honest sentence on whether the variants act, from the evaluation's numbers."""
     rows = evaluation["variants"]
@@ -162,4 +167,13 @@ def _acting_summary(evaluation: dict[str, Any]) -> str:
                  + (": at this scale the variants do **not** act reliably, so the representation findings above "
                     "describe policies that have learned the demonstrations' action statistics without mastering "
                     "the tasks." if best < 0.5 else "."))  # fmt: skip
+    full = rows.get("full", {}).get("closed_loop")
+    if full is not None and full.get("tasks"):
+        tasks = full["tasks"]
+        weakest = min(tasks, key=lambda t: (tasks[t]["rate"], t))
+        lo, hi = full["rate_ci95"]
+        text += (f" `full` completes {full['successes']}/{full['rollouts']} ({full['rate']:.0%}, 95% interval "
+                 f"[{lo:.0%}, {hi:.0%}]), " + ("at or above" if full["rate"] >= ACTING_GOAL else "short of")
+                 + f" the {ACTING_GOAL:.0%} a competent policy should reach; its weakest task is `{weakest}` "
+                 f"({tasks[weakest]['successes']}/{tasks[weakest]['rollouts']}).")  # fmt: skip
     return text

@@ -165,7 +165,8 @@ def run_demo(out: str | os.PathLike[str], cfg: DemoConfig = DemoConfig(), *, var
         "seed": cfg.seed,
         "episodes": len(sim_summary["episodes"]),
         "expert_successes": sum(e["expert_success"] for e in sim_summary["episodes"]),
-        "training": f"{training['train_config']['steps']} steps each, {training['parameters']:,} trainable parameters",
+        "training": f"{training['train_config']['steps']} steps each; `full` has {training['parameters']:,} trainable "
+                    "parameters",
         "variants": {n: portable_path(p) for n, p in found.items()},
         "dataset": str(ds),
         "exports": {n: str(p) for n, p in exports.items()},

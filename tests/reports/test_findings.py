@@ -72,3 +72,30 @@ def test_findings_state_the_probe_grid():
     assert "The demo's probes search PROTOCOL.md's 19 strengths with 5 grouped folds." in protocol
     reduced = findings_markdown([], None, summary, training_seed=7, probe_grid=(7, 3))
     assert "search 7 strengths with 3 folds" in reduced and "uses PROTOCOL.md's 19 and 5" in reduced
+
+
+def _loop(per_task: dict[str, int], rollouts: int = 10) -> dict:
+    from copper_probe.training.evaluate import wilson_interval
+
+    successes = sum(per_task.values())
+    n = rollouts * len(per_task)
+    return {"rate": successes / n, "rate_ci95": list(wilson_interval(successes, n)), "rollouts": n,
+            "successes": successes,
+            "tasks": {t: {"rate": k / rollouts, "rollouts": rollouts, "successes": k} for t, k in per_task.items()}}
+
+
+def test_the_acting_summary_measures_full_against_the_goal():
+    from copper_probe.reports.findings import _acting_summary
+
+    tasks = ("lift_cube", "push_red_left", "stack_red_on_blue", "touch_green")
+    ev = {"variants": {"full": {"closed_loop": _loop(dict(zip(tasks, (8, 7, 2, 10))))},
+                       "state_only": {"closed_loop": _loop(dict(zip(tasks, (0, 0, 0, 3))))}}}
+    text = _acting_summary(ev)
+    assert "the tasks need vision, and `full` uses it" in text
+    assert "`full` completes 27/40 (68%" in text and "short of the 80%" in text
+    assert "weakest task is `stack_red_on_blue` (2/10)" in text
+    ev["variants"]["full"]["closed_loop"] = _loop(dict(zip(tasks, (9, 8, 8, 10))))
+    assert "35/40 (88%" in _acting_summary(ev) and "at or above the 80%" in _acting_summary(ev)
+    # Ties name the first task alphabetically, so the sentence is the same on every run.
+    ev["variants"]["full"]["closed_loop"] = _loop(dict(zip(tasks, (1, 1, 5, 10))))
+    assert "weakest task is `lift_cube` (1/10)" in _acting_summary(ev)
