@@ -42,7 +42,13 @@ from copper_probe._atomic import (
 from copper_probe.data.lerobot_write import write_dataset
 from copper_probe.data.sim.env import MASK_CLASSES, check_blue_size, make_env
 from copper_probe.data.sim.expert import ReplanningExpert, expert
-from copper_probe.data.sim.scene import BLUE_SIZE_DEFAULT, LAYOUT_CAMERAS, TASKS, check_task, make_layout
+from copper_probe.data.sim.scene import (
+    BLUE_SIZE_DEFAULT,
+    LAYOUT_CAMERAS,
+    TASKS,
+    check_task,
+    make_layout,
+)
 from copper_probe.errors import UserInputError
 
 logger = logging.getLogger(__name__)
