@@ -75,18 +75,23 @@ def stack_failures(ckpt: str, rollouts: int) -> dict[str, Any]:
     from copper_probe.data.sim.env import make_env
     from copper_probe.data.sim.generate import episode_seed
     from copper_probe.models.shipped import resolve_checkpoint
-    from copper_probe.training.evaluate import EvalConfig, PolicyRunner, rollout_batch
+    from copper_probe.training.evaluate import (
+        EvalConfig,
+        PolicyRunner,
+        noise_seeds,
+        rollout_batch,
+        scene_layout,
+    )
 
     runner = PolicyRunner(resolve_checkpoint(ckpt))
     ecfg = EvalConfig(rollouts=rollouts)
-    sizes = {v.key.removeprefix("observation.images."): (v.height, v.width) for v in runner.cfg.views}
+    layout, sizes = scene_layout(runner)
     seeds = [episode_seed(ecfg.scene_seed, TASK, i) for i in range(rollouts)]
-    envs = [make_env(TASK, "robotwin", s, image_sizes=sizes, blue_size=runner.blue_size) for s in seeds]
+    envs = [make_env(TASK, layout, s, image_sizes=sizes, blue_size=runner.blue_size) for s in seeds]
     try:
         logs = [follow(e) for e in envs]
-        # The noise seeds closed_loop gives each scene, so each rollout is the one `evaluate` scores.
-        runs = rollout_batch(envs, runner.act, ecfg, [ecfg.seed + 7919 * i for i in range(rollouts)],
-                             episodes=list(range(rollouts)))  # fmt: skip
+        # closed_loop's scenes and noise seeds, so each rollout is the one `evaluate` scores.
+        runs = rollout_batch(envs, runner.act, ecfg, noise_seeds(ecfg), episodes=list(range(rollouts)))
         rows = []
         for env, log, run, seed in zip(envs, logs, runs, seeds, strict=True):
             red, blue = env.body_position("red_block"), env.body_position("blue_block")

@@ -11,6 +11,7 @@ import sys
 from dataclasses import fields
 from pathlib import Path
 
+from copper_probe.data.sim.scene import BLUE_SIZE_DEFAULT
 from copper_probe.models.config import PolicyConfig
 from copper_probe.training.trainer import TrainConfig
 
@@ -117,7 +118,7 @@ for grasps 90° apart); the cameras are larger (cam_high 112×128, the two other
 depend on where the objects are (positions uniform over 26 × 20 cm).""" + (
         f" The blue block's base is {100 * sim['blue_size']:g} cm wide (`--blue-size {sim['blue_size']:g}`; the cube's is 4 cm), so "
         "that stacking forgives a red block set down off the centre as the other tasks forgive their goals "
-        "(README, `simulate --blue-size`)." if sim.get("blue_size", 0.04) != 0.04 else "") + """
+        "(README, `simulate --blue-size`)." if sim.get("blue_size", BLUE_SIZE_DEFAULT) != BLUE_SIZE_DEFAULT else "") + """
 
 | variant | trainable parameters | files | steps | steps/s (1 thread) | action loss (first → last log window) | prediction loss |
 |---|---|---|---|---|---|---|

@@ -315,7 +315,7 @@ def heldout_episodes(runner: PolicyRunner, dataset: str | Path | None) -> Any:
         i = e % sim["episodes_per_task"]
         ep = simulate_episode(task, sim["layout"], episode_seed(sim["seed"], task, i), frames=sim["frames"],
                               fps=sim["fps"], image_sizes=sizes, action_noise=float(sim.get("action_noise", 0.0)),
-                              blue_size=float(sim.get("blue_size", BLUE_SIZE_DEFAULT)))  # fmt: skip
+                              blue_size=runner.blue_size)  # fmt: skip
         keys = [v.key for v in runner.cfg.views]
         images = {k: ep.episode[k] for k in keys}
         state, action = ep.episode["observation.state"], ep.episode["action"]
@@ -418,6 +418,20 @@ def _paired_drop(clean: Sequence[bool], other: Sequence[bool]) -> dict[str, Any]
     return mean_ci(diffs)
 
 
+def scene_layout(runner: PolicyRunner) -> tuple[str, dict[str, tuple[int, int]]]:
+    """(the simulated camera layout, camera -> (height, width)) of the checkpoint's views."""
+    cams = [v.key.removeprefix("observation.images.") for v in runner.cfg.views]
+    layout = next((name for name, c in LAYOUT_CAMERAS.items() if list(c) == cams), None)
+    if layout is None:
+        raise UserInputError(f"{runner.path} views {cams} match no simulated camera layout")
+    return layout, {c: (v.height, v.width) for c, v in zip(cams, runner.cfg.views, strict=True)}
+
+
+def noise_seeds(ecfg: EvalConfig) -> list[int]:
+    """The decoder's start-noise seed of each scene of a task's rollouts (chunk k of scene i: seed i's + k)."""
+    return [ecfg.seed + 7919 * i for i in range(ecfg.rollouts)]
+
+
 def closed_loop(runner: PolicyRunner, ecfg: EvalConfig, show_progress: bool = False) -> dict[str, Any]:
     """Success of ``ecfg.rollouts`` rollouts per task from fixed scene seeds, in every condition."""
     from tqdm import tqdm
@@ -427,11 +441,7 @@ def closed_loop(runner: PolicyRunner, ecfg: EvalConfig, show_progress: bool = Fa
     tasks = [by_instruction[i] for i in runner.record["instructions"] if i in by_instruction]
     if not tasks:
         raise UserInputError(f"{runner.path} was not trained on simulated tasks ({', '.join(TASKS)}); no rollouts")
-    cams = [v.key.removeprefix("observation.images.") for v in runner.cfg.views]
-    layout = next((name for name, c in LAYOUT_CAMERAS.items() if list(c) == cams), None)
-    if layout is None:
-        raise UserInputError(f"{runner.path} views {cams} match no simulated camera layout")
-    sizes = {c: (v.height, v.width) for c, v in zip(cams, runner.cfg.views, strict=True)}
+    layout, sizes = scene_layout(runner)
     jobs = [(cond, t) for cond in ecfg.conditions for t in tasks]
     bar = tqdm(total=len(jobs) * ecfg.rollouts, desc=f"rollouts {runner.variant}", unit="rollout",
                disable=not show_progress)  # fmt: skip
@@ -440,7 +450,7 @@ def closed_loop(runner: PolicyRunner, ecfg: EvalConfig, show_progress: bool = Fa
         seeds = [episode_seed(ecfg.scene_seed, task, i) for i in range(ecfg.rollouts)]
         envs = [make_env(task, layout, seed, image_sizes=sizes, blue_size=runner.blue_size) for seed in seeds]
         try:
-            runs = rollout_batch(envs, runner.act, ecfg, [ecfg.seed + 7919 * i for i in range(ecfg.rollouts)],
+            runs = rollout_batch(envs, runner.act, ecfg, noise_seeds(ecfg),
                                  condition=cond, episodes=list(range(ecfg.rollouts)))  # fmt: skip
         finally:
             for env in envs:
