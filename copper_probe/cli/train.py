@@ -36,6 +36,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--batch-size", type=int, default=32, help="frames per step (default 32)")
     p.add_argument("--lr", type=float, default=1e-3, help="peak learning rate (default 1e-3)")
     p.add_argument("--ema-decay", type=float, default=0.99, help="EMA compactor decay m (default 0.99)")
+    p.add_argument("--weights-ema", type=float, default=0.0, metavar="M",
+                   help="checkpoints hold an exponential average of every weight with decay M, ramped as "
+                        "min(M, (1+t)/(10+t)) (default 0: the online weights; e.g. 0.999)")
     p.add_argument("--future-weight", type=float, default=1.0, help="weight of the prediction loss (default 1)")
     p.add_argument("--holdout-per-task", type=int, default=2, help="episodes per task kept out (default 2)")
     p.add_argument("--seed", type=int, default=0, help="seed of the init, batches and noise (default 0)")
@@ -110,7 +113,7 @@ def run_train(args: argparse.Namespace) -> int:
 
     torch.set_num_threads(max(1, args.threads))
     tcfg = TrainConfig(variant=args.variant, steps=args.steps, batch_size=args.batch_size, lr=args.lr,
-                       ema_decay=args.ema_decay, future_weight=args.future_weight,
+                       ema_decay=args.ema_decay, weights_ema=args.weights_ema, future_weight=args.future_weight,
                        holdout_per_task=args.holdout_per_task, seed=args.seed,
                        checkpoint_every=args.checkpoint_every, log_every=args.log_every,
                        augment_shift=args.augment_shift, state_dropout=args.state_dropout,

@@ -71,6 +71,7 @@ logger = logging.getLogger(__name__)
 
 TRAINING_FILE = "training.json"
 RESUME_DIR = "resume"
+ONLINE_FILE = "online.safetensors"  # under resume/: the online weights when checkpoints hold their average
 SPEED_FILE = "speed.json"  # wall-clock steps/s of the last call (not shipped: it differs run to run)
 VARIANTS = ("full", "no_future", "no_vision", "no_future_no_vision", "no_world", "state_only")
 # Reference policies that see no image: the model of no_world fed blank (all-zero) views
@@ -92,6 +93,7 @@ class TrainConfig:
     weight_decay: float = 0.01
     grad_clip: float = 1.0  # max global gradient norm
     ema_decay: float = 0.99  # m of the EMA compactor update
+    weights_ema: float = 0.0  # > 0: checkpoints hold an exponential average of every weight with this decay (0: the online weights)
     future_weight: float = 1.0  # lambda of the prediction loss
     time_shift: float = 5.0  # shift of the noise-level distribution
     holdout_per_task: int = 2  # episodes per task kept out of training (for the action-chunk error)
@@ -126,6 +128,8 @@ class TrainConfig:
                 raise UserInputError(f"--{name.replace('_', '-')} must be > 0, got {getattr(self, name)!r}")
         if not 0.0 <= self.ema_decay < 1.0:
             raise UserInputError(f"--ema-decay must lie in [0, 1), got {self.ema_decay!r}")
+        if not 0.0 <= self.weights_ema < 1.0:
+            raise UserInputError(f"--weights-ema must lie in [0, 1) (0: off, e.g. 0.999), got {self.weights_ema!r}")
         for name in ("compact_dim", "hidden_dim", "dino_dim"):
             if getattr(self, name) % 16:
                 raise UserInputError(f"--{name.replace('_', '-')} must be a multiple of 16, got {getattr(self, name)}")
@@ -390,6 +394,26 @@ def ema_update(ema: torch.nn.Module, online: torch.nn.Module, decay: float) -> N
         b_ema.copy_(b)
 
 
+def weights_ema_decay(decay: float, updates: int) -> float:
+    """The decay of the ``updates``-th update of the weights' average: min(m, (1 + t) / (10 + t)).
+
+    The ramp keeps the first steps' weights (a random initialisation) from dominating the
+    average of a run whose window 1 / (1 - m) is a sizeable part of its length.
+    """
+    return min(decay, (1.0 + updates) / (10.0 + updates))
+
+
+@torch.no_grad()
+def weights_ema_update(average: dict[str, torch.Tensor], policy: torch.nn.Module, decay: float) -> None:
+    """a <- m a + (1 - m) w for every floating tensor of ``policy``'s state dict (others copied)."""
+    for name, t in policy.state_dict().items():
+        a = average[name]
+        if a.is_floating_point():
+            a.mul_(decay).add_(t.detach(), alpha=1.0 - decay)
+        else:
+            a.copy_(t)
+
+
 def lr_at(step: int, tcfg: TrainConfig) -> float:
     """Learning rate of optimizer step ``step`` (0-based): linear warm-up, then cosine to lr_floor."""
     if step < tcfg.warmup:
@@ -407,12 +431,20 @@ def _policy_tensors(policy: Any) -> dict[str, torch.Tensor]:
 
 
 def _save_resume(out: Path, step: int, policy: Any, opt: torch.optim.Optimizer, gen: torch.Generator,
-                 log: list[dict[str, Any]], window: dict[str, float], identity: dict[str, Any]) -> None:  # fmt: skip
-    """Optimizer moments, generator state and step, written atomically under OUT/resume/."""
+                 log: list[dict[str, Any]], window: dict[str, float], identity: dict[str, Any],
+                 averaged: bool = False) -> None:  # fmt: skip
+    """Optimizer moments, generator state and step, written atomically under OUT/resume/.
+
+    With ``averaged`` the checkpoint holds the weights' average, so the online weights are kept
+    here too (``online.safetensors``).
+    """
     from safetensors.torch import save_file
 
     folder = out / RESUME_DIR
     folder.mkdir(parents=True, exist_ok=True)
+    if averaged:
+        with atomic_path(folder / ONLINE_FILE) as tmp:
+            save_file(_policy_tensors(policy), str(tmp))
     names = {id(p): n for n, p in policy.named_parameters()}
     tensors: dict[str, torch.Tensor] = {"generator": gen.get_state().clone()}
     steps: dict[str, float] = {}
@@ -432,9 +464,11 @@ def _save_resume(out: Path, step: int, policy: Any, opt: torch.optim.Optimizer, 
 
 
 def _load_resume(out: Path, policy: Any, opt: torch.optim.Optimizer, gen: torch.Generator,
-                 identity: dict[str, Any]) -> tuple[int, list[dict[str, Any]], dict[str, float]]:  # fmt: skip
+                 identity: dict[str, Any], average: dict[str, torch.Tensor] | None = None,
+                 ) -> tuple[int, list[dict[str, Any]], dict[str, float]]:  # fmt: skip
+    """Restore a run from OUT/resume/; with ``average`` the checkpoint's weights fill it and the
+    online weights come from ``online.safetensors``."""
     from safetensors.torch import load_file
-
 
     folder = out / RESUME_DIR
     meta = json.loads((folder / "state.json").read_text(encoding="utf-8"))
@@ -446,7 +480,12 @@ def _load_resume(out: Path, policy: Any, opt: torch.optim.Optimizer, gen: torch.
             "or pass --overwrite to start again"
         )
     raw = read_toolkit(out)
-    policy.load_state_dict(raw.tensors, strict=True)
+    if average is not None:
+        for name, t in raw.tensors.items():
+            average[name].copy_(t)
+        policy.load_state_dict(load_file(str(folder / ONLINE_FILE)), strict=True)
+    else:
+        policy.load_state_dict(raw.tensors, strict=True)
     tensors = load_file(str(folder / "optimizer.safetensors"))
     params = dict(policy.named_parameters())
     for name, step in meta["adam_steps"].items():
@@ -456,8 +495,10 @@ def _load_resume(out: Path, policy: Any, opt: torch.optim.Optimizer, gen: torch.
     return int(meta["step"]), list(meta["log"]), dict(meta.get("window") or {})
 
 
-def _write_checkpoint(out: Path, cfg: Any, policy: Any, normalization: dict[str, Any]) -> None:
-    write_toolkit(out, cfg, _policy_tensors(policy), normalization)
+def _write_checkpoint(out: Path, cfg: Any, policy: Any, normalization: dict[str, Any],
+                      average: dict[str, torch.Tensor] | None = None) -> None:  # fmt: skip
+    tensors = _policy_tensors(policy) if average is None else {k: t.clone().contiguous() for k, t in average.items()}
+    write_toolkit(out, cfg, tensors, normalization)
 
 
 # ---- the run --------------------------------------------------------------------------------
@@ -521,8 +562,10 @@ def train(dataset: str | Path, out: str | Path, tcfg: TrainConfig, *, resume: bo
     opt = torch.optim.AdamW(params, lr=tcfg.lr, weight_decay=tcfg.weight_decay)
     gen = torch.Generator().manual_seed(tcfg.seed + 1)
     step, log, window = 0, [], {}
+    # The weights' average starts at the starting weights (seeded or --init) and is restored on resume.
+    average = {k: t.detach().clone() for k, t in policy.state_dict().items()} if tcfg.weights_ema else None
     if has_run and resume and not overwrite:
-        step, log, window = _load_resume(out, policy, opt, gen, identity)
+        step, log, window = _load_resume(out, policy, opt, gen, identity, average)
         logger.info("resuming %s at step %d of %d", out, step, tcfg.steps)
     n = data.num_frames
     weights = frame_weights(data.frame, tcfg)
@@ -564,6 +607,8 @@ def train(dataset: str | Path, out: str | Path, tcfg: TrainConfig, *, resume: bo
         opt.step()
         if policy.compactor_ema is not None:
             ema_update(policy.compactor_ema, policy.compactor, tcfg.ema_decay)
+        if average is not None:
+            weights_ema_update(average, policy, weights_ema_decay(tcfg.weights_ema, step))
         step += 1
         done_here += 1
         for k, val in parts.items():
@@ -580,10 +625,10 @@ def train(dataset: str | Path, out: str | Path, tcfg: TrainConfig, *, resume: bo
         bar.update(1)
         stopping = stop_after is not None and done_here >= stop_after
         if step % tcfg.checkpoint_every == 0 or step == tcfg.steps or stopping:
-            _write_checkpoint(out, _trained(cfg), policy, data.normalization)
+            _write_checkpoint(out, _trained(cfg), policy, data.normalization, average)
             # Every checkpoint is a complete folder that evaluate and extract take (``steps_done`` says where).
             atomic_write_text(out / TRAINING_FILE, json.dumps(record_at(step), indent=2, sort_keys=True) + "\n")
-            _save_resume(out, step, policy, opt, gen, log, window, identity)
+            _save_resume(out, step, policy, opt, gen, log, window, identity, averaged=average is not None)
         if stopping:
             break
     bar.close()

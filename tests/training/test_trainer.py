@@ -477,3 +477,49 @@ def test_holding_the_pooled_world_tokens_trains_the_same_model(sim_ds, tmp_path)
     train(sim_ds, tmp_path / "mixed", _cfg(**pooled), stop_after=3, hold_world=True)
     train(sim_ds, tmp_path / "mixed", _cfg(**pooled))
     assert _files(tmp_path / "mixed") == _files(tmp_path / "held")
+
+
+def test_weights_average_closed_form_and_its_ramp():
+    from copper_probe.training.trainer import weights_ema_decay, weights_ema_update
+
+    assert weights_ema_decay(0.999, 0) == pytest.approx(0.1)  # the first update keeps 10% of the start
+    assert weights_ema_decay(0.999, 90) == pytest.approx(91 / 100)
+    assert weights_ema_decay(0.9, 10_000) == 0.9  # the ramp ends at the stated decay
+    net = torch.nn.BatchNorm1d(2)  # floating parameters and an integer buffer
+    average = {k: t.detach().clone() for k, t in net.state_dict().items()}
+    start = net.weight.detach().clone()
+    with torch.no_grad():
+        net.weight.fill_(3.0)
+        net.num_batches_tracked.fill_(7)
+    weights_ema_update(average, net, 0.75)
+    assert torch.allclose(average["weight"], 0.75 * start + 0.25 * 3.0)
+    assert int(average["num_batches_tracked"]) == 7  # integers are copied, not averaged
+
+
+def test_weights_average_is_what_checkpoints_hold_and_resumes_exactly(sim_ds, tmp_path):
+    from safetensors.torch import load_file
+
+    from copper_probe.training.trainer import ONLINE_FILE
+
+    whole = train(sim_ds, tmp_path / "whole", _cfg(weights_ema=0.5))
+    assert whole["train_config"]["weights_ema"] == 0.5
+    saved = load_file(str(tmp_path / "whole" / "model.safetensors"))
+    online = load_file(str(tmp_path / "whole" / "resume" / ONLINE_FILE))
+    assert set(saved) == set(online)
+    moved = [k for k in saved if saved[k].is_floating_point() and not torch.equal(saved[k], online[k])]
+    assert moved, "the checkpoint must hold the average, not the online weights"
+    train(sim_ds, tmp_path / "plain", _cfg())
+    plain = load_file(str(tmp_path / "plain" / "model.safetensors"))
+    assert all(torch.equal(plain[k], online[k]) for k in plain)  # the average does not change the optimisation
+    # Interrupted between checkpoints and resumed: the same average, byte for byte.
+    train(sim_ds, tmp_path / "parts", _cfg(weights_ema=0.5), stop_after=3)
+    train(sim_ds, tmp_path / "parts", _cfg(weights_ema=0.5))
+    assert _files(tmp_path / "whole") == _files(tmp_path / "parts")
+
+
+def test_bad_weights_average_is_refused_in_one_line(sim_ds, tmp_path, capsys):
+    with pytest.raises(UserInputError, match=r"--weights-ema must lie in \[0, 1\) \(0: off, e.g. 0.999\), got 1.0"):
+        TrainConfig(weights_ema=1.0)
+    assert main(["train", str(sim_ds), "--out", str(tmp_path / "c"), "--weights-ema", "-0.5"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--weights-ema must lie in [0, 1)" in err and not (tmp_path / "c").exists()
