@@ -17,9 +17,23 @@ PACKAGE = ROOT / "copper_probe"
 
 
 def test_the_import_contracts_hold(monkeypatch, capsys):
+    import logging
+
     cli = pytest.importorskip("importlinter.cli")
     monkeypatch.chdir(ROOT)
-    code = cli.lint_imports(config_filename=str(ROOT / ".importlinter"), no_cache=True, no_logo=True)
+    # import-linter configures logging with dictConfig, which disables every logger that exists
+    # already (the toolkit's included): put them back, so later tests still capture their records.
+    loggers = [lg for lg in logging.Logger.manager.loggerDict.values() if isinstance(lg, logging.Logger)]
+    disabled = [lg.disabled for lg in loggers]
+    root = logging.getLogger()
+    root_state = (root.level, list(root.handlers))
+    try:
+        code = cli.lint_imports(config_filename=str(ROOT / ".importlinter"), no_cache=True, no_logo=True)
+    finally:
+        for lg, was in zip(loggers, disabled, strict=True):
+            lg.disabled = was
+        root.setLevel(root_state[0])
+        root.handlers[:] = root_state[1]
     out = capsys.readouterr().out
     assert code == 0, out
     assert "3 kept, 0 broken" in out
