@@ -9,12 +9,16 @@ Runs, with the toolkit's own commands (each printed before it runs):
    and the rollouts' 1000), its export, and ``geometry --export-bases`` (rank 8);
 3. ``evaluate --surgery BASES --surgery-mode M --surgery-rank 8`` of ``full`` for the
    nuisance, temporal and random bases, under every condition;
+4. ``evaluate --closed-loop-only --rollouts 50`` of every variant (``--clean-rollouts``: the
+   paper's LIBERO protocol of 50 per task, on the same scene seeds), for clean rates with
+   intervals a quarter as wide as those of step 1's per-condition rollouts;
 
 then writes ``copper_probe/assets/variants/evaluation.json`` (the evaluation, plus
-``surgery`` with one closed-loop result per mode and the bases' provenance) and the
+``surgery`` with one closed-loop result per mode and the bases' provenance, and ``clean``
+with step 4's results and command) and the
 plot ``reports/demo/closed_loop.png`` (success against condition, one line per variant).
 
-Usage: python tools/closed_loop_study.py WORK_DIR [--rollouts 10] [--jobs 2]
+Usage: python tools/closed_loop_study.py WORK_DIR [--rollouts 10] [--clean-rollouts 50] [--jobs 2]
 Deterministic: the same inputs give the same JSON. Each step is skipped when its output exists.
 """
 
@@ -37,6 +41,7 @@ SURGERY_VARIANT = "full"
 MODES = ("nuisance", "temporal", "random")
 RANK = 8
 BASES_SEED = 2000
+CLEAN_ROLLOUTS = 50  # per task: the paper's LIBERO protocol
 
 
 def run(args: list[str]) -> None:
@@ -48,6 +53,8 @@ def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("work", type=Path)
     p.add_argument("--rollouts", type=int, default=10)
+    p.add_argument("--clean-rollouts", type=int, default=CLEAN_ROLLOUTS,
+                   help=f"rollouts per task of the clean-only evaluation (default {CLEAN_ROLLOUTS}; 0 skips it)")
     p.add_argument("--jobs", type=int, default=2, help="commands run at once (one core each)")
     p.add_argument("--variants", nargs="+", default=list(VARIANTS), help="shipped variants to evaluate (default all)")
     p.add_argument("--out", type=Path, default=None, help="where the merged JSON goes (default: the shipped evaluation.json)")
@@ -85,10 +92,17 @@ def main() -> int:
                  str(work / f"bases_{SURGERY_VARIANT}.npz"), "--surgery-mode", mode, "--surgery-rank", str(RANK),
                  "--json", str(out)])
 
+    def clean(variant: str) -> None:
+        out = work / f"clean_{variant}.json"
+        if a.clean_rollouts and not out.is_file():
+            run(["copper-probe", "evaluate", variant, *clean_args, "--json", str(out)])
+
+    clean_args = ["--closed-loop-only", "--rollouts", str(a.clean_rollouts), "--threads", "1"]
     bases(SURGERY_VARIANT)  # makes the shared dataset first
     with ThreadPoolExecutor(max(1, a.jobs)) as pool:
         jobs = [pool.submit(evaluate, v) for v in a.variants if (ASSETS / v / "config.json").is_file()]
         jobs += [pool.submit(surgery, m) for m in MODES]
+        jobs += [pool.submit(clean, v) for v in a.variants if (ASSETS / v / "config.json").is_file()]
         for j in jobs:
             j.result()
 
@@ -112,7 +126,13 @@ def main() -> int:
         **{m: json.loads((work / f"surgery_{m}.json").read_text())["variants"][SURGERY_VARIANT]["closed_loop"]
            for m in MODES},
     }
-    merged["regenerate"] = "python tools/closed_loop_study.py WORK_DIR --rollouts %d" % a.rollouts
+    if a.clean_rollouts:
+        merged["clean"] = {"rollouts": a.clean_rollouts,
+                           "command": "copper-probe evaluate VARIANT " + " ".join(clean_args[:-2]),
+                           "variants": {v: json.loads((work / f"clean_{v}.json").read_text())["variants"][v]["closed_loop"]
+                                        for v in a.variants if (work / f"clean_{v}.json").is_file()}}  # fmt: skip
+    merged["regenerate"] = "python tools/closed_loop_study.py WORK_DIR --rollouts %d" % a.rollouts + (
+        "" if a.clean_rollouts == CLEAN_ROLLOUTS else f" --clean-rollouts {a.clean_rollouts}")
     target = a.out if a.out is not None else ASSETS / "evaluation.json"
     target.write_text(json.dumps(merged, indent=2, sort_keys=True) + "\n")
     from copper_probe.reports.closed_loop import closed_loop_plot

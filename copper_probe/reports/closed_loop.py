@@ -183,6 +183,39 @@ def closed_loop_checks(doc: Mapping[str, Any]) -> list[dict[str, Any]]:
     return checks
 
 
+def clean_markdown(doc: Mapping[str, Any]) -> str:
+    """Markdown: the clean-only evaluation with more rollouts (``doc["clean"]``), one row per variant."""
+    clean = doc["clean"]
+    tasks = sorted({t for cl in clean["variants"].values() for t in cl.get("tasks", {})})
+    lines = ["| variant | " + " | ".join(f"`{t}`" for t in tasks) + " | success [95% CI] |",
+             "|---" * (len(tasks) + 2) + "|"]  # fmt: skip
+    for name, cl in clean["variants"].items():
+        per = [f"{cl['tasks'][t]['successes']}/{cl['tasks'][t]['rollouts']}" if t in cl.get("tasks", {}) else "–"
+               for t in tasks]  # fmt: skip
+        lines.append(f"| `{name}` | " + " | ".join(per) + f" | {_cell(cl, drop=False)} |")
+    return "\n".join(lines)
+
+
+# Clean-success comparisons of the paper's ablations (variant set against ``full``): which part it removes.
+CLEAN_ABLATIONS = (("no_future", "joint-embedding prediction"), ("no_world", "the World input"))
+
+
+def clean_checks(doc: Mapping[str, Any]) -> list[dict[str, Any]]:
+    """The paper's clean ablation claims on ``doc["clean"]``: ``full`` succeeds more often than the variant
+    without joint-embedding prediction and than the one without the World input (paired over scenes)."""
+    clean = doc.get("clean")
+    if not clean:
+        return []
+    cl = clean["variants"]
+    checks = []
+    for other, part in CLEAN_ABLATIONS:
+        if "full" in cl and other in cl:
+            checks.append({"claim": f"{part} raises clean closed-loop success ({clean['rollouts']} rollouts per task)",
+                           "difference": f"success(full) − success({other})", "expect": ">",
+                           "stats": _paired(cl["full"], cl[other], ["clean"], drop=False)})  # fmt: skip
+    return checks
+
+
 def format_table(result: dict[str, Any]) -> str:
     """The evaluation as text tables: one row per variant; with conditions, success per condition."""
     rows = []

@@ -15,6 +15,8 @@ from copper_probe.formatting import signed_interval
 from copper_probe.metrics.stats import mean_ci
 from copper_probe.reports.closed_loop import (
     CAVEAT,
+    clean_checks,
+    clean_markdown,
     closed_loop_checks,
     closed_loop_markdown,
     format_table,
@@ -124,6 +126,16 @@ def findings_markdown(checks: list[dict[str, Any]], evaluation: dict[str, Any] |
                   f"successes of {cfg['rollouts']} rollouts per task (10-step decoder, {cfg['execute']} actions "
                   f"executed per chunk, at most {cfg['max_frames']} frames, scene seed {cfg['scene_seed']}).",
                   "", "```", format_table(evaluation), "```", ""]  # fmt: skip
+        if evaluation.get("clean"):
+            clean = evaluation["clean"]
+            lines += [f"The clean rollouts again with {clean['rollouts']} per task (the paper's LIBERO protocol; the "
+                      f"same scene seeds, so the first {cfg['rollouts']} per task are those above), which narrows "
+                      f"every interval: `{clean['command']}`.", "", clean_markdown(evaluation), "",
+                      "| claim | difference | mean [95% CI] | verdict |", "|---|---|---|---|"]  # fmt: skip
+            for c in clean_checks(evaluation):
+                lines.append(f"| {c['claim']} | {c['difference']} (paper: {c['expect']} 0) | "
+                             f"{signed_interval(c['stats'])} | **{verdict(c['stats'], c['expect'])}** |")  # fmt: skip
+            lines.append("")
         lines += [_acting_summary(evaluation), ""]
         if evaluation.get("conditions") and len(evaluation["conditions"]) > 1:
             lines += ["## The paper's headline in closed loop", "",
@@ -149,7 +161,10 @@ ACTING_GOAL = 0.8
 def _acting_summary(evaluation: dict[str, Any]) -> str:
     """One honest sentence on whether the variants act, from the evaluation's numbers."""
     rows = evaluation["variants"]
-    rates = {n: v["closed_loop"]["rate"] for n, v in rows.items() if "closed_loop" in v}
+    # The clean-only evaluation with more rollouts, where there is one, gives the rates (narrower intervals).
+    loops = {n: v["closed_loop"] for n, v in rows.items() if "closed_loop" in v}
+    loops.update((evaluation.get("clean") or {}).get("variants", {}))
+    rates = {n: cl["rate"] for n, cl in loops.items()}
     below = [n for n, v in rows.items() if "chunk_error" in v
              and v["chunk_error"]["policy"]["mean"] < min(v["chunk_error"]["mean"]["mean"], v["chunk_error"]["hold_state"]["mean"])]
     scored = sum("chunk_error" in v for v in rows.values())
@@ -167,7 +182,7 @@ def _acting_summary(evaluation: dict[str, Any]) -> str:
                  + (": at this scale the variants do **not** act reliably, so the representation findings above "
                     "describe policies that have learned the demonstrations' action statistics without mastering "
                     "the tasks." if best < 0.5 else "."))  # fmt: skip
-    full = rows.get("full", {}).get("closed_loop")
+    full = loops.get("full")
     if full is not None and full.get("tasks"):
         tasks = full["tasks"]
         weakest = min(tasks, key=lambda t: (tasks[t]["rate"], t))

@@ -96,3 +96,34 @@ def test_report_section_rejects_a_non_evaluation(tmp_path):
     bad.write_text("[]")
     with pytest.raises(UserInputError, match="expected a `copper-probe evaluate --json` document"):
         closed_loop_section(bad, tmp_path)
+
+
+def _clean_only(outcome) -> dict:
+    """A clean-only closed_loop result (as `evaluate --closed-loop-only` writes) where outcome(task, seed) -> bool."""
+    loop = _loop(lambda c, t, s: outcome(t, s))
+    loop.pop("conditions")
+    return loop
+
+
+def test_clean_ablation_checks_pair_the_same_scenes():
+    from copper_probe.reports.closed_loop import clean_checks, clean_markdown
+
+    assert clean_checks({"variants": {}}) == []
+    # full succeeds everywhere; no_future on lift_cube only; no_world on one scene of six.
+    clean = {"rollouts": 3, "command": "copper-probe evaluate VARIANT --closed-loop-only --rollouts 3",
+             "variants": {"full": _clean_only(lambda t, s: True),
+                          "no_future": _clean_only(lambda t, s: t == "lift_cube"),
+                          "no_world": _clean_only(lambda t, s: (t, s) == ("touch_green", 11))}}  # fmt: skip
+    checks = clean_checks({"variants": {}, "clean": clean})
+    assert [c["difference"] for c in checks] == ["success(full) − success(no_future)", "success(full) − success(no_world)"]
+    assert "(3 rollouts per task)" in checks[0]["claim"]
+    prediction, world = checks
+    assert prediction["stats"]["n"] == len(TASKS) * len(SEEDS)
+    assert prediction["stats"]["mean"] == pytest.approx(0.5) and world["stats"]["mean"] == pytest.approx(5 / 6)
+    # A variant no better than full the other way: the sign follows.
+    clean["variants"]["no_future"] = _clean_only(lambda t, s: True)
+    clean["variants"]["full"] = _clean_only(lambda t, s: (t, s) == ("lift_cube", 11))
+    flipped = clean_checks({"variants": {}, "clean": clean})[0]
+    assert flipped["stats"]["mean"] == pytest.approx(-5 / 6) and verdict(flipped["stats"], ">") == "opposite"
+    table = clean_markdown({"clean": clean})
+    assert "| `full` | 1/3 | 0/3 | 1/6 (0.17 [" in table and table.count("\n") == 4

@@ -99,3 +99,21 @@ def test_the_acting_summary_measures_full_against_the_goal():
     # Ties name the first task alphabetically, so the sentence is the same on every run.
     ev["variants"]["full"]["closed_loop"] = _loop(dict(zip(tasks, (1, 1, 5, 10))))
     assert "weakest task is `lift_cube` (1/10)" in _acting_summary(ev)
+
+
+def test_the_acting_summary_reads_the_clean_evaluation_with_more_rollouts():
+    from copper_probe.reports.findings import _acting_summary, findings_markdown
+
+    tasks = ("lift_cube", "push_red_left", "stack_red_on_blue", "touch_green")
+    ev = {"config": {"rollouts": 10, "execute": 8, "max_frames": 96, "scene_seed": 1000},
+          "variants": {"full": {"closed_loop": _loop(dict(zip(tasks, (8, 7, 2, 10)))), "steps": 8000},
+                       "state_only": {"closed_loop": _loop(dict(zip(tasks, (0, 0, 0, 3)))), "steps": 2000}},
+          "clean": {"rollouts": 50, "command": "copper-probe evaluate VARIANT --closed-loop-only --rollouts 50",
+                    "variants": {"full": _loop(dict(zip(tasks, (27, 25, 11, 50))), rollouts=50),
+                                 "state_only": _loop(dict(zip(tasks, (0, 0, 0, 7))), rollouts=50)}}}  # fmt: skip
+    text = _acting_summary(ev)
+    assert "`full` completes 113/200 (56%" in text and "weakest task is `stack_red_on_blue` (11/50)" in text
+    md = findings_markdown([], ev, {"training": "8000 steps each", "episodes": 40, "seed": 0}, training_seed=7,
+                           probe_grid=(19, 5))  # fmt: skip
+    assert "with 50 per task (the paper's LIBERO protocol" in md and "the first 10 per task are those above" in md
+    assert "| `full` | 27/50 | 25/50 | 11/50 | 50/50 | 113/200 (0.56 [" in md
