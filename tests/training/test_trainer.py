@@ -523,3 +523,16 @@ def test_bad_weights_average_is_refused_in_one_line(sim_ds, tmp_path, capsys):
     assert main(["train", str(sim_ds), "--out", str(tmp_path / "c"), "--weights-ema", "-0.5"]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "--weights-ema must lie in [0, 1)" in err and not (tmp_path / "c").exists()
+
+
+def test_the_prediction_weight_changes_only_variants_that_predict(sim_ds, tmp_path):
+    """λ weighs the Future Expert's loss: a variant without it trains the same weights whatever λ says."""
+    weights = {}
+    for variant in ("no_future", "full"):
+        for lam in (1.0, 0.1):
+            folder = tmp_path / f"{variant}_{lam}"
+            record = train(sim_ds, folder, _cfg(variant=variant, future_weight=lam))
+            assert record["train_config"]["future_weight"] == lam
+            weights[variant, lam] = (folder / "model.safetensors").read_bytes()
+    assert weights["no_future", 1.0] == weights["no_future", 0.1]
+    assert weights["full", 1.0] != weights["full", 0.1]
