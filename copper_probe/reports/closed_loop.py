@@ -210,9 +210,10 @@ def clean_checks(doc: Mapping[str, Any]) -> list[dict[str, Any]]:
     checks = []
     for other, part in CLEAN_ABLATIONS:
         if "full" in cl and other in cl:
+            stats = _paired(cl["full"], cl[other], ["clean"], drop=False)
             checks.append({"claim": f"{part} raises clean closed-loop success ({clean['rollouts']} rollouts per task)",
                            "difference": f"success(full) − success({other})", "expect": ">",
-                           "stats": _paired(cl["full"], cl[other], ["clean"], drop=False)})  # fmt: skip
+                           "stats": None if stats is None else {**stats, "unit": "scenes"}})  # fmt: skip
     return checks
 
 

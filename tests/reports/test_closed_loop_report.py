@@ -118,7 +118,7 @@ def test_clean_ablation_checks_pair_the_same_scenes():
     assert [c["difference"] for c in checks] == ["success(full) − success(no_future)", "success(full) − success(no_world)"]
     assert "(3 rollouts per task)" in checks[0]["claim"]
     prediction, world = checks
-    assert prediction["stats"]["n"] == len(TASKS) * len(SEEDS)
+    assert prediction["stats"]["n"] == len(TASKS) * len(SEEDS) and prediction["stats"]["unit"] == "scenes"
     assert prediction["stats"]["mean"] == pytest.approx(0.5) and world["stats"]["mean"] == pytest.approx(5 / 6)
     # A variant no better than full the other way: the sign follows.
     clean["variants"]["no_future"] = _clean_only(lambda t, s: True)
