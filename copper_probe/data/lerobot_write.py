@@ -33,7 +33,7 @@ import logging
 import os
 import shutil
 import tempfile
-from collections.abc import Sequence
+from collections.abc import Iterable, Iterator, Sequence, Sized
 from dataclasses import dataclass
 from fractions import Fraction
 from pathlib import Path
@@ -76,12 +76,16 @@ class VideoOptions:
             raise UserInputError(f"video threads: expected >= 1, got {self.threads}")
 
 
-def _check_episodes(episodes: Sequence[dict[str, Any]], video: bool) -> dict[str, dict[str, Any]]:
-    """Validate the episodes; returns the user features {key: {dtype, shape, names}} in a fixed order."""
-    if not episodes:
-        raise UserInputError("write_dataset needs at least one episode; got none")
-    first = episodes[0]
-    keys = [k for k in first if k != "task"]
+def _prepended(box: list[Any], rest: Iterator[Any]) -> Iterator[Any]:
+    """The one item in ``box``, then ``rest``; the item is let go once yielded (``itertools.chain`` would keep
+    it until ``rest`` ends)."""
+    yield box.pop()
+    yield from rest
+
+
+def _key_order(first: dict[str, Any]) -> tuple[list[str], list[str], list[str]]:
+    """(keys, ordered, cameras) of episode 0: cameras first, then state and action, then the others by name."""
+    keys = [k for k in first if k != "task"] if isinstance(first, dict) else []
     cameras = sorted(k for k in keys if k.startswith(CAMERA_PREFIX))
     # Cameras first, then state and action, then the other arrays by name: one order for every input order.
     others = sorted(k for k in keys if not k.startswith(CAMERA_PREFIX) and k not in ("observation.state", "action"))
@@ -91,56 +95,71 @@ def _check_episodes(episodes: Sequence[dict[str, Any]], video: bool) -> dict[str
         raise UserInputError(
             f"episode key {min(reserved)!r} is written by the writer itself; remove it from the episode dicts"
         )
+    return keys, ordered, cameras
+
+
+def _check_episode(episode: Any, n: int, order: tuple[list[str], list[str], list[str]],
+                   features: dict[str, dict[str, Any]], video: bool) -> None:  # fmt: skip
+    """Validate episode ``n`` against episode 0's keys and the features so far (filled in from episode 0)."""
+    keys, ordered, cameras = order
+    if not isinstance(episode, dict) or not isinstance(episode.get("task"), str) or not episode["task"]:
+        raise UserInputError(
+            f"episode {n}: expected a dict with a non-empty 'task' string, got {type(episode).__name__} without one"
+        )
+    if sorted(k for k in episode if k != "task") != sorted(keys):
+        raise UserInputError(
+            f"episode {n} has keys {sorted(k for k in episode if k != 'task')}, episode 0 has {sorted(keys)}; "
+            "give every episode the same keys"
+        )
+    lengths = {k: len(np.asarray(episode[k])) for k in ordered}
+    if len(set(lengths.values())) != 1 or 0 in lengths.values():
+        raise UserInputError(
+            f"episode {n}: expected every array to have the same number of frames T >= 1, got {lengths}"
+        )
+    for key in ordered:
+        array = np.asarray(episode[key])
+        if key in cameras:
+            if array.dtype != np.uint8 or array.ndim != 4 or array.shape[-1] != 3:
+                raise UserInputError(
+                    f"episode {n} {key}: expected uint8 [T, H, W, 3], got {array.dtype} {array.shape}"
+                )
+            shape = tuple(int(s) for s in array.shape[1:])
+            if video and (shape[0] % 2 or shape[1] % 2):
+                raise UserInputError(
+                    f"episode {n} {key}: yuv420p video needs an even height and width, got {shape[0]}x{shape[1]}; "
+                    "crop a row/column or write with video=False"
+                )
+            spec = {
+                "dtype": "video" if video else "image",
+                "shape": shape,
+                "names": ["height", "width", "channels"],
+            }
+        else:
+            if array.dtype.name not in _NUMERIC_DTYPES or array.ndim not in (1, 2):
+                raise UserInputError(
+                    f"episode {n} {key}: expected a [T] or [T, D] array of {', '.join(_NUMERIC_DTYPES)}, "
+                    f"got {array.dtype} {array.shape}"
+                )
+            shape = (1,) if array.ndim == 1 else (int(array.shape[1]),)
+            names = None if array.ndim == 1 else [f"{key.split('.')[-1]}_{i}" for i in range(shape[0])]
+            spec = {"dtype": array.dtype.name, "shape": shape, "names": names}
+        if key in features and (features[key]["shape"] != spec["shape"] or features[key]["dtype"] != spec["dtype"]):
+            raise UserInputError(
+                f"episode {n} {key}: {spec['dtype']} {spec['shape']} differs from episode 0's "
+                f"{features[key]['dtype']} {features[key]['shape']}; "
+                "every episode must have the same shapes"
+            )
+        features[key] = spec
+
+
+def _check_episodes(episodes: Sequence[dict[str, Any]], video: bool) -> dict[str, dict[str, Any]]:
+    """Validate the episodes; returns the user features {key: {dtype, shape, names}} in a fixed order."""
+    if not episodes:
+        raise UserInputError("write_dataset needs at least one episode; got none")
+    order = _key_order(episodes[0])
     features: dict[str, dict[str, Any]] = {}
     for n, episode in enumerate(episodes):
-        if not isinstance(episode, dict) or not isinstance(episode.get("task"), str) or not episode["task"]:
-            raise UserInputError(
-                f"episode {n}: expected a dict with a non-empty 'task' string, got {type(episode).__name__} without one"
-            )
-        if sorted(k for k in episode if k != "task") != sorted(keys):
-            raise UserInputError(
-                f"episode {n} has keys {sorted(k for k in episode if k != 'task')}, episode 0 has {sorted(keys)}; "
-                "give every episode the same keys"
-            )
-        lengths = {k: len(np.asarray(episode[k])) for k in ordered}
-        if len(set(lengths.values())) != 1 or 0 in lengths.values():
-            raise UserInputError(
-                f"episode {n}: expected every array to have the same number of frames T >= 1, got {lengths}"
-            )
-        for key in ordered:
-            array = np.asarray(episode[key])
-            if key in cameras:
-                if array.dtype != np.uint8 or array.ndim != 4 or array.shape[-1] != 3:
-                    raise UserInputError(
-                        f"episode {n} {key}: expected uint8 [T, H, W, 3], got {array.dtype} {array.shape}"
-                    )
-                shape = tuple(int(s) for s in array.shape[1:])
-                if video and (shape[0] % 2 or shape[1] % 2):
-                    raise UserInputError(
-                        f"episode {n} {key}: yuv420p video needs an even height and width, got {shape[0]}x{shape[1]}; "
-                        "crop a row/column or write with video=False"
-                    )
-                spec = {
-                    "dtype": "video" if video else "image",
-                    "shape": shape,
-                    "names": ["height", "width", "channels"],
-                }
-            else:
-                if array.dtype.name not in _NUMERIC_DTYPES or array.ndim not in (1, 2):
-                    raise UserInputError(
-                        f"episode {n} {key}: expected a [T] or [T, D] array of {', '.join(_NUMERIC_DTYPES)}, "
-                        f"got {array.dtype} {array.shape}"
-                    )
-                shape = (1,) if array.ndim == 1 else (int(array.shape[1]),)
-                names = None if array.ndim == 1 else [f"{key.split('.')[-1]}_{i}" for i in range(shape[0])]
-                spec = {"dtype": array.dtype.name, "shape": shape, "names": names}
-            if key in features and (features[key]["shape"] != spec["shape"] or features[key]["dtype"] != spec["dtype"]):
-                raise UserInputError(
-                    f"episode {n} {key}: {spec['dtype']} {spec['shape']} differs from episode 0's "
-                    f"{features[key]['dtype']} {features[key]['shape']}; "
-                    "every episode must have the same shapes"
-                )
-            features[key] = spec
+        _check_episode(episode, n, order, features, video)
     return features
 
 
@@ -361,7 +380,7 @@ def _json_ready(stats: dict[str, dict[str, np.ndarray]]) -> dict[str, dict[str, 
 
 def write_dataset(
     root: str | Path,
-    episodes: Sequence[dict[str, Any]],
+    episodes: Iterable[dict[str, Any]],
     *,
     fps: int,
     video: bool,
@@ -376,7 +395,9 @@ def write_dataset(
     [T, H, W, 3], ``observation.state`` [T, S], ``action`` [T, A], and any other
     numeric [T] or [T, D] arrays. ``video`` chooses mp4 files (``codec`` h264 or
     av1, quality ``crf``, a keyframe every ``gop`` frames) or PNG images inside the
-    parquet. Returns ``root``.
+    parquet. ``episodes`` may be any iterable: with PNG images each episode is checked and
+    written as it arrives and only its numbers are kept (for the statistics), so a generator
+    writes a dataset larger than memory; video keeps them all (one mp4 per camera). Returns ``root``.
     """
     import pyarrow as pa
     import pyarrow.parquet as pq
@@ -387,13 +408,23 @@ def write_dataset(
     if isinstance(fps, bool) or not isinstance(fps, (int, np.integer)) or fps < 1:
         raise UserInputError(f"fps: expected a whole number >= 1 (LeRobot stores an integer), got {fps!r}")
     options = VideoOptions(codec=codec, crf=crf, gop=gop)
-    features = _check_episodes(episodes, video)
+    if video:
+        # One mp4 per camera holds every episode's frames, encoded after the tables: keep them all.
+        episodes = list(episodes)
+        features = _check_episodes(episodes, video)
+        first = episodes[0]
+        stream: Iterator[dict[str, Any]] = iter(episodes)
+    else:
+        # PNG frames go into the table episode by episode: check each as it arrives and keep none of its images.
+        stream = iter(episodes)
+        first = next(stream, None)
+        features = _check_episodes([first] if first is not None else [], video)
+        stream = _prepended([first], stream)
+    order = _key_order(first)
+    del first  # the stream holds episode 0 until it is written, and nothing after
     cameras = [k for k, s in features.items() if s["dtype"] in ("image", "video")]
     videos = [k for k, s in features.items() if s["dtype"] == "video"]
-    tasks: list[str] = []
-    for episode in episodes:
-        if episode["task"] not in tasks:
-            tasks.append(episode["task"])
+    tasks: list[str] = []  # in order of first appearance
 
     index_features = {
         "timestamp": {"dtype": "float32", "shape": (1,), "names": None},
@@ -422,14 +453,21 @@ def write_dataset(
         schema = _data_schema(all_features)
         data_file = tmp / DATA_PATH.format(chunk_index=0, file_index=0)
         data_file.parent.mkdir(parents=True)
-        lengths = [len(np.asarray(e[cameras[0] if cameras else next(iter(features))])) for e in episodes]
-        starts = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(int)
+        lengths: list[int] = []
+        starts: list[int] = []
         episode_rows: list[dict[str, Any]] = []
         totals: dict[str, np.ndarray] = {}  # camera -> pixel histogram over all episodes
         numeric_all: dict[str, list[np.ndarray]] = {}  # feature -> each episode's values
+        total_hint = len(episodes) if isinstance(episodes, Sized) else None
         with pq.ParquetWriter(data_file, schema) as writer:
-            for n, episode in enumerate(tqdm(episodes, desc="writing episodes", unit="ep", disable=None)):
+            for n, episode in enumerate(tqdm(stream, desc="writing episodes", unit="ep", total=total_hint, disable=None)):
+                if n and not video:
+                    _check_episode(episode, n, order, features, video)
+                if episode["task"] not in tasks:
+                    tasks.append(episode["task"])
                 task = tasks.index(episode["task"])
+                starts.append(int(sum(lengths)))
+                lengths.append(len(np.asarray(episode[cameras[0] if cameras else next(iter(features))])))
                 table = _episode_table(episode, features, n, int(starts[n]), task, int(fps), schema)
                 writer.write_table(table)
                 row: dict[str, Any] = {
@@ -483,14 +521,14 @@ def write_dataset(
         info = {
             "codebase_version": CODEBASE_VERSION,
             "robot_type": robot_type,
-            "total_episodes": len(episodes),
+            "total_episodes": len(lengths),
             "total_frames": total,
             "total_tasks": len(tasks),
             "chunks_size": 1000,
             "data_files_size_in_mb": 100,
             "video_files_size_in_mb": 200,
             "fps": int(fps),
-            "splits": {"train": f"0:{len(episodes)}"},
+            "splits": {"train": f"0:{len(lengths)}"},
             "data_path": DATA_PATH,
             "video_path": VIDEO_PATH if videos else None,
             "features": {k: {**s, "shape": list(s["shape"])} for k, s in all_features.items()},
@@ -502,5 +540,5 @@ def write_dataset(
         with contextlib.suppress(FileNotFoundError):
             shutil.rmtree(tmp)
         raise
-    logger.info("wrote %d episodes (%d frames) to %s", len(episodes), total, target)
+    logger.info("wrote %d episodes (%d frames) to %s", len(lengths), total, target)
     return target

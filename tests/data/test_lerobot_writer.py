@@ -285,3 +285,49 @@ def test_bad_fps(tmp_path, fps):
 def test_bad_video_options(kwargs, message):
     with pytest.raises(UserInputError, match=message):
         VideoOptions(**kwargs)
+
+
+@pytest.mark.parametrize("video", [False, True])
+def test_a_generator_writes_the_same_files_as_a_list(tmp_path, video):
+    episodes = fixture_episodes()
+    write_dataset(tmp_path / "list", episodes, fps=10, video=video)
+    write_dataset(tmp_path / "gen", (e for e in fixture_episodes()), fps=10, video=video)
+    assert files_of(tmp_path / "list") == files_of(tmp_path / "gen")
+
+
+def test_image_mode_keeps_no_episode_it_has_written(tmp_path):
+    """With PNG frames the writer holds one episode at a time: earlier episodes' frames are freed as it goes."""
+    import gc
+    import weakref
+
+    base = fixture_episodes()
+    refs: list[weakref.ref] = []
+    alive_before: list[int] = []  # earlier episodes' frame arrays still alive when episode n is asked for
+
+    def stream():
+        for n in range(8):
+            gc.collect()
+            alive_before.append(sum(r() is not None for r in refs[:-1]))  # the one just yielded may be in use
+            episode = {k: (v.copy() if isinstance(v, np.ndarray) else v) for k, v in base[n % len(base)].items()}
+            refs.append(weakref.ref(episode[IMAGE]))
+            yield episode
+
+    write_dataset(tmp_path / "ds", stream(), fps=10, video=False)
+    assert alive_before == [0] * 8
+    assert len(open_dataset(tmp_path / "ds").episodes) == 8
+
+
+def test_a_bad_episode_late_in_a_generator_is_named_and_nothing_is_written(tmp_path):
+    episodes = fixture_episodes()
+    bad = dict(episodes[1])
+    bad["action"] = bad["action"][:, :2]
+
+    def stream():
+        yield from episodes
+        yield bad
+
+    with pytest.raises(UserInputError, match=rf"episode {len(episodes)} action: float32 \(2,\) differs from episode 0's"):
+        write_dataset(tmp_path / "ds", stream(), fps=10, video=False)
+    assert not (tmp_path / "ds").exists() and list(tmp_path.iterdir()) == []
+    with pytest.raises(UserInputError, match="needs at least one episode; got none"):
+        write_dataset(tmp_path / "ds", iter([]), fps=10, video=False)

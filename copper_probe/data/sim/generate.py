@@ -25,7 +25,7 @@ import shutil
 import tempfile
 import zipfile
 from collections.abc import Callable, Iterator
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -365,20 +365,22 @@ def _save_npz(path: Path, **arrays: np.ndarray) -> None:
                 np.lib.format.write_array(fh, np.ascontiguousarray(array), allow_pickle=False)
 
 
-def _write_masks(root: Path, config: SimulateConfig, episodes: list[SimulatedEpisode]) -> None:
+def _write_masks_info(masks: Path, config: SimulateConfig) -> None:
     info = {
         "classes": list(MASK_CLASSES),
         "cameras": list(LAYOUT_CAMERAS[config.layout]),
         "layout": "masks/episode_{episode_index:06d}/{camera}.npz, array 'mask' uint8 [frames, height, width]",
     }
-    atomic_write_text(root / "masks" / "info.json", json.dumps(info, indent=2) + "\n")
-    for index, ep in enumerate(episodes):
-        if ep.masks is None:
-            raise RuntimeError(f"episode {index} was simulated without masks")
-        for cam, mask in ep.masks.items():
-            target = root / "masks" / f"episode_{index:06d}" / f"{cam}.npz"
-            with atomic_path(target) as tmp:
-                _save_npz(tmp, mask=mask)
+    atomic_write_text(masks / "info.json", json.dumps(info, indent=2) + "\n")
+
+
+def _write_episode_masks(masks: Path, index: int, ep: SimulatedEpisode) -> None:
+    if ep.masks is None:
+        raise RuntimeError(f"episode {index} was simulated without masks")
+    for cam, mask in ep.masks.items():
+        target = masks / f"episode_{index:06d}" / f"{cam}.npz"
+        with atomic_path(target) as tmp:
+            _save_npz(tmp, mask=mask)
 
 
 def write_simulated_dataset(
@@ -410,21 +412,26 @@ def write_simulated_dataset(
             raise UserInputError(
                 f"video storage needs even image sizes (yuv420p), got {', '.join(odd)}; pass even sizes or --image"
             )
-    episodes = list(simulate_episodes(config, progress=progress, workers=workers, driver=driver))
     out.parent.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent))
+    episodes: list[SimulatedEpisode] = []  # what the summary needs of each episode, without its frames or masks
+    masks = staging / "masks"
+
+    def stream() -> Iterator[dict[str, Any]]:
+        # Each episode goes to the writer (and its masks to disk) as it is simulated, so memory holds one
+        # episode's frames at a time, not the dataset's (with PNG storage; video keeps every frame to encode).
+        for index, ep in enumerate(simulate_episodes(config, progress=progress, workers=workers, driver=driver)):
+            if config.masks:
+                _write_episode_masks(masks, index, ep)
+            episodes.append(replace(ep, episode={"task": ep.episode["task"]}, masks=None))
+            yield ep.episode
+
     try:
         root = staging / "dataset"
-        write_dataset(
-            root,
-            [ep.episode for ep in episodes],
-            fps=config.fps,
-            video=video,
-            codec=codec,
-            robot_type=ROBOT_TYPE,
-        )
+        write_dataset(root, stream(), fps=config.fps, video=video, codec=codec, robot_type=ROBOT_TYPE)
         if config.masks:
-            _write_masks(root, config, episodes)
+            _write_masks_info(masks, config)
+            masks.rename(root / "masks")
         summary = {
             "toolkit_version": __version__,
             "config": config_record(config),
