@@ -109,7 +109,8 @@ python tools/closed_loop_study.py build/study
    mean state instead of their own, so the policy must find the arm and the objects in the images;
    `--hold-world` (the same numbers, ~1.6× the steps/s, ~16 GB at 400 episodes per task) keeps the pooled pixel tokens in
    memory, so the runs go one at a time on a 24 GB machine (`LANES=1`, the script's default).
-3. `copper-probe evaluate VARIANT --rollouts 10 --perturbations` for all six, and surgery in the loop on `full`
+3. `copper-probe evaluate VARIANT --rollouts 10 --perturbations` for all six, surgery in the loop on `full`, and
+   `copper-probe evaluate VARIANT --closed-loop-only --rollouts 50` for the clean rates with narrower intervals
    (`tools/closed_loop_study.py` lists every command).
 
 Why the world changed for these variants: object yaws are drawn in ±30° (they were ±45°: a cube looks the same every
