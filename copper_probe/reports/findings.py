@@ -135,7 +135,8 @@ def findings_markdown(checks: list[dict[str, Any]], evaluation: dict[str, Any] |
             for c in clean_checks(evaluation):
                 lines.append(f"| {c['claim']} | {c['difference']} (paper: {c['expect']} 0) | "
                              f"{signed_interval(c['stats'])} | **{verdict(c['stats'], c['expect'])}** |")  # fmt: skip
-            lines.append("")
+            lines += ["", "These intervals are over scenes for one training run per variant: they leave out how much "
+                      "a variant's success moves from one training run to the next.", ""]
         lines += [_acting_summary(evaluation), ""]
         if evaluation.get("conditions") and len(evaluation["conditions"]) > 1:
             lines += ["## The paper's headline in closed loop", "",

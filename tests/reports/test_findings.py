@@ -117,3 +117,4 @@ def test_the_acting_summary_reads_the_clean_evaluation_with_more_rollouts():
                            probe_grid=(19, 5))  # fmt: skip
     assert "with 50 per task (the paper's LIBERO protocol" in md and "the first 10 per task are those above" in md
     assert "| `full` | 27/50 | 25/50 | 11/50 | 50/50 | 113/200 (0.56 [" in md
+    assert "one training run per variant: they leave out how much" in md
