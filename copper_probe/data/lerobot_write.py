@@ -466,7 +466,7 @@ def write_dataset(
                 if episode["task"] not in tasks:
                     tasks.append(episode["task"])
                 task = tasks.index(episode["task"])
-                starts.append(int(sum(lengths)))
+                starts.append(starts[-1] + lengths[-1] if starts else 0)
                 lengths.append(len(np.asarray(episode[cameras[0] if cameras else next(iter(features))])))
                 table = _episode_table(episode, features, n, int(starts[n]), task, int(fps), schema)
                 writer.write_table(table)
