@@ -12,13 +12,18 @@ Runs, with the toolkit's own commands (each printed before it runs):
 4. ``evaluate --closed-loop-only --rollouts 50`` of every variant (``--clean-rollouts``: the
    paper's LIBERO protocol of 50 per task, on the same scene seeds), for clean rates with
    intervals a quarter as wide as those of step 1's per-condition rollouts;
+5. with ``--replicate-seed S --train-ds DS``: every trained variant trained again by ``copper-probe
+   train`` with the shipped recipe but ``--seed S`` (checked: the run's settings equal the shipped
+   ones but for the seed), one run at a time, and step 4's evaluation of each, so the study
+   states how far a variant's success moves between two training runs;
 
 then writes ``copper_probe/assets/variants/evaluation.json`` (the evaluation, plus
-``surgery`` with one closed-loop result per mode and the bases' provenance, and ``clean``
-with step 4's results and command) and the
+``surgery`` with one closed-loop result per mode and the bases' provenance, ``clean``
+with step 4's results and command, and ``replicates`` with step 5's) and the
 plot ``reports/demo/closed_loop.png`` (success against condition, one line per variant).
 
 Usage: python tools/closed_loop_study.py WORK_DIR [--rollouts 10] [--clean-rollouts 50] [--jobs 2]
+                                        [--replicate-seed 1 --train-ds DS]
 Deterministic: the same inputs give the same JSON. Each step is skipped when its output exists.
 """
 
@@ -42,6 +47,39 @@ MODES = ("nuisance", "temporal", "random")
 RANK = 8
 BASES_SEED = 2000
 CLEAN_ROLLOUTS = 50  # per task: the paper's LIBERO protocol
+REPLICATED = ("full", "no_future", "no_vision", "no_future_no_vision", "no_world")  # the trained variants (not the reference)
+
+
+def train_command(variant: str, seed: int, ds: str, out: str) -> list[str]:
+    """The shipped variant's training command with another seed (its recipe's flags from its training.json)."""
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from variants_build_md import recipe_flags
+
+    tc = json.loads((ASSETS / variant / "training.json").read_text())["train_config"]
+    return ["copper-probe", "train", ds, "--out", out, "--variant", variant, "--steps", str(tc["steps"]),
+            "--seed", str(seed), "--threads", "1", "--checkpoint-every", str(tc["checkpoint_every"]),
+            *shlex.split(recipe_flags(tc)), "--hold-world"]  # fmt: skip
+
+
+def same_recipe(variant: str, run_dir: Path, seed: int) -> dict:
+    """The replicate's record, after checking that its settings are the shipped variant's but for the seed."""
+    shipped = json.loads((ASSETS / variant / "training.json").read_text())
+    record = json.loads((run_dir / "training.json").read_text())
+    from dataclasses import fields
+
+    from copper_probe.training.trainer import TrainConfig
+
+    # Settings added to the trainer after a run was recorded count at their defaults.
+    defaults = json.loads(json.dumps({f.name: f.default for f in fields(TrainConfig)}))
+    a, b = {**defaults, **shipped["train_config"]}, {**defaults, **record["train_config"]}
+    a.pop("seed"), b.pop("seed")
+    differ = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
+    if differ or record["train_config"]["seed"] != seed or not record.get("complete"):
+        raise SystemExit(f"{run_dir}: not the shipped {variant} recipe at seed {seed} (settings that differ: "
+                         f"{', '.join(differ) or 'none'}; complete: {record.get('complete')})")
+    if record["dataset"]["fingerprint"] != shipped["dataset"]["fingerprint"]:
+        raise SystemExit(f"{run_dir}: trained on another dataset than the shipped {variant}; pass its --train-ds")
+    return record
 
 
 def run(args: list[str]) -> None:
@@ -59,6 +97,11 @@ def main() -> int:
     p.add_argument("--variants", nargs="+", default=list(VARIANTS), help="shipped variants to evaluate (default all)")
     p.add_argument("--out", type=Path, default=None, help="where the merged JSON goes (default: the shipped evaluation.json)")
     p.add_argument("--bases-episodes", type=int, default=10, help="episodes per task of the bases' dataset")
+    p.add_argument("--replicate-seed", type=int, default=None, metavar="S",
+                   help="also train every variant again with --seed S (the shipped recipe otherwise) and evaluate its "
+                        "clean closed loop as step 4 does (default: no replicates)")
+    p.add_argument("--train-ds", type=Path, default=None,
+                   help="the shipped variants' training dataset, for --replicate-seed runs not yet trained")
     a = p.parse_args()
     work = a.work.resolve()
     work.mkdir(parents=True, exist_ok=True)
@@ -106,6 +149,28 @@ def main() -> int:
         for j in jobs:
             j.result()
 
+    replicated = [v for v in REPLICATED if v in a.variants and (ASSETS / v / "config.json").is_file()]
+    seed = a.replicate_seed
+    if seed is not None and a.clean_rollouts:
+        # One training at a time (a run holding its world tokens takes most of a 24 GB machine); each finished
+        # run's evaluation goes on beside the next training.
+        with ThreadPoolExecutor(1) as pool:
+            jobs = []
+            for v in replicated:
+                out = work / f"replicate{seed}_clean_{v}.json"
+                run_dir = work / f"seed{seed}" / v
+                if out.is_file():
+                    continue
+                done = (run_dir / "training.json").is_file() and json.loads((run_dir / "training.json").read_text()).get("complete")
+                if not done:
+                    if a.train_ds is None:
+                        raise SystemExit(f"--replicate-seed {seed}: {run_dir} is not trained yet; pass --train-ds DS")
+                    run(train_command(v, seed, str(a.train_ds), str(run_dir)))
+                same_recipe(v, run_dir, seed)
+                jobs.append(pool.submit(run, ["copper-probe", "evaluate", str(run_dir), *clean_args, "--json", str(out)]))
+            for j in jobs:
+                j.result()
+
     merged: dict = {"config": None, "conditions": None, "variants": {}, "surgery": None}
     for v in a.variants:
         f = work / f"evaluate_{v}.json"
@@ -131,8 +196,17 @@ def main() -> int:
                            "command": "copper-probe evaluate VARIANT " + " ".join(clean_args[:-2]),
                            "variants": {v: json.loads((work / f"clean_{v}.json").read_text())["variants"][v]["closed_loop"]
                                         for v in a.variants if (work / f"clean_{v}.json").is_file()}}  # fmt: skip
+    if seed is not None and a.clean_rollouts:
+        runs = {v: json.loads((work / f"replicate{seed}_clean_{v}.json").read_text())["variants"] for v in replicated}
+        merged["replicates"] = {
+            "seed": seed, "rollouts": a.clean_rollouts,
+            "train": {v: shlex.join(train_command(v, seed, "TRAIN_DS", v)) for v in replicated},
+            "command": "copper-probe evaluate RUN " + " ".join(clean_args[:-2]),
+            "variants": {v: next(iter(r.values()))["closed_loop"] for v, r in runs.items()},
+        }  # fmt: skip
     merged["regenerate"] = "python tools/closed_loop_study.py WORK_DIR --rollouts %d" % a.rollouts + (
-        "" if a.clean_rollouts == CLEAN_ROLLOUTS else f" --clean-rollouts {a.clean_rollouts}")
+        "" if a.clean_rollouts == CLEAN_ROLLOUTS else f" --clean-rollouts {a.clean_rollouts}") + (
+        "" if seed is None else f" --replicate-seed {seed} --train-ds TRAIN_DS")
     target = a.out if a.out is not None else ASSETS / "evaluation.json"
     target.write_text(json.dumps(merged, indent=2, sort_keys=True) + "\n")
     from copper_probe.reports.closed_loop import closed_loop_plot

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Rebuild the shipped variants from nothing: the training dataset, the five trained variants,
-# the state-only reference, and their closed-loop study.
+# the state-only reference, and their closed-loop study (which trains each variant a second time, --seed 1).
 # Usage: tools/train_variants.sh [WORK_DIR]        (STEPS=8000 by default; deterministic at --threads 1)
 # The defaults are the shipped recipe; each can be changed:
 #   EPISODES=N       expert episodes per task (default 400)
@@ -51,5 +51,5 @@ for v in full no_future no_vision no_future_no_vision no_world state_only; do
   cp "$work/$v"/{config.json,model.safetensors,text_embeddings.safetensors,training.json} "$dest/$v/"
 done
 # The closed-loop study evaluates the shipped variants by name, so it runs after the copy.
-python "$here/closed_loop_study.py" "$work/study" --rollouts 10
+python "$here/closed_loop_study.py" "$work/study" --rollouts 10 --replicate-seed 1 --train-ds "$work/train_ds"
 python "$here/variants_build_md.py" "$work"

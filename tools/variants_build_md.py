@@ -21,13 +21,21 @@ VARIANTS = ("full", "no_future", "no_vision", "no_future_no_vision", "no_world",
 
 # Training flags that differ from the defaults are part of the recipe's command (name in train_config, flag).
 RECIPE_FLAGS = (("world_pool", "--world-pool"), ("augment_shift", "--augment-shift"), ("state_dropout", "--state-dropout"),
-                ("early_frames", "--early-frames"), ("early_weight", "--early-weight"), ("weights_ema", "--weights-ema"))
+                ("early_frames", "--early-frames"), ("early_weight", "--early-weight"), ("weights_ema", "--weights-ema"),
+                ("relative_actions", "--relative-actions"))
+
+
+def _flag_value(value: object) -> str:
+    if isinstance(value, (list, tuple)):
+        return ",".join(str(v) for v in value)
+    return f"{value:g}"
 
 
 def recipe_flags(tc: dict) -> str:
     """`` --flag value`` for every recipe setting of ``tc`` that is not the trainer's default."""
     defaults = {f.name: f.default for f in fields(TrainConfig)}
-    return "".join(f" {flag} {tc[name]:g}" for name, flag in RECIPE_FLAGS if name in tc and tc[name] != defaults[name])
+    return "".join(f" {flag} {_flag_value(tc[name])}" for name, flag in RECIPE_FLAGS
+                   if name in tc and _flag_value(tc[name]) != _flag_value(defaults[name]))  # fmt: skip
 
 
 def world_source(tc: dict) -> str:
@@ -80,7 +88,7 @@ them. `evaluation.json` is the closed-loop study of all six
 
 ```bash
 tools/train_variants.sh build/     # runs the commands below (resumable), then copies the files here
-python tools/closed_loop_study.py build/study
+python tools/closed_loop_study.py build/study --replicate-seed 1 --train-ds build/train_ds
 ```
 
 1. Dataset ({len(sim['tasks'])} tasks × {sim['episodes_per_task']} expert episodes of {sim['frames']} frames, scene base seed
@@ -110,7 +118,9 @@ python tools/closed_loop_study.py build/study
    `--hold-world` (the same numbers, ~1.6× the steps/s, ~16 GB at 400 episodes per task) keeps the pooled pixel tokens in
    memory, so the runs go one at a time on a 24 GB machine (`LANES=1`, the script's default).
 3. `copper-probe evaluate VARIANT --rollouts 10 --perturbations` for all six, surgery in the loop on `full`, and
-   `copper-probe evaluate VARIANT --closed-loop-only --rollouts 50` for the clean rates with narrower intervals
+   `copper-probe evaluate VARIANT --closed-loop-only --rollouts 50` for the clean rates with narrower intervals,
+   and each trained variant trained again with `--seed 1` (the same recipe otherwise, checked against its
+   `training.json`) and evaluated the same way, for the spread between two runs of one recipe
    (`tools/closed_loop_study.py` lists every command).
 
 Why the world changed for these variants: object yaws are drawn in ±30° (they were ±45°: a cube looks the same every

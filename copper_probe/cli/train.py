@@ -9,6 +9,7 @@ from typing import Any
 from copper_probe._atomic import check_writable
 from copper_probe.cli.output import add_json_flag, emit, json_file
 from copper_probe.models.shipped import resolve_checkpoint
+from copper_probe.parsing import int_list
 from copper_probe.reports.closed_loop import format_table
 from copper_probe.training.evaluate import CONDITIONS, EvalConfig, evaluate_many
 from copper_probe.training.trainer import TrainConfig, init_settings, train
@@ -50,6 +51,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--state-dropout", type=float, default=0.0, metavar="P",
                    help="probability per sample of showing the policy the mean state instead of its own, so that "
                         "it must find the arm and the objects in the images (default 0: never)")
+    p.add_argument("--relative-actions", type=int_list, default=(), metavar="D,D,...",
+                   help="train these action channels relative to the state at each chunk's first frame "
+                        "(a_d - s_d(t); evaluation adds the state back), e.g. 0,1,2,3 for the simulated arm's "
+                        "x, y, z and yaw (default: none, absolute targets as in the release)")
     p.add_argument("--early-frames", type=int, default=0, metavar="N",
                    help="the first N frames of each episode (the approach, where the chunk depends on where the "
                         "object lies) are drawn --early-weight times as often (default 0: uniform)")
@@ -118,6 +123,7 @@ def run_train(args: argparse.Namespace) -> int:
                        checkpoint_every=args.checkpoint_every, log_every=args.log_every,
                        augment_shift=args.augment_shift, state_dropout=args.state_dropout,
                        early_frames=args.early_frames, early_weight=args.early_weight,
+                       relative_actions=args.relative_actions,
                        **world_pool_settings(args.world_pool), **init_settings(args.init))  # fmt: skip
     record = train(args.dataset, args.out, tcfg, resume=not args.no_resume, overwrite=args.overwrite,
                    stop_after=args.stop_after, show_progress=sys.stderr.isatty(), init=args.init,

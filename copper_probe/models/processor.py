@@ -218,7 +218,45 @@ def check_normalization(norm: Any) -> dict[str, Any] | None:
         for part in ("center", "scale"):
             if part not in entry:
                 raise UserInputError(f"checkpoint_normalization.{name} has no {part!r}; it needs center and scale")
+        if RELATIVE_KEY in entry:
+            dims = entry[RELATIVE_KEY]
+            width = len(entry["center"]) if isinstance(entry["center"], Sequence) else 0
+            if name != "action" or not isinstance(dims, Sequence) or isinstance(dims, str) or not all(
+                isinstance(d, int) and not isinstance(d, bool) and 0 <= d < width for d in dims
+            ) or len(set(dims)) != len(dims):
+                raise UserInputError(
+                    f"checkpoint_normalization.{name}.{RELATIVE_KEY} is {dims!r}; expected, on the action entry only, "
+                    f"distinct channel indices in 0..{max(width - 1, 0)}"
+                )
     return dict(norm)
+
+
+# Action channels stored relative to the state at the chunk's first frame (checkpoint_normalization.action):
+# channel d of every action in a chunk a_{t:t+H} is kept as a_d - s_d(t), the state's channel d at frame t.
+RELATIVE_KEY = "relative_to_state"
+
+
+def relative_dims(entry: Mapping[str, Any] | None) -> tuple[int, ...]:
+    """The action channels an entry stores relative to the state (() for absolute actions, the release's)."""
+    return tuple(int(d) for d in (entry or {}).get(RELATIVE_KEY, ()))
+
+
+def chunk_to_relative(chunk: np.ndarray, state: np.ndarray, dims: Sequence[int]) -> np.ndarray:
+    """Absolute action chunks [n, H, A] -> stored form: channels ``dims`` minus the state [n, P] they start from."""
+    out = np.array(chunk, dtype=np.float64)
+    if dims:
+        d = list(dims)
+        out[..., d] -= np.asarray(state, dtype=np.float64)[:, None, d]
+    return out
+
+
+def chunk_from_relative(chunk: np.ndarray, state: np.ndarray, dims: Sequence[int]) -> np.ndarray:
+    """The inverse of :func:`chunk_to_relative`: stored chunks [n, H, A] -> absolute targets, in ``chunk``'s dtype."""
+    out = np.array(chunk)
+    if dims:
+        d = list(dims)
+        out[..., d] = (out[..., d].astype(np.float64) + np.asarray(state, dtype=np.float64)[:, None, d]).astype(out.dtype)
+    return out
 
 
 def zscore_entry(x: np.ndarray) -> dict[str, Any]:

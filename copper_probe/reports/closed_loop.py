@@ -217,6 +217,31 @@ def clean_checks(doc: Mapping[str, Any]) -> list[dict[str, Any]]:
     return checks
 
 
+def replicate_markdown(doc: Mapping[str, Any]) -> str:
+    """Markdown: each variant's clean success in its shipped run (``doc["clean"]``) and in a second training run
+    of the same recipe with another seed (``doc["replicates"]``, the same scenes), their mean and difference."""
+    rep, shipped = doc["replicates"], (doc.get("clean") or {}).get("variants", {})
+    lines = [f"| variant | shipped run | run with `--seed {rep['seed']}` | mean of the two | second − shipped |",
+             "|---|---|---|---|---|"]  # fmt: skip
+    for name, cl in rep["variants"].items():
+        base = shipped.get(name)
+        if base is None:
+            lines.append(f"| `{name}` | – | {_cell(cl, drop=False)} | – | – |")
+            continue
+        mean = (base["successes"] + cl["successes"]) / (base["rollouts"] + cl["rollouts"])
+        lines.append(f"| `{name}` | {_cell(base, drop=False)} | {_cell(cl, drop=False)} | {mean:.2f} | "
+                     f"{cl['rate'] - base['rate']:+.3f} |")  # fmt: skip
+    return "\n".join(lines)
+
+
+def replicate_checks(doc: Mapping[str, Any]) -> list[dict[str, Any]]:
+    """:func:`clean_checks` on the second training runs (``doc["replicates"]``): the same claims, other runs."""
+    rep = doc.get("replicates")
+    if not rep:
+        return []
+    return clean_checks({"clean": {"rollouts": rep["rollouts"], "variants": rep["variants"]}})
+
+
 def format_table(result: dict[str, Any]) -> str:
     """The evaluation as text tables: one row per variant; with conditions, success per condition."""
     rows = []

@@ -20,6 +20,8 @@ from copper_probe.reports.closed_loop import (
     closed_loop_checks,
     closed_loop_markdown,
     format_table,
+    replicate_checks,
+    replicate_markdown,
 )
 
 
@@ -137,6 +139,8 @@ def findings_markdown(checks: list[dict[str, Any]], evaluation: dict[str, Any] |
                              f"{signed_interval(c['stats'])} | **{verdict(c['stats'], c['expect'])}** |")  # fmt: skip
             lines += ["", "These intervals are over scenes for one training run per variant: they leave out how much "
                       "a variant's success moves from one training run to the next.", ""]
+            if evaluation.get("replicates"):
+                lines += _replicates_section(evaluation, clean_checks(evaluation))
         lines += [_acting_summary(evaluation), ""]
         if evaluation.get("conditions") and len(evaluation["conditions"]) > 1:
             lines += ["## The paper's headline in closed loop", "",
@@ -152,6 +156,35 @@ def findings_markdown(checks: list[dict[str, Any]], evaluation: dict[str, Any] |
                              f"{signed_interval(c['stats'])} | **{verdict(c['stats'], c['expect'])}** |")  # fmt: skip
             lines += ["", CAVEAT, ""]
     return "\n".join(lines)
+
+
+def _replicates_section(evaluation: dict[str, Any], first: list[dict[str, Any]]) -> list[str]:
+    """Every variant trained a second time (another seed, the same recipe and scenes): its success beside the shipped
+    run's, the clean checks on the second runs, and whether each check's verdict holds in both runs."""
+    rep = evaluation["replicates"]
+    lines = [f"A second training run of every variant, the same recipe with `--seed {rep['seed']}` "
+             f"(`{next(iter(rep['train'].values()))}` for `{next(iter(rep['train']))}`; the others alike), evaluated "
+             "on the same scenes, shows how far success moves between two runs of one recipe:", "",
+             replicate_markdown(evaluation), "", "| claim (second runs) | difference | mean [95% CI] | verdict |",
+             "|---|---|---|---|"]  # fmt: skip
+    second = replicate_checks(evaluation)
+    for c in second:
+        lines.append(f"| {c['claim']} | {c['difference']} (paper: {c['expect']} 0) | "
+                     f"{signed_interval(c['stats'])} | **{verdict(c['stats'], c['expect'])}** |")  # fmt: skip
+    both = {c["difference"]: c for c in first}
+    said = []
+    for c in second:
+        a = both.get(c["difference"])
+        if a is None:
+            continue
+        va, vb = verdict(a["stats"], a["expect"]), verdict(c["stats"], c["expect"])
+        same = va.split(" (")[0] == vb.split(" (")[0]
+        said.append(f"{c['difference']}: {va.split(' (')[0]} in the shipped runs, {vb.split(' (')[0]} in the second "
+                    + ("(the same verdict)" if same else "(**the verdict changes with the training run**)"))
+    if said:
+        lines += ["", "Across the two runs: " + "; ".join(said) + ". A verdict that changes with the run is a "
+                  "property of one training run, not of the variant."]  # fmt: skip
+    return lines + [""]
 
 
 # The clean closed-loop success a shipped `full` should reach for its representation findings to describe a policy

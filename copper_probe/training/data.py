@@ -13,6 +13,8 @@ Conventions (stated, since the release's training code is not public):
   is the frame at the end of block k, t + (k + 1)·H / N_f, clamped to the last frame.
 * **Normalisation**: z-score per channel over the training episodes' frames, the
   standard deviation floored at 1e-3 (constant channels pass through centred).
+  Channels trained relative to the state (``train --relative-actions``) are a_d - s_d(t)
+  for every action of the chunk starting at frame t, z-scored over every chunk entry.
 * **Pooled pixel sources are not held**: a pooled patch (``pixel_projection='pool'``)
   costs more to keep (72 KB per frame at pool 2) than to recompute from the uint8
   views each batch, so :meth:`TrainingData.world_tokens` computes it per batch unless
@@ -31,7 +33,14 @@ import numpy as np
 import torch
 
 from copper_probe.errors import UserInputError
-from copper_probe.models.processor import apply_zscore, preprocess_views, zscore_entry
+from copper_probe.models.processor import (
+    RELATIVE_KEY,
+    apply_zscore,
+    chunk_to_relative,
+    preprocess_views,
+    relative_dims,
+    zscore_entry,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -102,6 +111,7 @@ def load_training_data(
     normalization: dict[str, Any] | None = None,
     show_progress: bool = False,
     hold_pooled: bool = False,
+    relative: Sequence[int] = (),
 ) -> TrainingData:
     """Decode and prepare ``episodes`` of the dataset ``ds`` for the model ``cfg``.
 
@@ -115,6 +125,9 @@ def load_training_data(
         hold_pooled: hold a pooled pixel source's tokens too (computed once after loading, from the uint8 views
             exactly as each batch would recompute them, so training gives the same numbers either way): ~70 KB of
             memory per frame at pool 2 for ~1.6x the training steps per second (``bench/bench_train.py``).
+        relative: action channels to store relative to the state at each chunk's first frame (a_d - s_d(t));
+            their statistics are then taken over every chunk entry. Ignored when ``normalization`` is given: its
+            action entry's ``relative_to_state`` decides.
     """
     from tqdm import tqdm
 
@@ -173,10 +186,28 @@ def load_training_data(
             f"{ds.root} has state [{state.shape[1]}] and action [{action.shape[1]}], the model takes "
             f"[{cfg.proprio_dim}] and [{cfg.action_dim}]; build the model from this dataset"
         )
-    if normalization is None:
-        normalization = {"action": zscore_entry(action), "proprio": zscore_entry(state)}
-    action_n = torch.from_numpy(apply_zscore(action, normalization["action"]))
-    chunks = action_n[torch.from_numpy(np.concatenate(chunk_rows))]  # (F, H, A)
+    rows = np.concatenate(chunk_rows)
+    dims = relative_dims(normalization["action"]) if normalization is not None else tuple(int(d) for d in relative)
+    bad = [d for d in dims if not 0 <= d < min(action.shape[1], state.shape[1])]
+    if bad:
+        raise UserInputError(
+            f"relative actions: channels {bad} are outside the {action.shape[1]} action and {state.shape[1]} state "
+            f"channels; name channels present in both (e.g. 0,1,2,3)"
+        )
+    if dims:
+        # Stored relative to the state each chunk starts from; statistics over every chunk entry (the offsets
+        # grow along the chunk, so per-frame actions would understate their spread).
+        rel = chunk_to_relative(action[rows], state, dims)  # (F, H, A) float64
+        if normalization is None:
+            entry = {**zscore_entry(rel.reshape(-1, rel.shape[-1])), RELATIVE_KEY: list(dims)}
+            normalization = {"action": entry, "proprio": zscore_entry(state)}
+        chunks = torch.from_numpy(apply_zscore(rel, normalization["action"]))
+        del rel
+    else:
+        if normalization is None:
+            normalization = {"action": zscore_entry(action), "proprio": zscore_entry(state)}
+        action_n = torch.from_numpy(apply_zscore(action, normalization["action"]))
+        chunks = action_n[torch.from_numpy(rows)]  # (F, H, A)
     if recompute_world and hold_pooled:
         world = _held_tokens(world_encoder, views, total)
         recompute_world = False

@@ -50,7 +50,10 @@ from copper_probe.models.pretrained import TEXT_EMBEDDINGS_FILE
 from copper_probe.models.processor import (
     NormalizationStats,
     apply_zscore,
+    chunk_from_relative,
+    chunk_to_relative,
     preprocess_views,
+    relative_dims,
 )
 from copper_probe.models.shipped import shipped_name
 from copper_probe.models.text_encoder import (
@@ -152,6 +155,7 @@ class PolicyRunner:
             raise UserInputError(f"{self.path} has no normalisation statistics; it was not written by the trainer")
         self.norm_entries = dict(loaded.normalization)  # {"action", "proprio"}: {"mode", "center", "scale"}
         self.norm = {k: NormalizationStats.from_dict(v) for k, v in self.norm_entries.items()}
+        self.relative = relative_dims(self.norm_entries.get("action"))  # action channels stored as a_d - s_d(t)
         self.decoder = FlowActionDecoder(ActionDecoderParts.from_policy(self.policy), decoder_layout(self.cfg),
                                          FlowConfig(num_steps=self.cfg.flow_steps))  # fmt: skip
         self.world = pixel_world_encoder(self.cfg) if self.cfg.use_world else None
@@ -203,7 +207,8 @@ class PolicyRunner:
         q = torch.from_numpy(apply_zscore(state, self.norm_entries["proprio"]))
         out = self.decoder.sample(z, enc.v, got.embeddings.float(), got.mask, q, seed=seed,
                                   normalization=self.norm["action"], row_seeds=row_seeds)  # fmt: skip
-        return out.actions.numpy(), out.normalized.numpy()
+        # Channels trained relative to the state get it back: the servos take absolute targets.
+        return chunk_from_relative(out.actions.numpy(), state, self.relative), out.normalized.numpy()
 
 
 class PolicyDriver:
@@ -259,9 +264,12 @@ def chunk_error(runner: PolicyRunner, dataset: str | Path | None, ecfg: EvalConf
     for e, (task, length, images_all, states, actions) in zip(held, heldout_episodes(runner, dataset), strict=True):
         ids = list(range(0, length, ecfg.chunk_stride))
         images = {k: v[ids] for k, v in images_all.items()}
-        truth = apply_zscore(actions, a_norm)[chunk_indices(length, horizon)[ids]]  # (n, H, A)
+        # In the stored form the policy predicts: relative channels as offsets from the chunk's first state.
+        rel = runner.relative
+        truth = apply_zscore(chunk_to_relative(actions[chunk_indices(length, horizon)[ids]], states[ids], rel), a_norm)
         _, pred = runner.act(images, states[ids], task, seed=ecfg.seed + e)
-        hold = apply_zscore(np.repeat(states[ids][:, None, :], horizon, axis=1), a_norm)
+        hold = apply_zscore(chunk_to_relative(np.repeat(states[ids][:, None, :], horizon, axis=1), states[ids], rel),
+                            a_norm)  # fmt: skip
         per_ep["policy"].append(float(np.mean((pred - truth) ** 2)))
         per_ep["mean"].append(float(np.mean(truth**2)))
         per_ep["hold_state"].append(float(np.mean((hold - truth) ** 2)))

@@ -113,6 +113,8 @@ class TrainConfig:
     state_dropout: float = 0.0  # probability per sample that the policy sees the mean state instead of its own
     early_frames: int = 0  # the first this many frames of each episode are drawn early_weight times as often
     early_weight: float = 1.0  # sampling weight of those frames against 1 for the rest (1: uniform)
+    # Action channels trained relative to the state at the chunk's first frame (a_d - s_d(t)); () = absolute.
+    relative_actions: tuple[int, ...] = ()
     init_sha256: str | None = None  # SHA-256 of the model.safetensors the weights start from (--init), None: fresh
 
     def __post_init__(self) -> None:
@@ -142,6 +144,13 @@ class TrainConfig:
             raise UserInputError(f"--early-frames must be an integer >= 0 (frames), got {early!r}")
         if not (math.isfinite(self.early_weight) and self.early_weight >= 1.0):
             raise UserInputError(f"--early-weight must be a finite number >= 1 (1: uniform), got {self.early_weight!r}")
+        rel = self.relative_actions
+        if not isinstance(rel, (tuple, list)) or not all(isinstance(d, int) and not isinstance(d, bool) and d >= 0
+                                                        for d in rel) or len(set(rel)) != len(rel):
+            raise UserInputError(
+                f"--relative-actions must name distinct channel indices >= 0 (e.g. 0,1,2,3), got {rel!r}"
+            )
+        object.__setattr__(self, "relative_actions", tuple(rel))
         pool = self.world_pool
         if not isinstance(pool, int) or isinstance(pool, bool) or pool < 0 or (pool and 16 % pool):
             raise UserInputError(f"--world-pool must be 0 or a divisor of the 16-pixel patch (2, 4, 8), got {pool!r}")
@@ -463,6 +472,17 @@ def _save_resume(out: Path, step: int, policy: Any, opt: torch.optim.Optimizer, 
     atomic_write_text(folder / "state.json", json.dumps(meta, sort_keys=True) + "\n")
 
 
+def _with_new_defaults(old: Any, new: dict[str, Any]) -> Any:
+    """A stored run identity with the settings added to TrainConfig since it was written filled in, where the new
+    run leaves them at their defaults: a run from an older toolkit resumes unless a new setting is really used."""
+    if not isinstance(old, dict) or not isinstance(old.get("train_config"), dict):
+        return old
+    defaults = json.loads(json.dumps({f.name: f.default for f in dataclasses.fields(TrainConfig)}))
+    added = {k: v for k, v in new["train_config"].items()
+             if k not in old["train_config"] and k in defaults and v == defaults[k]}  # fmt: skip
+    return {**old, "train_config": {**old["train_config"], **added}} if added else old
+
+
 def _load_resume(out: Path, policy: Any, opt: torch.optim.Optimizer, gen: torch.Generator,
                  identity: dict[str, Any], average: dict[str, torch.Tensor] | None = None,
                  ) -> tuple[int, list[dict[str, Any]], dict[str, float]]:  # fmt: skip
@@ -472,7 +492,7 @@ def _load_resume(out: Path, policy: Any, opt: torch.optim.Optimizer, gen: torch.
 
     folder = out / RESUME_DIR
     meta = json.loads((folder / "state.json").read_text(encoding="utf-8"))
-    if meta.get("identity") != identity:
+    if _with_new_defaults(meta.get("identity"), identity) != identity:
         old, new = meta.get("identity") or {}, identity
         diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
         raise UserInputError(
@@ -533,9 +553,16 @@ def train(dataset: str | Path, out: str | Path, tcfg: TrainConfig, *, resume: bo
     cams = dataset_cameras(ds)
     cfg = model_config(ds, cams, tcfg)
     keys = map_cameras(list(ds.cameras), [v.key for v in cfg.views])
+    outside = [d for d in tcfg.relative_actions if d >= min(cfg.action_dim, cfg.proprio_dim)]
+    if outside:
+        raise UserInputError(
+            f"--relative-actions {','.join(map(str, tcfg.relative_actions))}: channels {outside} are outside the "
+            f"{cfg.action_dim} action and {cfg.proprio_dim} state channels of {dataset}; name channels present in both"
+        )
     train_eps, held = holdout_episodes(ds, tcfg.holdout_per_task, tcfg.seed)
     identity = {"train_config": dataclasses.asdict(tcfg), "model_config": cfg.to_dict(),
                 "train_episodes": train_eps, "torch_threads": torch.get_num_threads()}  # fmt: skip
+    identity = json.loads(json.dumps(identity))  # as state.json holds it (tuples as lists), so a resume compares equal
     has_run = (out / RESUME_DIR / "state.json").is_file()
     if out.exists() and any(out.iterdir()):
         if overwrite:
@@ -545,7 +572,8 @@ def train(dataset: str | Path, out: str | Path, tcfg: TrainConfig, *, resume: bo
     out.mkdir(parents=True, exist_ok=True)
 
     world = pixel_world_encoder(cfg) if cfg.use_world else None
-    data = load_training_data(ds, cfg, keys, train_eps, world, show_progress=show_progress, hold_pooled=hold_world)
+    data = load_training_data(ds, cfg, keys, train_eps, world, show_progress=show_progress, hold_pooled=hold_world,
+                              relative=tcfg.relative_actions)  # fmt: skip
     text = word_table_embeddings(data.instructions, cfg.text_max_tokens, cfg.text_dim, tcfg.text_seed)
     all_instructions = sorted({e.task for e in ds.episodes})
     write_word_table(out / TEXT_EMBEDDINGS_FILE, all_instructions, cfg.text_max_tokens, cfg.text_dim, tcfg.text_seed)

@@ -79,6 +79,8 @@ def test_build_md_names_the_recipe_flags_that_differ_from_the_defaults():
     build = _load("variants_build_md")
     assert build.recipe_flags({"world_pool": 0, "state_dropout": 0.0, "early_frames": 0, "early_weight": 1.0}) == ""
     assert build.recipe_flags({"world_pool": 2, "state_dropout": 0.5}) == " --world-pool 2 --state-dropout 0.5"
+    assert build.recipe_flags({"relative_actions": [], "weights_ema": 0.0}) == ""
+    assert build.recipe_flags({"relative_actions": [0, 1, 2, 3]}) == " --relative-actions 0,1,2,3"
     assert "2×2 pixel cells (192 channels" in build.world_source({"world_pool": 2, "world_dim": 224, "world_position_dims": 32})
     assert "orthogonal projection to 96 dims" in build.world_source({"world_pool": 0, "world_dim": 128, "world_position_dims": 32})
 
@@ -153,3 +155,37 @@ def test_the_expert_driving_the_followed_loop_stacks(stack_tool):
                 break
         assert env.success() and log["grasped"] and log["max_red_z"] > 0.1 and log["min_xy_lifted"] < 0.02
         assert stack_tool.outcome(log, True, float(env.body_position("red_block")[2]), env.blue_half) == "stacked"
+
+
+def test_the_study_s_second_runs_use_the_shipped_recipe_and_are_checked_against_it(tmp_path):
+    import json
+    import shutil
+
+    study = _load("closed_loop_study")
+    cmd = study.train_command("full", 1, "DS", "OUT")
+    shipped = json.loads((study.ASSETS / "full" / "training.json").read_text())["train_config"]
+    assert cmd[:8] == ["copper-probe", "train", "DS", "--out", "OUT", "--variant", "full", "--steps"]
+    assert cmd[cmd.index("--steps") + 1] == str(shipped["steps"]) and cmd[cmd.index("--seed") + 1] == "1"
+    assert "--world-pool" in cmd and cmd[-1] == "--hold-world"
+    assert cmd[cmd.index("--state-dropout") + 1] == f"{shipped['state_dropout']:g}"
+    # The shipped record at another seed passes; one other setting, an unfinished run or another dataset do not.
+    run = tmp_path / "full"
+    run.mkdir()
+    record = json.loads((study.ASSETS / "full" / "training.json").read_text())
+    record["train_config"]["seed"] = 1
+    (run / "training.json").write_text(json.dumps(record))
+    assert study.same_recipe("full", run, 1)["train_config"]["seed"] == 1
+    with pytest.raises(SystemExit, match="not the shipped full recipe at seed 2"):
+        study.same_recipe("full", run, 2)
+    for change, expected in ((("train_config", "lr"), "settings that differ: lr"), (("complete",), "complete: False"),
+                             (("dataset", "fingerprint"), "trained on another dataset")):  # fmt: skip
+        other = json.loads(json.dumps(record))
+        target = other
+        for key in change[:-1]:
+            target = target[key]
+        target[change[-1]] = False if change == ("complete",) else ("0" * 64 if "fingerprint" in change else 0.5)
+        shutil.rmtree(run)
+        run.mkdir()
+        (run / "training.json").write_text(json.dumps(other))
+        with pytest.raises(SystemExit, match=expected):
+            study.same_recipe("full", run, 1)

@@ -127,3 +127,24 @@ def test_clean_ablation_checks_pair_the_same_scenes():
     assert flipped["stats"]["mean"] == pytest.approx(-5 / 6) and verdict(flipped["stats"], ">") == "opposite"
     table = clean_markdown({"clean": clean})
     assert "| `full` | 1/3 | 0/3 | 1/6 (0.17 [" in table and table.count("\n") == 4
+
+
+def test_second_training_runs_are_tabled_and_checked_on_their_own_scenes():
+    from copper_probe.reports.closed_loop import replicate_checks, replicate_markdown
+
+    assert replicate_checks({"clean": {}}) == []
+    shipped = {"full": _clean_only(lambda t, s: True), "no_future": _clean_only(lambda t, s: t == "lift_cube")}
+    # The second runs: full on lift_cube only (3/6), no_future everywhere (6/6): the ordering flips.
+    second = {"full": _clean_only(lambda t, s: t == "lift_cube"), "no_future": _clean_only(lambda t, s: True),
+              "no_world": _clean_only(lambda t, s: False)}  # fmt: skip
+    doc = {"clean": {"rollouts": 3, "variants": shipped},
+           "replicates": {"seed": 1, "rollouts": 3, "train": {"full": "copper-probe train TRAIN_DS --seed 1"},
+                          "command": "copper-probe evaluate RUN --closed-loop-only --rollouts 3", "variants": second}}
+    table = replicate_markdown(doc)
+    assert "| variant | shipped run | run with `--seed 1` | mean of the two | second − shipped |" in table
+    assert "| `full` | 6/6 (1.00 [" in table and "| 0.75 | -0.500 |" in table  # (6 + 3) / 12, 3/6 − 6/6
+    assert "| `no_future` | 3/6 (0.50 [" in table and "| 0.75 | +0.500 |" in table
+    assert "| `no_world` | – | 0/6 (0.00 [" in table  # no shipped clean run to pair with
+    checks = replicate_checks(doc)
+    assert [c["difference"] for c in checks] == ["success(full) − success(no_future)", "success(full) − success(no_world)"]
+    assert checks[0]["stats"]["mean"] == pytest.approx(-0.5) and checks[1]["stats"]["mean"] == pytest.approx(0.5)

@@ -118,3 +118,39 @@ def test_the_acting_summary_reads_the_clean_evaluation_with_more_rollouts():
     assert "with 50 per task (the paper's LIBERO protocol" in md and "the first 10 per task are those above" in md
     assert "| `full` | 27/50 | 25/50 | 11/50 | 50/50 | 113/200 (0.56 [" in md
     assert "one training run per variant: they leave out how much" in md
+
+
+def test_findings_say_whether_a_clean_verdict_survives_a_second_training_run():
+    from copper_probe.reports.findings import findings_markdown
+
+    _totals = globals()["_loop"]
+
+    tasks = ("lift_cube", "push_red_left", "stack_red_on_blue", "touch_green")
+
+    def _loop(per_task: dict[str, int], rollouts: int = 10) -> dict:  # with the scenes' outcomes, for the paired checks
+        loop = _totals(per_task, rollouts)
+        for t, k in per_task.items():
+            loop["tasks"][t]["runs"] = [{"seed": 1000 + i, "success": i < k, "frames": 9, "chunks": 2}
+                                        for i in range(rollouts)]  # fmt: skip
+        return loop
+
+    clean = {"full": _loop(dict(zip(tasks, (40, 40, 40, 50))), rollouts=50),
+             "no_future": _loop(dict(zip(tasks, (10, 10, 10, 50))), rollouts=50),
+             "no_world": _loop(dict(zip(tasks, (10, 10, 10, 50))), rollouts=50)}  # fmt: skip
+    second = {"full": _loop(dict(zip(tasks, (10, 10, 10, 50))), rollouts=50),
+              "no_future": _loop(dict(zip(tasks, (40, 40, 40, 50))), rollouts=50),
+              "no_world": _loop(dict(zip(tasks, (0, 0, 0, 50))), rollouts=50)}  # fmt: skip
+    ev = {"config": {"rollouts": 10, "execute": 8, "max_frames": 96, "scene_seed": 1000},
+          "variants": {"full": {"closed_loop": _loop(dict(zip(tasks, (8, 7, 2, 10)))), "steps": 8000}},
+          "clean": {"rollouts": 50, "command": "copper-probe evaluate VARIANT --closed-loop-only --rollouts 50",
+                    "variants": clean},
+          "replicates": {"seed": 1, "rollouts": 50, "command": "copper-probe evaluate RUN --closed-loop-only --rollouts 50",
+                         "train": {"full": "copper-probe train TRAIN_DS --out full --variant full --seed 1"},
+                         "variants": second}}  # fmt: skip
+    md = findings_markdown([], ev, {"training": "8000 steps each", "episodes": 40, "seed": 0}, training_seed=7,
+                           probe_grid=(19, 5))  # fmt: skip
+    assert "A second training run of every variant, the same recipe with `--seed 1`" in md
+    assert "`copper-probe train TRAIN_DS --out full --variant full --seed 1` for `full`" in md
+    assert ("success(full) − success(no_future): reproduces in the shipped runs, opposite in the second "
+            "(**the verdict changes with the training run**)") in md
+    assert "success(full) − success(no_world): reproduces in the shipped runs, reproduces in the second (the same verdict)" in md
