@@ -189,3 +189,40 @@ def test_the_study_s_second_runs_use_the_shipped_recipe_and_are_checked_against_
         (run / "training.json").write_text(json.dumps(other))
         with pytest.raises(SystemExit, match=expected):
             study.same_recipe("full", run, 1)
+
+
+def test_scene_difficulty_bins_in_closed_form_and_on_real_scenes():
+    sd = _load("scene_difficulty")
+    rows = sd.binned(np.array([0.05, 0.1, 0.3, 0.31]), np.array([0, 1, 2, 2]), 2, (0.0, 0.08, 0.2, np.inf))
+    assert [(r["scenes"], r["successes"], r["of"]) for r in rows] == [(1, 0, 2), (1, 1, 2), (2, 4, 4)]
+    assert rows[2]["rate"] == 1.0 and sd.binned(np.array([0.5]), np.array([1]), 1, (0.0, 0.1))[0]["rate"] is None
+    assert sd.phi(np.array([1, 1, 0, 0]), np.array([1, 1, 0, 0])) == pytest.approx(1.0)
+    assert sd.phi(np.array([1, 0, 1, 0]), np.array([1, 1, 0, 0])) == pytest.approx(0.0)
+    assert sd.phi(np.array([1, 1]), np.array([1, 0])) is None
+    # Runs that succeed exactly where the arm starts at least 12 cm from the cube: every bin below is 0, above full.
+    seeds = list(range(1000, 1012))
+    near = {s: sd.scene_geometry("lift_cube", s, 0.04)[0] for s in seeds}
+    assert min(near.values()) < 0.12 <= max(near.values())  # both sides of the split occur
+
+    def doc(flip: bool) -> dict:
+        runs = [{"seed": s, "success": (near[s] >= 0.12) != (flip and s == seeds[0])} for s in seeds]
+        return {"variants": {"full": {"closed_loop": {"tasks": {"lift_cube": {"runs": runs}}}}}}
+
+    res = sd.analyse([doc(False), doc(False)], ["lift_cube"], 0.04)["lift_cube"]
+    for r in res["by_start_distance_m"]:
+        assert r["successes"] == (r["of"] if r["low"] >= 0.12 else 0)
+    assert sum(r["scenes"] for r in res["by_start_distance_m"]) == 12 == sum(r["scenes"] for r in res["by_abs_yaw_deg"])
+    assert res["every_run_fails"] + res["every_run_succeeds"] == 12 and res["phi_first_two"] == pytest.approx(1.0)
+    assert sd.analyse([doc(False), doc(True)], ["lift_cube"], 0.04)["lift_cube"]["phi_first_two"] < 1.0
+    with pytest.raises(SystemExit, match="expected one variant per evaluation document"):
+        sd.outcomes({"variants": {}})
+    study = {"clean": {"variants": {"full": doc(False)["variants"]["full"]["closed_loop"]}},
+             "replicates": {"variants": {"full": doc(True)["variants"]["full"]["closed_loop"]}}}
+    runs = sd.study_runs(study, "full")
+    assert [sd.outcomes(r) for r in runs] == [sd.outcomes(doc(False)), sd.outcomes(doc(True))]
+    with pytest.raises(SystemExit, match=r"no clean runs of 'no_world'; it has \['full'\]"):
+        sd.study_runs(study, "no_world")
+    short = doc(False)
+    short["variants"]["full"]["closed_loop"]["tasks"]["lift_cube"]["runs"].pop()
+    with pytest.raises(SystemExit, match="evaluation 2 lacks some of the first one's lift_cube scenes"):
+        sd.analyse([doc(False), short], ["lift_cube"], 0.04)
