@@ -39,6 +39,9 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from variants_build_md import recipe_flags  # noqa: E402 - the recipe's flags, as BUILD.md writes them
+
 ASSETS = ROOT / "copper_probe" / "assets" / "variants"
 VARIANTS = ("full", "no_future", "no_vision", "no_future_no_vision", "no_world", "state_only")
 WITH_Z = ("full", "no_future", "no_vision", "no_future_no_vision")
@@ -52,9 +55,6 @@ REPLICATED = ("full", "no_future", "no_vision", "no_future_no_vision", "no_world
 
 def train_command(variant: str, seed: int, ds: str, out: str) -> list[str]:
     """The shipped variant's training command with another seed (its recipe's flags from its training.json)."""
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from variants_build_md import recipe_flags
-
     tc = json.loads((ASSETS / variant / "training.json").read_text())["train_config"]
     return ["copper-probe", "train", ds, "--out", out, "--variant", variant, "--steps", str(tc["steps"]),
             "--seed", str(seed), "--threads", "1", "--checkpoint-every", str(tc["checkpoint_every"]),

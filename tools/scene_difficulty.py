@@ -86,9 +86,7 @@ def scene_geometry(task: str, seed: int, blue_size: float) -> tuple[float, float
     try:
         body = OBJECT[task]
         p = env.body_position(body)
-        q = env.data.xquat[env._body[body]]
-        yaw = abs(math.degrees(2 * math.atan2(q[3], q[0])))
-        return float(np.linalg.norm(env.state()[:2] - p[:2])), yaw
+        return float(np.linalg.norm(env.state()[:2] - p[:2])), abs(math.degrees(env.body_yaw(body)))
     finally:
         env.close()
 

@@ -134,13 +134,14 @@ def findings_markdown(checks: list[dict[str, Any]], evaluation: dict[str, Any] |
                       f"same scene seeds, so the first {cfg['rollouts']} per task are those above), which narrows "
                       f"every interval: `{clean['command']}`.", "", clean_markdown(evaluation), "",
                       "| claim | difference | mean [95% CI] | verdict |", "|---|---|---|---|"]  # fmt: skip
-            for c in clean_checks(evaluation):
+            checks_clean = clean_checks(evaluation)
+            for c in checks_clean:
                 lines.append(f"| {c['claim']} | {c['difference']} (paper: {c['expect']} 0) | "
                              f"{signed_interval(c['stats'])} | **{verdict(c['stats'], c['expect'])}** |")  # fmt: skip
             lines += ["", "These intervals are over scenes for one training run per variant: they leave out how much "
                       "a variant's success moves from one training run to the next.", ""]
             if evaluation.get("replicates"):
-                lines += _replicates_section(evaluation, clean_checks(evaluation))
+                lines += _replicates_section(evaluation, checks_clean)
         lines += [_acting_summary(evaluation), ""]
         if evaluation.get("conditions") and len(evaluation["conditions"]) > 1:
             lines += ["## The paper's headline in closed loop", "",
@@ -177,10 +178,9 @@ def _replicates_section(evaluation: dict[str, Any], first: list[dict[str, Any]])
         a = both.get(c["difference"])
         if a is None:
             continue
-        va, vb = verdict(a["stats"], a["expect"]), verdict(c["stats"], c["expect"])
-        same = va.split(" (")[0] == vb.split(" (")[0]
-        said.append(f"{c['difference']}: {va.split(' (')[0]} in the shipped runs, {vb.split(' (')[0]} in the second "
-                    + ("(the same verdict)" if same else "(**the verdict changes with the training run**)"))
+        va, vb = (verdict(x["stats"], x["expect"]).split(" (")[0] for x in (a, c))  # without the reason
+        said.append(f"{c['difference']}: {va} in the shipped runs, {vb} in the second "
+                    + ("(the same verdict)" if va == vb else "(**the verdict changes with the training run**)"))
     if said:
         lines += ["", "Across the two runs: " + "; ".join(said) + ". A verdict that changes with the run is a "
                   "property of one training run, not of the variant."]  # fmt: skip
