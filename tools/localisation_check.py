@@ -65,7 +65,7 @@ def check(runner: PolicyRunner, task: str, base_seed: int, scenes: int) -> dict:
     sizes = {v.key.removeprefix("observation.images."): (v.height, v.width) for v in runner.cfg.views}
     pred, obj, expert = [], [], []
     for i in range(scenes):
-        env = make_env(task, "robotwin", episode_seed(base_seed, task, i), image_sizes=sizes, blue_size=runner.blue_size)
+        env = make_env(task, "robotwin", episode_seed(base_seed, task, i), image_sizes=sizes, **runner.sim_world)
         try:
             obs = env.render()
             acts, _ = runner.act({f"observation.images.{c}": obs[c][None] for c in obs}, env.state()[None],
@@ -92,7 +92,7 @@ def first_frame_features(runner: PolicyRunner, task: str, base_seed: int, scenes
     feats: dict[str, list[np.ndarray]] = {"z": [], "v": [], "object": []}
     got = runner.text.encode([make_env(task, "robotwin", 0, image_sizes=sizes).instruction])
     for i in range(scenes):
-        env = make_env(task, "robotwin", episode_seed(base_seed, task, i), image_sizes=sizes, blue_size=runner.blue_size)
+        env = make_env(task, "robotwin", episode_seed(base_seed, task, i), image_sizes=sizes, **runner.sim_world)
         try:
             obs = env.render()
             views = preprocess_views({f"observation.images.{c}": obs[c][None] for c in obs}, keys,

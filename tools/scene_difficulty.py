@@ -78,11 +78,20 @@ def phi(a: np.ndarray, b: np.ndarray) -> float | None:
     return float(np.corrcoef(a.astype(float), b.astype(float))[0, 1])
 
 
-def scene_geometry(task: str, seed: int, blue_size: float) -> tuple[float, float]:
+def world_of(doc: dict) -> dict:
+    """The world keywords (blue size, arm start, push mark) that an evaluate document records away from their
+    defaults (a run of a variant, or one closed_loop result); the defaults where it records none."""
+    from copper_probe.data.sim.generate import WORLD_DEFAULTS
+
+    loop = doc if "tasks" in doc else next(iter(doc.get("variants", {}).values()), {}).get("closed_loop", {})
+    return {k: loop.get(k, default) for k, default in WORLD_DEFAULTS.items()}
+
+
+def scene_geometry(task: str, seed: int, world: dict) -> tuple[float, float]:
     """(distance in (x, y) from the arm's start to the task's object in m, the object's |yaw| in degrees)."""
     from copper_probe.data.sim.env import make_env
 
-    env = make_env(task, "robotwin", seed, blue_size=blue_size)
+    env = make_env(task, "robotwin", seed, **world)
     try:
         body = OBJECT[task]
         p = env.body_position(body)
@@ -91,7 +100,7 @@ def scene_geometry(task: str, seed: int, blue_size: float) -> tuple[float, float
         env.close()
 
 
-def analyse(docs: list[dict], tasks: list[str], blue_size: float) -> dict:
+def analyse(docs: list[dict], tasks: list[str], world: dict) -> dict:
     runs = [outcomes(d) for d in docs]
     result = {}
     for task in tasks:
@@ -103,7 +112,7 @@ def analyse(docs: list[dict], tasks: list[str], blue_size: float) -> dict:
             raise SystemExit(f"evaluation {missing[0] + 1} lacks some of the first one's {task} scenes; "
                              "give evaluations of the same scenes")  # fmt: skip
         table = np.array([[r[k] for k in keys] for r in runs])  # (runs, scenes)
-        geo = np.array([scene_geometry(task, seed, blue_size) for _, seed in keys])
+        geo = np.array([scene_geometry(task, seed, world) for _, seed in keys])
         wins = table.sum(0)
         result[task] = {
             "scenes": len(keys), "runs": len(runs),
@@ -126,7 +135,8 @@ def main() -> int:
     p.add_argument("--variant", default=None,
                    help="read the study's evaluation.json (copper_probe/assets/variants/): this variant's clean run "
                         "and its second training run")
-    p.add_argument("--blue-size", type=float, default=0.04, help="the world's blue block side (default 0.04)")
+    p.add_argument("--blue-size", type=float, default=None,
+                   help="the world's blue block side (default: what the first evaluation records, else 0.04)")
     p.add_argument("--json", type=Path, default=None)
     a = p.parse_args()
     unknown = [t for t in a.tasks if t not in OBJECT]
@@ -135,7 +145,13 @@ def main() -> int:
     docs = [json.loads(f.read_text()) for f in a.evaluations]
     if a.variant is not None:
         docs = [run for d in docs for run in study_runs(d, a.variant)]
-    res = analyse(docs, a.tasks, a.blue_size)
+    worlds = [world_of(d) for d in docs]
+    if any(w != worlds[0] for w in worlds):
+        raise SystemExit(f"the evaluations ran in different worlds ({worlds[0]} and others); give runs of one world")
+    world = dict(worlds[0])
+    if a.blue_size is not None:
+        world["blue_size"] = a.blue_size
+    res = analyse(docs, a.tasks, world)
     for task, r in res.items():
         agree = "" if r["phi_first_two"] is None else f", phi of the first two runs {r['phi_first_two']:.2f}"
         print(f"{task}: {r['scenes']} scenes x {r['runs']} runs; every run fails {r['every_run_fails']}, "

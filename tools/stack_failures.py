@@ -87,7 +87,7 @@ def stack_failures(ckpt: str, rollouts: int) -> dict[str, Any]:
     ecfg = EvalConfig(rollouts=rollouts)
     layout, sizes = scene_layout(runner)
     seeds = [episode_seed(ecfg.scene_seed, TASK, i) for i in range(rollouts)]
-    envs = [make_env(TASK, layout, s, image_sizes=sizes, blue_size=runner.blue_size) for s in seeds]
+    envs = [make_env(TASK, layout, s, image_sizes=sizes, **runner.sim_world) for s in seeds]
     try:
         logs = [follow(e) for e in envs]
         # closed_loop's scenes and noise seeds, so each rollout is the one `evaluate` scores.

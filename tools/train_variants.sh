@@ -7,6 +7,8 @@
 #   WORLD_POOL=PX    train with --world-pool PX (default 2: each patch as the means of its 2x2 pixel cells;
 #                    0 gives the fixed orthogonal pixel projection)
 #   BLUE_SIZE=M      side in m of the blue block's base (default 0.04, the 4 cm cube; simulate --blue-size)
+#   ARM_START=R      where the arm starts: over | behind (simulate --arm-start; default over)
+#   PUSH_MARK=1      draw the red block's start footprint in push_red_left (simulate --push-mark; default 0)
 #   TRAIN_FLAGS="…"  further copper-probe train flags for every variant (default "--state-dropout 0.5 --hold-world")
 #   LANES=1|2        runs at a time (default 1). With --hold-world at 400 episodes per task a run holds ~16 GB,
 #                    so a 24 GB machine trains one at a time; without it (~9 GB) LANES=2 runs two, one core each.
@@ -19,6 +21,8 @@ steps="${STEPS:-8000}"
 episodes="${EPISODES:-400}"
 pool="${WORLD_POOL:-2}"
 blue="${BLUE_SIZE:-0.04}"
+world=(--arm-start "${ARM_START:-over}")
+[ "${PUSH_MARK:-0}" = 1 ] && world+=(--push-mark)
 read -r -a extra <<< "${TRAIN_FLAGS---state-dropout 0.5 --hold-world}"
 here="$(cd "$(dirname "$0")" && pwd)"
 mkdir -p "$work"
@@ -29,7 +33,7 @@ if [ ! -f "$work/train_ds/simulation.json" ]; then
   # exactly what the closed loop renders.
   copper-probe simulate "$work/train_ds" --episodes-per-task "$episodes" --seed 7 \
     --image-size cam_high=112x128 --image-size cam_left_wrist=48x64 --image-size cam_right_wrist=48x64 \
-    --image --action-noise 0.01 --workers 2 --masks --blue-size "$blue" --overwrite
+    --image --action-noise 0.01 --workers 2 --masks --blue-size "$blue" "${world[@]}" --overwrite
 fi
 train() {  # VARIANT [STEPS]
   copper-probe train "$work/train_ds" --out "$work/$1" --variant "$1" --steps "${2:-$steps}" --seed 0 --threads 1 \

@@ -129,7 +129,12 @@ for grasps 90° apart); the cameras are larger (cam_high 112×128, the two other
 depend on where the objects are (positions uniform over 26 × 20 cm).""" + (
         f" The blue block's base is {100 * sim['blue_size']:g} cm wide (`--blue-size {sim['blue_size']:g}`; the cube's is 4 cm), so "
         "that stacking forgives a red block set down off the centre as the other tasks forgive their goals "
-        "(README, `simulate --blue-size`)." if sim.get("blue_size", BLUE_SIZE_DEFAULT) != BLUE_SIZE_DEFAULT else "") + """
+        "(README, `simulate --blue-size`)." if sim.get("blue_size", BLUE_SIZE_DEFAULT) != BLUE_SIZE_DEFAULT else "") + (
+        " The arm starts behind the objects' area (`--arm-start behind`: y 17–22 cm, at least 7 cm from every object), "
+        "so every episode begins with an approach the cameras follow, where before some objects started right below "
+        "the tool, out of the wrist camera's view." if sim.get("arm_start", "over") != "over" else "") + (
+        " The push task draws the red block's start footprint on the table (`--push-mark`): its goal is a 7 cm "
+        "displacement from the start, which a policy that sees one frame cannot judge without it." if sim.get("push_mark") else "") + """
 
 | variant | trainable parameters | files | steps | steps/s (1 thread) | action loss (first → last log window) | prediction loss |
 |---|---|---|---|---|---|---|

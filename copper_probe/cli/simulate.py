@@ -58,6 +58,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--blue-size", type=float, default=0.04, metavar="M",
                    help="side in m of the blue block's base, 0.04 to 0.1 (default 0.04: the 4 cm cube); a wider slab "
                         "widens where stack_red_on_blue may set the red block down")  # fmt: skip
+    p.add_argument("--arm-start", default="over", metavar="REGION",
+                   help="where the arm starts: over (default: over the back of the objects' area) or behind (behind "
+                        "it, at least 7 cm from every object, so each episode begins with an approach)")  # fmt: skip
+    p.add_argument("--push-mark", action="store_true",
+                   help="draw the red block's start footprint on the table in push_red_left, so that how far the "
+                        "block has gone (the task's goal: 7 cm) shows in every image")  # fmt: skip
     p.add_argument("--policy", default=None, metavar="CKPT",
                    help="a checkpoint written by `copper-probe train` that drives further episodes while the expert "
                    "labels them (data aggregation, DAgger); needs --policy-episodes-per-task")  # fmt: skip
@@ -103,6 +109,8 @@ def run(args: argparse.Namespace) -> int:
         masks=args.masks,
         action_noise=args.action_noise,
         blue_size=args.blue_size,
+        arm_start=args.arm_start,
+        push_mark=args.push_mark,
         policy=args.policy,
         policy_sha256=policy_sha,
         policy_episodes_per_task=args.policy_episodes_per_task,

@@ -30,7 +30,12 @@ from copper_probe.data.cameras import map_cameras
 from copper_probe.data.lerobot import open_dataset
 from copper_probe.data.perturbations import PERTURBATION_NAMES, apply_to_views
 from copper_probe.data.sim.env import make_env
-from copper_probe.data.sim.generate import episode_seed, simulate_episode
+from copper_probe.data.sim.generate import (
+    WORLD_DEFAULTS,
+    episode_seed,
+    simulate_episode,
+    world_settings,
+)
 from copper_probe.data.sim.physical import render_moved_camera, render_relit
 from copper_probe.data.sim.recipe import dataset_fingerprint, regenerate
 from copper_probe.data.sim.scene import BLUE_SIZE_DEFAULT, LAYOUT_CAMERAS, TASKS
@@ -188,6 +193,13 @@ class PolicyRunner:
         recipe = (self.record.get("dataset") or {}).get("recipe") or {}
         return float((recipe.get("simulate") or {}).get("blue_size", BLUE_SIZE_DEFAULT))
 
+    @property
+    def sim_world(self) -> dict[str, Any]:
+        """``make_env``'s world keywords (blue size, arm start, push mark) of the world the checkpoint was trained in,
+        from its dataset's recipe (each at its default where none is recorded), so closed loop runs in that world."""
+        recipe = (self.record.get("dataset") or {}).get("recipe") or {}
+        return world_settings(recipe.get("simulate"))
+
     @torch.inference_mode()
     def act(self, images: dict[str, np.ndarray], state: np.ndarray, instruction: str, seed: int,
             row_seeds: Sequence[int] | None = None) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
@@ -323,7 +335,7 @@ def heldout_episodes(runner: PolicyRunner, dataset: str | Path | None) -> Any:
         i = e % sim["episodes_per_task"]
         ep = simulate_episode(task, sim["layout"], episode_seed(sim["seed"], task, i), frames=sim["frames"],
                               fps=sim["fps"], image_sizes=sizes, action_noise=float(sim.get("action_noise", 0.0)),
-                              blue_size=runner.blue_size)  # fmt: skip
+                              **runner.sim_world)  # fmt: skip
         keys = [v.key for v in runner.cfg.views]
         images = {k: ep.episode[k] for k in keys}
         state, action = ep.episode["observation.state"], ep.episode["action"]
@@ -456,7 +468,7 @@ def closed_loop(runner: PolicyRunner, ecfg: EvalConfig, show_progress: bool = Fa
     results: dict[str, dict[str, list[dict[str, Any]]]] = {c: {} for c in ecfg.conditions}
     for cond, task in jobs:
         seeds = [episode_seed(ecfg.scene_seed, task, i) for i in range(ecfg.rollouts)]
-        envs = [make_env(task, layout, seed, image_sizes=sizes, blue_size=runner.blue_size) for seed in seeds]
+        envs = [make_env(task, layout, seed, image_sizes=sizes, **runner.sim_world) for seed in seeds]
         try:
             runs = rollout_batch(envs, runner.act, ecfg, noise_seeds(ecfg),
                                  condition=cond, episodes=list(range(ecfg.rollouts)))  # fmt: skip
@@ -486,8 +498,7 @@ def closed_loop(runner: PolicyRunner, ecfg: EvalConfig, show_progress: bool = Fa
         return out
 
     out: dict[str, Any] = {"layout": layout, "scene_seed": ecfg.scene_seed, **summary(results["clean"], None)}
-    if runner.blue_size != BLUE_SIZE_DEFAULT:
-        out["blue_size"] = runner.blue_size
+    out.update({k: v for k, v in runner.sim_world.items() if v != WORLD_DEFAULTS[k]})  # the world, where not the default
     if len(ecfg.conditions) > 1:
         out["conditions"] = {c: summary(results[c], results["clean"] if c != "clean" else None)
                              for c in ecfg.conditions}  # fmt: skip

@@ -112,6 +112,8 @@ def test_overwrite_replaces_a_dataset(tmp_path, capsys):
         (["--tasks", "lift_cube", "--episodes-per-task", "1", "--codec", "vp9"], "invalid choice: 'vp9'"),
         (["--tasks", "lift_cube", "--episodes-per-task", "1", "--blue-size", "0.2"],
          r"blue size: expected the side of the blue block's base from 0.04 to 0.1 m, got 0.2; pass e.g. --blue-size"),
+        (["--tasks", "lift_cube", "--episodes-per-task", "1", "--arm-start", "above"],
+         r"arm start: expected one of over, behind, got 'above'; pass e.g. --arm-start behind \(default over\)"),
     ],
 )
 def test_bad_arguments_exit_2_and_write_nothing(tmp_path, capsys, args, message):

@@ -191,6 +191,9 @@ def test_the_study_s_second_runs_use_the_shipped_recipe_and_are_checked_against_
             study.same_recipe("full", run, 1)
 
 
+PLAIN = {"blue_size": 0.04, "arm_start": "over", "push_mark": False}
+
+
 def test_scene_difficulty_bins_in_closed_form_and_on_real_scenes():
     sd = _load("scene_difficulty")
     rows = sd.binned(np.array([0.05, 0.1, 0.3, 0.31]), np.array([0, 1, 2, 2]), 2, (0.0, 0.08, 0.2, np.inf))
@@ -201,19 +204,19 @@ def test_scene_difficulty_bins_in_closed_form_and_on_real_scenes():
     assert sd.phi(np.array([1, 1]), np.array([1, 0])) is None
     # Runs that succeed exactly where the arm starts at least 12 cm from the cube: every bin below is 0, above full.
     seeds = list(range(1000, 1012))
-    near = {s: sd.scene_geometry("lift_cube", s, 0.04)[0] for s in seeds}
+    near = {s: sd.scene_geometry("lift_cube", s, PLAIN)[0] for s in seeds}
     assert min(near.values()) < 0.12 <= max(near.values())  # both sides of the split occur
 
     def doc(flip: bool) -> dict:
         runs = [{"seed": s, "success": (near[s] >= 0.12) != (flip and s == seeds[0])} for s in seeds]
         return {"variants": {"full": {"closed_loop": {"tasks": {"lift_cube": {"runs": runs}}}}}}
 
-    res = sd.analyse([doc(False), doc(False)], ["lift_cube"], 0.04)["lift_cube"]
+    res = sd.analyse([doc(False), doc(False)], ["lift_cube"], PLAIN)["lift_cube"]
     for r in res["by_start_distance_m"]:
         assert r["successes"] == (r["of"] if r["low"] >= 0.12 else 0)
     assert sum(r["scenes"] for r in res["by_start_distance_m"]) == 12 == sum(r["scenes"] for r in res["by_abs_yaw_deg"])
     assert res["every_run_fails"] + res["every_run_succeeds"] == 12 and res["phi_first_two"] == pytest.approx(1.0)
-    assert sd.analyse([doc(False), doc(True)], ["lift_cube"], 0.04)["lift_cube"]["phi_first_two"] < 1.0
+    assert sd.analyse([doc(False), doc(True)], ["lift_cube"], PLAIN)["lift_cube"]["phi_first_two"] < 1.0
     with pytest.raises(SystemExit, match="expected one variant per evaluation document"):
         sd.outcomes({"variants": {}})
     study = {"clean": {"variants": {"full": doc(False)["variants"]["full"]["closed_loop"]}},
@@ -225,4 +228,11 @@ def test_scene_difficulty_bins_in_closed_form_and_on_real_scenes():
     short = doc(False)
     short["variants"]["full"]["closed_loop"]["tasks"]["lift_cube"]["runs"].pop()
     with pytest.raises(SystemExit, match="evaluation 2 lacks some of the first one's lift_cube scenes"):
-        sd.analyse([doc(False), short], ["lift_cube"], 0.04)
+        sd.analyse([doc(False), short], ["lift_cube"], PLAIN)
+    # The world comes from the document: the arm's start region moves the start distance, the objects stay.
+    assert sd.world_of(doc(False)) == PLAIN
+    behind = doc(False)
+    behind["variants"]["full"]["closed_loop"].update({"arm_start": "behind", "push_mark": True})
+    assert sd.world_of(behind) == {**PLAIN, "arm_start": "behind", "push_mark": True}
+    far = {s: sd.scene_geometry("lift_cube", s, sd.world_of(behind))[0] for s in seeds}
+    assert all(far[s] != near[s] for s in seeds) and min(far.values()) >= 0.07

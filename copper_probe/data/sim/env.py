@@ -62,6 +62,16 @@ _MIN_GAP = 0.095
 # which no regression on images can learn. Within +-30 degrees the grasp yaw is a
 # continuous function of what the cameras show.
 YAW_RANGE = math.pi / 6
+# Where the arm's tool centre starts (m): x, y, z ranges per start region (``simulate --arm-start``).
+# ``over``: over the back of the objects' area, so some objects start right below the tool, where
+# neither the wrist camera (it looks ahead and down) shows them nor the data show much approach.
+# ``behind``: behind the objects' area (its back edge is y = 0.10), so every object starts at
+# least 7 cm away in y and every episode begins with an approach the cameras can follow.
+ARM_STARTS: dict[str, tuple[tuple[float, float], ...]] = {
+    "over": ((-0.06, 0.06), (0.08, 0.14), (0.16, 0.22)),
+    "behind": ((-0.06, 0.06), (0.17, 0.22), (0.16, 0.22)),
+}
+ARM_START_DEFAULT = "over"
 _MOVABLE = ("red_block", "blue_block", "cube")
 _PLACED = ("red_block", "blue_block", "cube", "target_pad")
 
@@ -73,8 +83,15 @@ def _yaw_quat(yaw: float) -> np.ndarray:
 class SimEnv:
     """One task in one camera layout; see the module docstring for state and actions."""
 
-    def __init__(self, task: str, layout: Layout, seed: int, fps: int = 10, blue_size: float = BLUE_SIZE_DEFAULT) -> None:
+    def __init__(self, task: str, layout: Layout, seed: int, fps: int = 10, blue_size: float = BLUE_SIZE_DEFAULT,
+                 arm_start: str = ARM_START_DEFAULT, push_mark: bool = False) -> None:  # fmt: skip
         check_task(task)
+        check_arm_start(arm_start)
+        if not isinstance(push_mark, bool):
+            raise UserInputError(f"push mark: expected true or false, got {push_mark!r}")
+        self.arm_start = arm_start
+        # The mark is drawn only where it says something: the push task's start footprint of the red block.
+        self.push_mark = push_mark and task == "push_red_left"
         if not isinstance(seed, (int, np.integer)) or isinstance(seed, bool) or seed < 0:
             raise UserInputError(f"seed: expected a non-negative integer, got {seed!r}")
         if not isinstance(fps, int) or not 1 <= fps <= 50:
@@ -96,7 +113,7 @@ class SimEnv:
         self.fps = fps
         # Whole physics steps of at most 2 ms per frame, so a frame lasts exactly 1 / fps.
         self.substeps = math.ceil(1.0 / (fps * _TIMESTEP) - 1e-9)
-        self.model = mujoco.MjModel.from_xml_string(build_mjcf(layout, self.blue_half))
+        self.model = mujoco.MjModel.from_xml_string(build_mjcf(layout, self.blue_half, push_mark=self.push_mark))
         self.model.opt.timestep = 1.0 / (fps * self.substeps)
         self.data = mujoco.MjData(self.model)
         m = self.model
@@ -105,6 +122,7 @@ class SimEnv:
         self._arm_qpos = np.array([m.jnt_qposadr[name(m, obj.mjOBJ_JOINT, j)] for j in ARM_JOINTS])
         self._finger_qpos = np.array([m.jnt_qposadr[name(m, obj.mjOBJ_JOINT, j)] for j in FINGER_JOINTS])
         self._body = {b: name(m, obj.mjOBJ_BODY, b) for b in (*_PLACED, "arm_wrist")}
+        self._mark = name(m, obj.mjOBJ_BODY, "push_mark") if self.push_mark else -1
         self._free_qpos = {b: m.jnt_qposadr[name(m, obj.mjOBJ_JOINT, b)] for b in _MOVABLE}
         self._finger_geoms = {name(m, obj.mjOBJ_GEOM, f"{GRIPPER_PREFIX}{f}") for f in FINGER_JOINTS}
         self._geom_class = self._mask_lookup()
@@ -145,12 +163,16 @@ class SimEnv:
             adr = self._free_qpos[body]
             d.qpos[adr : adr + 3] = (x, y, half)
             d.qpos[adr + 3 : adr + 7] = _yaw_quat(yaw)
-        start_arm = np.array(
-            [rng.uniform(-0.06, 0.06), rng.uniform(0.08, 0.14), rng.uniform(0.16, 0.22), 0.0], dtype=np.float64
-        )
+        # The same three draws for every start region, so a seed places the objects alike in each.
+        start_arm = np.array([*(rng.uniform(lo, hi) for lo, hi in ARM_STARTS[self.arm_start]), 0.0], dtype=np.float64)
         d.qpos[self._arm_qpos] = start_arm
         d.qpos[self._finger_qpos] = FINGER_OPEN
         d.ctrl[:] = (*start_arm, FINGER_OPEN, FINGER_OPEN)
+        if self.push_mark:
+            rx, ry = positions["red_block"]
+            m.body_pos[self._mark] = (rx, ry, 0.0005)
+            adr = self._free_qpos["red_block"]
+            m.body_quat[self._mark] = d.qpos[adr + 3 : adr + 7]  # the block's start yaw: the mark is its footprint
         mujoco.mj_forward(m, d)
         self.start = {b: self.body_position(b).copy() for b in _PLACED}
         self.ever_succeeded = False
@@ -302,6 +324,15 @@ class SimEnv:
         self.close()
 
 
+def check_arm_start(arm_start: Any) -> None:
+    """Refuse an arm start region that is not one of ARM_STARTS, in one line."""
+    if arm_start not in ARM_STARTS:
+        raise UserInputError(
+            f"arm start: expected one of {', '.join(ARM_STARTS)}, got {arm_start!r}; pass e.g. --arm-start behind "
+            f"(default {ARM_START_DEFAULT})"
+        )
+
+
 def check_blue_size(blue_size: Any) -> None:
     """Refuse a blue-block side outside BLUE_SIZE_RANGE, in one line."""
     lo, hi = BLUE_SIZE_RANGE
@@ -320,11 +351,17 @@ def make_env(
     image_sizes: dict[str, tuple[int, int]] | None = None,
     fps: int = 10,
     blue_size: float = BLUE_SIZE_DEFAULT,
+    arm_start: str = ARM_START_DEFAULT,
+    push_mark: bool = False,
 ) -> SimEnv:
     """The environment for ``task`` in camera layout ``layout`` ("robotwin" or "libero").
 
     ``image_sizes`` overrides (height, width) per camera name; ``seed`` fixes the
-    start configuration; ``blue_size`` is the side of the blue block's base (m).
+    start configuration; ``blue_size`` is the side of the blue block's base (m);
+    ``arm_start`` names the arm's start region (:data:`ARM_STARTS`); ``push_mark`` draws
+    the red block's start footprint on the table in the push task, so that how far the
+    block has gone, which decides success, shows in every image.
     """
     check_task(task)
-    return SimEnv(task, make_layout(layout, image_sizes), seed, fps=fps, blue_size=blue_size)
+    return SimEnv(task, make_layout(layout, image_sizes), seed, fps=fps, blue_size=blue_size, arm_start=arm_start,
+                  push_mark=push_mark)  # fmt: skip

@@ -40,7 +40,13 @@ from copper_probe._atomic import (
     place_failure,
 )
 from copper_probe.data.lerobot_write import write_dataset
-from copper_probe.data.sim.env import MASK_CLASSES, check_blue_size, make_env
+from copper_probe.data.sim.env import (
+    ARM_START_DEFAULT,
+    MASK_CLASSES,
+    check_arm_start,
+    check_blue_size,
+    make_env,
+)
 from copper_probe.data.sim.expert import ReplanningExpert, expert
 from copper_probe.data.sim.scene import (
     BLUE_SIZE_DEFAULT,
@@ -74,6 +80,8 @@ class SimulateConfig:
     policy_episodes_per_task: int = 0  # policy-driven, expert-labelled episodes of each task, after the expert's
     policy_execute: int = 8  # actions of each decoded chunk the policy executes before it decodes again
     blue_size: float = BLUE_SIZE_DEFAULT  # side (m) of the blue block's base: the 4 cm cube, or a wider slab
+    arm_start: str = ARM_START_DEFAULT  # the arm's start region (env.ARM_STARTS): "over" or "behind" the objects
+    push_mark: bool = False  # draw the red block's start footprint in the push task (its goal then shows)
 
     def __post_init__(self) -> None:
         if not self.tasks:
@@ -115,6 +123,9 @@ class SimulateConfig:
                 or not 1 <= self.policy_execute <= 64:  # fmt: skip
             raise UserInputError(f"policy execute: expected an integer from 1 to 64, got {self.policy_execute!r}")
         check_blue_size(self.blue_size)
+        check_arm_start(self.arm_start)
+        if not isinstance(self.push_mark, bool):
+            raise UserInputError(f"push mark: expected true or false, got {self.push_mark!r}")
         make_layout(self.layout, self.sizes())
 
     def sizes(self) -> dict[str, tuple[int, int]]:
@@ -136,13 +147,25 @@ class SimulatedEpisode:
 NOISE_SEGMENT = 8  # frames between two draws of the executed-action offset
 
 
+# The world's settings that a dataset's recipe records only away from their defaults; evaluate runs in that world.
+WORLD_DEFAULTS: dict[str, Any] = {"blue_size": BLUE_SIZE_DEFAULT, "arm_start": ARM_START_DEFAULT, "push_mark": False}
+
+
 def config_record(config: SimulateConfig) -> dict[str, Any]:
-    """The settings as simulation.json records them: every field, less ``blue_size`` at its default (so the records
-    of datasets made before the setting existed, and their recipes, stay as they were)."""
+    """The settings as simulation.json records them: every field, less the world's settings at their defaults
+    (``blue_size``, ``arm_start``, ``push_mark``), so the records of datasets made before those settings existed,
+    and their recipes and fingerprints, stay as they were."""
     out = asdict(config)
-    if out["blue_size"] == BLUE_SIZE_DEFAULT:
-        del out["blue_size"]
+    for key, default in WORLD_DEFAULTS.items():
+        if out[key] == default:
+            del out[key]
     return out
+
+
+def world_settings(simulate: dict[str, Any] | None) -> dict[str, Any]:
+    """``make_env``'s world keywords (blue_size, arm_start, push_mark) from a recorded simulate config, defaults filled."""
+    simulate = simulate or {}
+    return {key: simulate.get(key, default) for key, default in WORLD_DEFAULTS.items()}
 
 
 def episode_seed(seed: int, task: str, episode: int) -> int:
@@ -175,6 +198,8 @@ def simulate_episode(
     masks: bool = False,
     action_noise: float = 0.0,
     blue_size: float = BLUE_SIZE_DEFAULT,
+    arm_start: str = ARM_START_DEFAULT,
+    push_mark: bool = False,
 ) -> SimulatedEpisode:
     """Roll out the scripted expert for ``frames`` frames.
 
@@ -190,7 +215,8 @@ def simulate_episode(
     ``observation.state`` float32 [T, 5], ``action`` float32 [T, 5] and ``task``.
     """
 
-    with make_env(task, layout, seed, image_sizes=image_sizes, fps=fps, blue_size=blue_size) as env:
+    with make_env(task, layout, seed, image_sizes=image_sizes, fps=fps, blue_size=blue_size, arm_start=arm_start,
+                  push_mark=push_mark) as env:  # fmt: skip
         policy = expert(env)
         images: dict[str, list[np.ndarray]] = {cam: [] for cam in env.cameras}
         seg: dict[str, list[np.ndarray]] = {cam: [] for cam in env.cameras}
@@ -230,6 +256,8 @@ def driven_episode(
     masks: bool = False,
     execute: int = 8,
     blue_size: float = BLUE_SIZE_DEFAULT,
+    arm_start: str = ARM_START_DEFAULT,
+    push_mark: bool = False,
 ) -> SimulatedEpisode:
     """An episode the policy ``driver`` drives and the replanning expert labels (DAgger's data).
 
@@ -242,7 +270,8 @@ def driven_episode(
     goal held at any frame.
     """
 
-    with make_env(task, layout, seed, image_sizes=image_sizes, fps=fps, blue_size=blue_size) as env:
+    with make_env(task, layout, seed, image_sizes=image_sizes, fps=fps, blue_size=blue_size, arm_start=arm_start,
+                  push_mark=push_mark) as env:  # fmt: skip
         labeller = ReplanningExpert(env)
         images: dict[str, list[np.ndarray]] = {cam: [] for cam in env.cameras}
         seg: dict[str, list[np.ndarray]] = {cam: [] for cam in env.cameras}
@@ -283,7 +312,7 @@ def _set_driver(driver: Driver | None) -> None:
 def _simulate_job(job: tuple[SimulateConfig, str, int, str]) -> SimulatedEpisode:
     config, task, i, who = job
     common = {"frames": config.frames, "fps": config.fps, "image_sizes": config.sizes(), "masks": config.masks,
-              "blue_size": config.blue_size}
+              "blue_size": config.blue_size, "arm_start": config.arm_start, "push_mark": config.push_mark}
     seed = episode_seed(config.seed, task, i)
     if who == "policy":
         if _DRIVER is None:

@@ -18,6 +18,7 @@ import shlex
 from pathlib import Path
 from typing import Any
 
+from copper_probe.data.sim.env import ARM_START_DEFAULT
 from copper_probe.data.sim.generate import SimulateConfig, write_simulated_dataset
 from copper_probe.data.sim.scene import BLUE_SIZE_DEFAULT
 from copper_probe.errors import UserInputError
@@ -57,6 +58,10 @@ def simulate_command(config: dict[str, Any], storage: dict[str, Any], out: str =
         args += ["--action-noise", repr(float(config["action_noise"]))]
     if config.get("blue_size", BLUE_SIZE_DEFAULT) != BLUE_SIZE_DEFAULT:
         args += ["--blue-size", repr(float(config["blue_size"]))]
+    if config.get("arm_start", ARM_START_DEFAULT) != ARM_START_DEFAULT:
+        args += ["--arm-start", str(config["arm_start"])]
+    if config.get("push_mark"):
+        args.append("--push-mark")
     if config.get("policy_episodes_per_task"):
         args += ["--policy", str(config["policy"]), "--policy-episodes-per-task", str(config["policy_episodes_per_task"]),
                  "--policy-execute", str(config.get("policy_execute", 8))]  # fmt: skip

@@ -157,8 +157,15 @@ def _fmt(values: tuple[float, ...] | np.ndarray) -> str:
     return " ".join(f"{float(v):.6g}" for v in values)
 
 
-def build_mjcf(layout: Layout, blue_half: float = BLOCK_HALF) -> str:
-    """The MJCF text of the scene with the cameras of ``layout``; the blue block's base is 2 ``blue_half`` wide."""
+# Colour of the push task's start mark (``simulate --push-mark``): a pale square of the red block's footprint.
+PUSH_MARK_RGBA = "0.93 0.93 0.9 1"
+
+
+def build_mjcf(layout: Layout, blue_half: float = BLOCK_HALF, push_mark: bool = False) -> str:
+    """The MJCF text of the scene with the cameras of ``layout``; the blue block's base is 2 ``blue_half`` wide.
+
+    With ``push_mark`` the scene also has ``push_mark``, a flat visual square of the red block's footprint
+    that the environment lays where the block starts (without it the text is as it always was)."""
     max_h = max(h for h, _ in layout.sizes)
     max_w = max(w for _, w in layout.sizes)
     fixed = "\n".join(
@@ -173,6 +180,14 @@ def build_mjcf(layout: Layout, blue_half: float = BLOCK_HALF) -> str:
         if cam in _WRIST_CAMERAS
     )
     (xr, yr, zr, yawr) = ARM_RANGES
+    mark = (
+        f'    <body name="push_mark" pos="0 0 0.0005">\n'
+        f'      <geom name="push_mark" type="box" size="{BLOCK_HALF} {BLOCK_HALF} 0.0005" rgba="{PUSH_MARK_RGBA}" '
+        f'class="visual"/>\n'
+        f"    </body>\n"
+        if push_mark
+        else ""
+    )
     return f"""<mujoco model="copper_tabletop">
   <compiler angle="radian" autolimits="true"/>
   <option timestep="0.002" integrator="implicitfast" cone="elliptic" impratio="10"/>
@@ -203,7 +218,7 @@ def build_mjcf(layout: Layout, blue_half: float = BLOCK_HALF) -> str:
     <body name="target_pad" pos="0 0 0.0012">
       <geom name="target_pad" type="cylinder" size="{PAD_RADIUS} 0.001" rgba="0.1 0.75 0.2 1" class="visual"/>
     </body>
-    <body name="red_block" pos="0.1 0 {BLOCK_HALF}">
+{mark}    <body name="red_block" pos="0.1 0 {BLOCK_HALF}">
       <freejoint name="red_block"/>
       <geom name="red_block" class="object" size="{BLOCK_HALF} {BLOCK_HALF} {BLOCK_HALF}" rgba="0.85 0.1 0.1 1"/>
     </body>
