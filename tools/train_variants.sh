@@ -9,6 +9,7 @@
 #   BLUE_SIZE=M      side in m of the blue block's base (default 0.04, the 4 cm cube; simulate --blue-size)
 #   ARM_START=R      where the arm starts: over | behind (simulate --arm-start; default over)
 #   PUSH_MARK=1      draw the red block's start footprint in push_red_left (simulate --push-mark; default 0)
+#   FINGER_WIDTH=M   width in m of each finger pad across the closing direction (simulate --finger-width; default 0.024)
 #   TRAIN_FLAGS="…"  further copper-probe train flags for every variant (default "--state-dropout 0.5 --hold-world")
 #   LANES=1|2        runs at a time (default 1). With --hold-world at 400 episodes per task a run holds ~16 GB,
 #                    so a 24 GB machine trains one at a time; without it (~9 GB) LANES=2 runs two, one core each.
@@ -21,7 +22,7 @@ steps="${STEPS:-8000}"
 episodes="${EPISODES:-400}"
 pool="${WORLD_POOL:-2}"
 blue="${BLUE_SIZE:-0.04}"
-world=(--arm-start "${ARM_START:-over}")
+world=(--arm-start "${ARM_START:-over}" --finger-width "${FINGER_WIDTH:-0.024}")
 [ "${PUSH_MARK:-0}" = 1 ] && world+=(--push-mark)
 read -r -a extra <<< "${TRAIN_FLAGS---state-dropout 0.5 --hold-world}"
 here="$(cd "$(dirname "$0")" && pwd)"

@@ -134,7 +134,10 @@ depend on where the objects are (positions uniform over 26 × 20 cm).""" + (
         "so every episode begins with an approach the cameras follow, where before some objects started right below "
         "the tool, out of the wrist camera's view." if sim.get("arm_start", "over") != "over" else "") + (
         " The push task draws the red block's start footprint on the table (`--push-mark`): its goal is a 7 cm "
-        "displacement from the start, which a policy that sees one frame cannot judge without it." if sim.get("push_mark") else "") + """
+        "displacement from the start, which a policy that sees one frame cannot judge without it." if sim.get("push_mark") else "") + (
+        f" Each finger pad is {100 * sim.get('finger_width', 0.024):g} cm wide across the closing direction "
+        f"(`--finger-width {sim.get('finger_width', 0.024):g}`; 2.4 cm by default), so a grasp that closes up to "
+        "about that far off the object's centre still holds it." if sim.get("finger_width", 0.024) != 0.024 else "") + """
 
 | variant | trainable parameters | files | steps | steps/s (1 thread) | action loss (first → last log window) | prediction loss |
 |---|---|---|---|---|---|---|

@@ -64,6 +64,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--push-mark", action="store_true",
                    help="draw the red block's start footprint on the table in push_red_left, so that how far the "
                         "block has gone (the task's goal: 7 cm) shows in every image")  # fmt: skip
+    p.add_argument("--finger-width", type=float, default=0.024, metavar="M",
+                   help="width in m of each finger pad across the closing direction, 0.024 to 0.06 (default 0.024); "
+                        "wider pads hold an object grasped further off its centre")  # fmt: skip
     p.add_argument("--policy", default=None, metavar="CKPT",
                    help="a checkpoint written by `copper-probe train` that drives further episodes while the expert "
                    "labels them (data aggregation, DAgger); needs --policy-episodes-per-task")  # fmt: skip
@@ -111,6 +114,7 @@ def run(args: argparse.Namespace) -> int:
         blue_size=args.blue_size,
         arm_start=args.arm_start,
         push_mark=args.push_mark,
+        finger_width=args.finger_width,
         policy=args.policy,
         policy_sha256=policy_sha,
         policy_episodes_per_task=args.policy_episodes_per_task,

@@ -114,6 +114,8 @@ def test_overwrite_replaces_a_dataset(tmp_path, capsys):
          r"blue size: expected the side of the blue block's base from 0.04 to 0.1 m, got 0.2; pass e.g. --blue-size"),
         (["--tasks", "lift_cube", "--episodes-per-task", "1", "--arm-start", "above"],
          r"arm start: expected one of over, behind, got 'above'; pass e.g. --arm-start behind \(default over\)"),
+        (["--tasks", "lift_cube", "--episodes-per-task", "1", "--finger-width", "0.1"],
+         r"finger width: expected the width of each finger pad from 0.024 to 0.06 m, got 0.1; pass e.g. --finger-width"),
     ],
 )
 def test_bad_arguments_exit_2_and_write_nothing(tmp_path, capsys, args, message):

@@ -1,7 +1,8 @@
-"""The world's start region and push mark (``simulate --arm-start``, ``--push-mark``): the expert still does
-every task, the default world is unchanged, the arm starts where the region says with the objects where they
-were, the mark lies under the red block's start and shows once the block has moved, and the recipe and closed
-loop carry both settings."""
+"""The world's start region, push mark and finger pads (``simulate --arm-start``, ``--push-mark``,
+``--finger-width``): the expert still does every task, the default world is unchanged, the arm starts where the
+region says with the objects where they were, the mark lies under the red block's start and shows once the block
+has moved, wider pads hold a cube grasped off its centre that the default pads drop, and the recipe and closed
+loop carry the settings."""
 
 from __future__ import annotations
 
@@ -18,7 +19,13 @@ from copper_probe.data.sim.generate import (
     write_simulated_dataset,
 )
 from copper_probe.data.sim.recipe import dataset_record
-from copper_probe.data.sim.scene import BLOCK_HALF, TASKS, build_mjcf, make_layout
+from copper_probe.data.sim.scene import (
+    BLOCK_HALF,
+    CUBE_HALF,
+    TASKS,
+    build_mjcf,
+    make_layout,
+)
 from copper_probe.errors import UserInputError
 
 SIZES = {"cam_high": (48, 56), "cam_left_wrist": (16, 20), "cam_right_wrist": (16, 20)}
@@ -95,18 +102,20 @@ def _mark_yaw(env) -> float:
 
 def test_the_settings_are_recorded_only_where_they_are_not_the_default(tmp_path):
     sizes = tuple((c, h, w) for c, (h, w) in SIZES.items())
-    for name, kw in (("plain", {}), ("world", {"arm_start": "behind", "push_mark": True})):
+    for name, kw in (("plain", {}), ("world", {"arm_start": "behind", "push_mark": True, "finger_width": 0.05})):
         cfg = SimulateConfig(("push_red_left",), 1, frames=4, image_sizes=sizes, **kw)
         write_simulated_dataset(tmp_path / name, cfg, video=False, progress=False)
     plain = json.loads((tmp_path / "plain" / "simulation.json").read_text())["config"]
     world = json.loads((tmp_path / "world" / "simulation.json").read_text())["config"]
     assert "arm_start" not in plain and "push_mark" not in plain
     assert world["arm_start"] == "behind" and world["push_mark"] is True
-    assert world_settings(plain) == {"blue_size": 0.04, "arm_start": "over", "push_mark": False}
-    assert world_settings(world) == {"blue_size": 0.04, "arm_start": "behind", "push_mark": True}
+    assert world_settings(plain) == {"blue_size": 0.04, "arm_start": "over", "push_mark": False, "finger_width": 0.024}
+    assert "finger_width" not in plain and world["finger_width"] == 0.05
+    assert world_settings(world) == {"blue_size": 0.04, "arm_start": "behind", "push_mark": True, "finger_width": 0.05}
     cmd = dataset_record(tmp_path / "world")["recipe"]["command"]
-    assert "--arm-start behind" in cmd and "--push-mark" in cmd
-    assert "--arm-start" not in dataset_record(tmp_path / "plain")["recipe"]["command"]
+    assert "--arm-start behind" in cmd and "--push-mark" in cmd and "--finger-width 0.05" in cmd
+    plain_cmd = dataset_record(tmp_path / "plain")["recipe"]["command"]
+    assert "--arm-start" not in plain_cmd and "--finger-width" not in plain_cmd
 
 
 @pytest.mark.parametrize("bad", ["above", "", None, 1])
@@ -115,6 +124,37 @@ def test_bad_arm_start(bad):
         make_env("lift_cube", "robotwin", 0, arm_start=bad)
     with pytest.raises(UserInputError, match="arm start: expected one of over, behind"):
         SimulateConfig(("lift_cube",), 1, arm_start=bad)
+
+
+def _grasp_holds(finger_width: float, dy: float) -> bool:
+    """Whether the fingers, closed dy m off the cube's centre across their closing direction, lift it 6 cm."""
+    with make_env("lift_cube", "robotwin", 0, finger_width=finger_width) as env:
+        adr = env._free_qpos["cube"]
+        env.data.qpos[adr + 3 : adr + 7] = (1.0, 0.0, 0.0, 0.0)  # square to the fingers
+        env.mujoco.mj_forward(env.model, env.data)
+        cube = env.body_position("cube").copy()
+        above = np.array([cube[0], cube[1] + dy, 0.10, 0.0, 0.04], np.float32)
+        for target in (above, [*above[:2], CUBE_HALF, 0.0, 0.04], [*above[:2], CUBE_HALF, 0.0, 0.0],
+                       [*above[:2], 0.16, 0.0, 0.0]):  # fmt: skip
+            for _ in range(12):
+                env.step(np.asarray(target, np.float32))
+        return bool(env.success())
+
+
+def test_wider_pads_hold_a_grasp_off_the_centre():
+    layout = make_layout("robotwin")
+    assert build_mjcf(layout) == build_mjcf(layout, finger_width=0.024)
+    assert 'size="0.005 0.025 0.028"' in build_mjcf(layout, finger_width=0.05)
+    assert _grasp_holds(0.024, 0.0) and _grasp_holds(0.05, 0.0)  # centred: both lift it
+    assert not _grasp_holds(0.024, 0.025) and _grasp_holds(0.05, 0.025)  # 2.5 cm off: only the wide pads
+
+
+@pytest.mark.parametrize("bad", [0.02, 0.07, True, "0.05"])
+def test_bad_finger_width(bad):
+    with pytest.raises(UserInputError, match=r"finger width: expected the width of each finger pad from 0.024 to 0.06 m"):
+        make_env("lift_cube", "robotwin", 0, finger_width=bad)
+    with pytest.raises(UserInputError, match="finger width: expected"):
+        SimulateConfig(("lift_cube",), 1, finger_width=bad)
 
 
 def test_bad_push_mark():
@@ -127,6 +167,6 @@ def test_closed_loop_runs_in_the_world_the_checkpoint_was_trained_in():
 
     runner = PolicyRunner.__new__(PolicyRunner)  # the property reads the training record only
     runner.record = {"dataset": {"recipe": {"simulate": {"arm_start": "behind", "push_mark": True}}}}
-    assert runner.sim_world == {"blue_size": 0.04, "arm_start": "behind", "push_mark": True}
+    assert runner.sim_world == {"blue_size": 0.04, "arm_start": "behind", "push_mark": True, "finger_width": 0.024}
     runner.record = {"dataset": {"recipe": None}}  # a dataset that was not simulated
-    assert runner.sim_world == {"blue_size": 0.04, "arm_start": "over", "push_mark": False}
+    assert runner.sim_world == {"blue_size": 0.04, "arm_start": "over", "push_mark": False, "finger_width": 0.024}

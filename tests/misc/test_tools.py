@@ -191,7 +191,7 @@ def test_the_study_s_second_runs_use_the_shipped_recipe_and_are_checked_against_
             study.same_recipe("full", run, 1)
 
 
-PLAIN = {"blue_size": 0.04, "arm_start": "over", "push_mark": False}
+PLAIN = {"blue_size": 0.04, "arm_start": "over", "push_mark": False, "finger_width": 0.024}
 
 
 def test_scene_difficulty_bins_in_closed_form_and_on_real_scenes():

@@ -29,6 +29,8 @@ from copper_probe.data.sim.scene import (
     CUBE_HALF,
     FINGER_JOINTS,
     FINGER_OPEN,
+    FINGER_WIDTH_DEFAULT,
+    FINGER_WIDTH_RANGE,
     GRIPPER_PREFIX,
     PAD_RADIUS,
     TASK_ROLES,
@@ -84,9 +86,12 @@ class SimEnv:
     """One task in one camera layout; see the module docstring for state and actions."""
 
     def __init__(self, task: str, layout: Layout, seed: int, fps: int = 10, blue_size: float = BLUE_SIZE_DEFAULT,
-                 arm_start: str = ARM_START_DEFAULT, push_mark: bool = False) -> None:  # fmt: skip
+                 arm_start: str = ARM_START_DEFAULT, push_mark: bool = False,
+                 finger_width: float = FINGER_WIDTH_DEFAULT) -> None:  # fmt: skip
         check_task(task)
         check_arm_start(arm_start)
+        check_finger_width(finger_width)
+        self.finger_width = float(finger_width)
         if not isinstance(push_mark, bool):
             raise UserInputError(f"push mark: expected true or false, got {push_mark!r}")
         self.arm_start = arm_start
@@ -113,7 +118,8 @@ class SimEnv:
         self.fps = fps
         # Whole physics steps of at most 2 ms per frame, so a frame lasts exactly 1 / fps.
         self.substeps = math.ceil(1.0 / (fps * _TIMESTEP) - 1e-9)
-        self.model = mujoco.MjModel.from_xml_string(build_mjcf(layout, self.blue_half, push_mark=self.push_mark))
+        self.model = mujoco.MjModel.from_xml_string(build_mjcf(layout, self.blue_half, push_mark=self.push_mark,
+                                                            finger_width=self.finger_width))  # fmt: skip
         self.model.opt.timestep = 1.0 / (fps * self.substeps)
         self.data = mujoco.MjData(self.model)
         m = self.model
@@ -333,6 +339,17 @@ def check_arm_start(arm_start: Any) -> None:
         )
 
 
+def check_finger_width(finger_width: Any) -> None:
+    """Refuse a finger pad width outside FINGER_WIDTH_RANGE, in one line."""
+    lo, hi = FINGER_WIDTH_RANGE
+    if isinstance(finger_width, bool) or not isinstance(finger_width, (int, float)) \
+            or not lo <= float(finger_width) <= hi:  # fmt: skip
+        raise UserInputError(
+            f"finger width: expected the width of each finger pad from {lo:g} to {hi:g} m, got {finger_width!r}; "
+            f"pass e.g. --finger-width 0.05 (default {FINGER_WIDTH_DEFAULT:g})"
+        )
+
+
 def check_blue_size(blue_size: Any) -> None:
     """Refuse a blue-block side outside BLUE_SIZE_RANGE, in one line."""
     lo, hi = BLUE_SIZE_RANGE
@@ -353,6 +370,7 @@ def make_env(
     blue_size: float = BLUE_SIZE_DEFAULT,
     arm_start: str = ARM_START_DEFAULT,
     push_mark: bool = False,
+    finger_width: float = FINGER_WIDTH_DEFAULT,
 ) -> SimEnv:
     """The environment for ``task`` in camera layout ``layout`` ("robotwin" or "libero").
 
@@ -360,8 +378,9 @@ def make_env(
     start configuration; ``blue_size`` is the side of the blue block's base (m);
     ``arm_start`` names the arm's start region (:data:`ARM_STARTS`); ``push_mark`` draws
     the red block's start footprint on the table in the push task, so that how far the
-    block has gone, which decides success, shows in every image.
+    block has gone, which decides success, shows in every image; ``finger_width`` is each finger pad's
+    width across the closing direction (m).
     """
     check_task(task)
     return SimEnv(task, make_layout(layout, image_sizes), seed, fps=fps, blue_size=blue_size, arm_start=arm_start,
-                  push_mark=push_mark)  # fmt: skip
+                  push_mark=push_mark, finger_width=finger_width)  # fmt: skip

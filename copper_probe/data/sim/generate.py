@@ -45,11 +45,13 @@ from copper_probe.data.sim.env import (
     MASK_CLASSES,
     check_arm_start,
     check_blue_size,
+    check_finger_width,
     make_env,
 )
 from copper_probe.data.sim.expert import ReplanningExpert, expert
 from copper_probe.data.sim.scene import (
     BLUE_SIZE_DEFAULT,
+    FINGER_WIDTH_DEFAULT,
     LAYOUT_CAMERAS,
     TASKS,
     check_task,
@@ -82,6 +84,7 @@ class SimulateConfig:
     blue_size: float = BLUE_SIZE_DEFAULT  # side (m) of the blue block's base: the 4 cm cube, or a wider slab
     arm_start: str = ARM_START_DEFAULT  # the arm's start region (env.ARM_STARTS): "over" or "behind" the objects
     push_mark: bool = False  # draw the red block's start footprint in the push task (its goal then shows)
+    finger_width: float = FINGER_WIDTH_DEFAULT  # width (m) of each finger pad across the closing direction
 
     def __post_init__(self) -> None:
         if not self.tasks:
@@ -124,6 +127,7 @@ class SimulateConfig:
             raise UserInputError(f"policy execute: expected an integer from 1 to 64, got {self.policy_execute!r}")
         check_blue_size(self.blue_size)
         check_arm_start(self.arm_start)
+        check_finger_width(self.finger_width)
         if not isinstance(self.push_mark, bool):
             raise UserInputError(f"push mark: expected true or false, got {self.push_mark!r}")
         make_layout(self.layout, self.sizes())
@@ -148,12 +152,13 @@ NOISE_SEGMENT = 8  # frames between two draws of the executed-action offset
 
 
 # The world's settings that a dataset's recipe records only away from their defaults; evaluate runs in that world.
-WORLD_DEFAULTS: dict[str, Any] = {"blue_size": BLUE_SIZE_DEFAULT, "arm_start": ARM_START_DEFAULT, "push_mark": False}
+WORLD_DEFAULTS: dict[str, Any] = {"blue_size": BLUE_SIZE_DEFAULT, "arm_start": ARM_START_DEFAULT, "push_mark": False,
+                                  "finger_width": FINGER_WIDTH_DEFAULT}  # fmt: skip
 
 
 def config_record(config: SimulateConfig) -> dict[str, Any]:
     """The settings as simulation.json records them: every field, less the world's settings at their defaults
-    (``blue_size``, ``arm_start``, ``push_mark``), so the records of datasets made before those settings existed,
+    (``blue_size``, ``arm_start``, ``push_mark``, ``finger_width``), so the records of datasets made before those settings existed,
     and their recipes and fingerprints, stay as they were."""
     out = asdict(config)
     for key, default in WORLD_DEFAULTS.items():
@@ -163,7 +168,7 @@ def config_record(config: SimulateConfig) -> dict[str, Any]:
 
 
 def world_settings(simulate: dict[str, Any] | None) -> dict[str, Any]:
-    """``make_env``'s world keywords (blue_size, arm_start, push_mark) from a recorded simulate config, defaults filled."""
+    """``make_env``'s world keywords (blue_size, arm_start, push_mark, finger_width) from a recorded simulate config, defaults filled."""
     simulate = simulate or {}
     return {key: simulate.get(key, default) for key, default in WORLD_DEFAULTS.items()}
 
@@ -200,6 +205,7 @@ def simulate_episode(
     blue_size: float = BLUE_SIZE_DEFAULT,
     arm_start: str = ARM_START_DEFAULT,
     push_mark: bool = False,
+    finger_width: float = FINGER_WIDTH_DEFAULT,
 ) -> SimulatedEpisode:
     """Roll out the scripted expert for ``frames`` frames.
 
@@ -216,7 +222,7 @@ def simulate_episode(
     """
 
     with make_env(task, layout, seed, image_sizes=image_sizes, fps=fps, blue_size=blue_size, arm_start=arm_start,
-                  push_mark=push_mark) as env:  # fmt: skip
+                  push_mark=push_mark, finger_width=finger_width) as env:  # fmt: skip
         policy = expert(env)
         images: dict[str, list[np.ndarray]] = {cam: [] for cam in env.cameras}
         seg: dict[str, list[np.ndarray]] = {cam: [] for cam in env.cameras}
@@ -258,6 +264,7 @@ def driven_episode(
     blue_size: float = BLUE_SIZE_DEFAULT,
     arm_start: str = ARM_START_DEFAULT,
     push_mark: bool = False,
+    finger_width: float = FINGER_WIDTH_DEFAULT,
 ) -> SimulatedEpisode:
     """An episode the policy ``driver`` drives and the replanning expert labels (DAgger's data).
 
@@ -271,7 +278,7 @@ def driven_episode(
     """
 
     with make_env(task, layout, seed, image_sizes=image_sizes, fps=fps, blue_size=blue_size, arm_start=arm_start,
-                  push_mark=push_mark) as env:  # fmt: skip
+                  push_mark=push_mark, finger_width=finger_width) as env:  # fmt: skip
         labeller = ReplanningExpert(env)
         images: dict[str, list[np.ndarray]] = {cam: [] for cam in env.cameras}
         seg: dict[str, list[np.ndarray]] = {cam: [] for cam in env.cameras}
@@ -312,7 +319,8 @@ def _set_driver(driver: Driver | None) -> None:
 def _simulate_job(job: tuple[SimulateConfig, str, int, str]) -> SimulatedEpisode:
     config, task, i, who = job
     common = {"frames": config.frames, "fps": config.fps, "image_sizes": config.sizes(), "masks": config.masks,
-              "blue_size": config.blue_size, "arm_start": config.arm_start, "push_mark": config.push_mark}
+              "blue_size": config.blue_size, "arm_start": config.arm_start, "push_mark": config.push_mark,
+              "finger_width": config.finger_width}
     seed = episode_seed(config.seed, task, i)
     if who == "policy":
         if _DRIVER is None:

@@ -20,7 +20,7 @@ from typing import Any
 
 from copper_probe.data.sim.env import ARM_START_DEFAULT
 from copper_probe.data.sim.generate import SimulateConfig, write_simulated_dataset
-from copper_probe.data.sim.scene import BLUE_SIZE_DEFAULT
+from copper_probe.data.sim.scene import BLUE_SIZE_DEFAULT, FINGER_WIDTH_DEFAULT
 from copper_probe.errors import UserInputError
 from copper_probe.io.features import file_sha256
 
@@ -62,6 +62,8 @@ def simulate_command(config: dict[str, Any], storage: dict[str, Any], out: str =
         args += ["--arm-start", str(config["arm_start"])]
     if config.get("push_mark"):
         args.append("--push-mark")
+    if config.get("finger_width", FINGER_WIDTH_DEFAULT) != FINGER_WIDTH_DEFAULT:
+        args += ["--finger-width", repr(float(config["finger_width"]))]
     if config.get("policy_episodes_per_task"):
         args += ["--policy", str(config["policy"]), "--policy-episodes-per-task", str(config["policy_episodes_per_task"]),
                  "--policy-execute", str(config.get("policy_execute", 8))]  # fmt: skip

@@ -73,6 +73,12 @@ PAD_RADIUS = 0.03
 BLUE_SIZE_DEFAULT = 2 * BLOCK_HALF
 BLUE_SIZE_RANGE = (2 * BLOCK_HALF, 0.10)
 
+# Width (m) of each finger pad along the tool's y axis (across the closing direction): the default 2.4 cm, or up to
+# 6 cm (``simulate --finger-width``), which widens how far off the object's centre, across the closing direction,
+# a grasp may close and still hold it.
+FINGER_WIDTH_DEFAULT = 0.024
+FINGER_WIDTH_RANGE = (0.024, 0.06)
+
 # Joint names in the state/action order, then the two finger joints.
 ARM_JOINTS: tuple[str, ...] = ("arm_x", "arm_y", "arm_z", "arm_yaw")
 FINGER_JOINTS: tuple[str, ...] = ("finger_left", "finger_right")
@@ -161,11 +167,13 @@ def _fmt(values: tuple[float, ...] | np.ndarray) -> str:
 PUSH_MARK_RGBA = "0.93 0.93 0.9 1"
 
 
-def build_mjcf(layout: Layout, blue_half: float = BLOCK_HALF, push_mark: bool = False) -> str:
+def build_mjcf(layout: Layout, blue_half: float = BLOCK_HALF, push_mark: bool = False,
+               finger_width: float = FINGER_WIDTH_DEFAULT) -> str:  # fmt: skip
     """The MJCF text of the scene with the cameras of ``layout``; the blue block's base is 2 ``blue_half`` wide.
 
     With ``push_mark`` the scene also has ``push_mark``, a flat visual square of the red block's footprint
-    that the environment lays where the block starts (without it the text is as it always was)."""
+    that the environment lays where the block starts (without it the text is as it always was); each finger pad is
+    ``finger_width`` wide across the closing direction."""
     max_h = max(h for h, _ in layout.sizes)
     max_w = max(w for _, w in layout.sizes)
     fixed = "\n".join(
@@ -202,7 +210,7 @@ def build_mjcf(layout: Layout, blue_half: float = BLOCK_HALF, push_mark: bool = 
       <geom contype="0" conaffinity="0" group="1"/>
     </default>
     <default class="finger">
-      <geom type="box" size="0.005 0.012 0.028" condim="4" friction="1.5 0.02 0.001" rgba="0.15 0.15 0.17 1"/>
+      <geom type="box" size="0.005 {finger_width / 2:.6g} 0.028" condim="4" friction="1.5 0.02 0.001" rgba="0.15 0.15 0.17 1"/>
     </default>
     <default class="object">
       <geom type="box" condim="4" density="400"/>
