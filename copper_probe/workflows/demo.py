@@ -27,7 +27,11 @@ from typing import Any
 
 from copper_probe._atomic import atomic_write_text
 from copper_probe.data.masks import open_masks
-from copper_probe.data.sim.generate import SimulateConfig, write_simulated_dataset
+from copper_probe.data.sim.generate import (
+    SimulateConfig,
+    world_settings,
+    write_simulated_dataset,
+)
 from copper_probe.data.sim.scene import LAYOUT_CAMERAS, TASKS
 from copper_probe.diagnostics.focus import FocusConfig
 from copper_probe.errors import UserInputError
@@ -103,6 +107,14 @@ def _check_out(out: Path) -> None:
         raise UserInputError(f"--out {out} is not empty and holds no earlier demo; give a new or empty folder")
 
 
+def training_world(variant: Path) -> dict[str, Any]:
+    """The world (blue size, arm start, push mark, finger width) that ``variant`` was trained in, from its
+    training.json's dataset recipe, so that the demo's dataset comes from the world the variants know."""
+    record = json.loads((Path(variant) / "training.json").read_text(encoding="utf-8"))
+    recipe = (record.get("dataset") or {}).get("recipe") or {}
+    return world_settings(recipe.get("simulate"))
+
+
 def run_demo(out: str | os.PathLike[str], cfg: DemoConfig = DemoConfig(), *, variants: str | None = None,
              show_progress: bool = True) -> dict[str, Any]:  # fmt: skip
     """Simulate, extract every shipped variant, report, record; returns the summary (also ``demo.json``)."""
@@ -126,7 +138,7 @@ def run_demo(out: str | os.PathLike[str], cfg: DemoConfig = DemoConfig(), *, var
     bar.set_postfix_str("simulate")
     ds = root / "dataset"
     sim = SimulateConfig(tuple(TASKS), cfg.episodes_per_task, layout=layout, seed=cfg.seed, frames=cfg.frames,
-                         image_sizes=sizes, masks=True)  # fmt: skip
+                         image_sizes=sizes, masks=True, **training_world(found["full"]))  # fmt: skip
     sim_summary = write_simulated_dataset(ds, sim, overwrite=True, progress=False)
     exports: dict[str, Path] = {}
     opts = ExtractOptions(sampling=SamplingConfig(frames_per_episode=cfg.frames_per_episode,

@@ -24,6 +24,20 @@ def test_demo_config_and_variant_errors(tmp_path):
         _check_out(tmp_path / "f")
 
 
+def test_the_demo_simulates_the_world_the_variants_were_trained_in(tmp_path):
+    import json
+
+    from copper_probe.workflows.demo import training_world
+
+    shipped = training_world(shipped_variants()["full"])
+    assert shipped == {"blue_size": 0.04, "arm_start": "over", "push_mark": False, "finger_width": 0.024}
+    world = {"arm_start": "behind", "push_mark": True, "finger_width": 0.05, "blue_size": 0.08}
+    (tmp_path / "training.json").write_text(json.dumps({"dataset": {"recipe": {"simulate": {"seed": 7, **world}}}}))
+    assert training_world(tmp_path) == world
+    (tmp_path / "training.json").write_text(json.dumps({"dataset": {"recipe": None}}))  # not simulated: the default
+    assert training_world(tmp_path) == shipped
+
+
 def test_the_shipped_variants_are_complete():
     import json
 
