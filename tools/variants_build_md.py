@@ -1,7 +1,8 @@
 """Write copper_probe/assets/variants/BUILD.md from the shipped variants' training records.
 
-Usage: python tools/variants_build_md.py [BUILD_DIR]   (run by tools/train_variants.sh after copying the variants;
-BUILD_DIR, when given, is where the runs' ``speed.json`` files lie, for the steps/s column)
+Usage: python tools/variants_build_md.py BUILD_DIR   (run by tools/train_variants.sh after copying the variants;
+BUILD_DIR is where the runs' ``speed.json`` files lie, for the steps/s column: without every one of them the
+file is not written, so that a run elsewhere cannot blank the column)
 """
 
 from __future__ import annotations
@@ -48,7 +49,12 @@ def world_source(tc: dict) -> str:
 
 
 def main() -> None:
-    build = Path(sys.argv[1]) if len(sys.argv) > 1 else None
+    if len(sys.argv) != 2:
+        raise SystemExit("usage: python tools/variants_build_md.py BUILD_DIR (the folder of the runs' speed.json files)")
+    build = Path(sys.argv[1])
+    missing = [v for v in VARIANTS if (ROOT / v / "training.json").is_file() and not (build / v / "speed.json").is_file()]
+    if missing:
+        raise SystemExit(f"{build} lacks speed.json for {', '.join(missing)}; give the folder the runs trained in")
     full = json.loads((ROOT / "full" / "training.json").read_text())
     tc = full["train_config"]
     cfg = PolicyConfig.from_dict(json.loads((ROOT / "full" / "config.json").read_text())["config"])
@@ -62,10 +68,7 @@ def main() -> None:
         t = json.loads((ROOT / v / "training.json").read_text())
         first, last = t["log"][0], t["log"][-1]
         pred = f"{first['prediction']:.3f} → {last['prediction']:.3f}" if "prediction" in last else "—"
-        speed = "—"
-        if build is not None and (build / v / "speed.json").is_file():
-            s = json.loads((build / v / "speed.json").read_text())
-            speed = f"{s['steps_per_second']:.2f}"
+        speed = f"{json.loads((build / v / 'speed.json').read_text())['steps_per_second']:.2f}"
         size = sum(f.stat().st_size for f in (ROOT / v).iterdir()) / 1e6
         rows.append(f"| `{v}` | {t['parameters']:,} | {size:.1f} MB | {t['steps_done']} | {speed} | "
                     f"{first['action']:.3f} → {last['action']:.3f} | {pred} |")

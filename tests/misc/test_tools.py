@@ -85,6 +85,17 @@ def test_build_md_names_the_recipe_flags_that_differ_from_the_defaults():
     assert "orthogonal projection to 96 dims" in build.world_source({"world_pool": 0, "world_dim": 128, "world_position_dims": 32})
 
 
+def test_build_md_is_not_written_without_every_runs_speed(tmp_path, monkeypatch):
+    build = _load("variants_build_md")
+    before = (build.ROOT / "BUILD.md").read_bytes()
+    for argv, message in ((["x"], "usage: python tools/variants_build_md.py BUILD_DIR"),
+                          (["x", str(tmp_path)], f"{tmp_path} lacks speed.json for full, no_future")):  # fmt: skip
+        monkeypatch.setattr(sys, "argv", argv)
+        with pytest.raises(SystemExit, match=message):
+            build.main()
+    assert (build.ROOT / "BUILD.md").read_bytes() == before
+
+
 @pytest.fixture(scope="module")
 def supervised():
     return _load("supervised_localisation")
