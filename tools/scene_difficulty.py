@@ -79,12 +79,12 @@ def phi(a: np.ndarray, b: np.ndarray) -> float | None:
 
 
 def world_of(doc: dict) -> dict:
-    """The world keywords (blue size, arm start, push mark) that an evaluate document records away from their
-    defaults (a run of a variant, or one closed_loop result); the defaults where it records none."""
-    from copper_probe.data.sim.generate import WORLD_DEFAULTS
+    """The world keywords (blue size, arm start, push mark, finger width) that an evaluate document records away
+    from their defaults (a run of a variant, or one closed_loop result); the defaults where it records none."""
+    from copper_probe.data.sim.generate import world_settings
 
     loop = doc if "tasks" in doc else next(iter(doc.get("variants", {}).values()), {}).get("closed_loop", {})
-    return {k: loop.get(k, default) for k, default in WORLD_DEFAULTS.items()}
+    return world_settings(loop)
 
 
 def scene_geometry(task: str, seed: int, world: dict) -> tuple[float, float]:

@@ -38,7 +38,7 @@ from copper_probe.data.sim.generate import (
 )
 from copper_probe.data.sim.physical import render_moved_camera, render_relit
 from copper_probe.data.sim.recipe import dataset_fingerprint, regenerate
-from copper_probe.data.sim.scene import BLUE_SIZE_DEFAULT, LAYOUT_CAMERAS, TASKS
+from copper_probe.data.sim.scene import LAYOUT_CAMERAS, TASKS
 from copper_probe.errors import UserInputError
 from copper_probe.extractors.cache import cache_root
 from copper_probe.io.features import file_sha256
@@ -190,8 +190,7 @@ class PolicyRunner:
     def blue_size(self) -> float:
         """The side of the blue block's base in the world the checkpoint was trained in (its dataset's recipe;
         the 4 cm cube where none is recorded), so closed loop runs in that world."""
-        recipe = (self.record.get("dataset") or {}).get("recipe") or {}
-        return float((recipe.get("simulate") or {}).get("blue_size", BLUE_SIZE_DEFAULT))
+        return float(self.sim_world["blue_size"])
 
     @property
     def sim_world(self) -> dict[str, Any]:

@@ -160,6 +160,8 @@ def test_bad_finger_width(bad):
 def test_bad_push_mark():
     with pytest.raises(UserInputError, match=r"push mark: expected true or false, got 'yes'"):
         SimulateConfig(("push_red_left",), 1, push_mark="yes")
+    with pytest.raises(UserInputError, match=r"push mark: expected true or false, got 1"):
+        make_env("push_red_left", "robotwin", 0, push_mark=1)
 
 
 def test_closed_loop_runs_in_the_world_the_checkpoint_was_trained_in():

@@ -92,8 +92,7 @@ class SimEnv:
         check_arm_start(arm_start)
         check_finger_width(finger_width)
         self.finger_width = float(finger_width)
-        if not isinstance(push_mark, bool):
-            raise UserInputError(f"push mark: expected true or false, got {push_mark!r}")
+        check_push_mark(push_mark)
         self.arm_start = arm_start
         # The mark is drawn only where it says something: the push task's start footprint of the red block.
         self.push_mark = push_mark and task == "push_red_left"
@@ -337,6 +336,12 @@ def check_arm_start(arm_start: Any) -> None:
             f"arm start: expected one of {', '.join(ARM_STARTS)}, got {arm_start!r}; pass e.g. --arm-start behind "
             f"(default {ARM_START_DEFAULT})"
         )
+
+
+def check_push_mark(push_mark: Any) -> None:
+    """Refuse a push mark setting that is not a bool, in one line."""
+    if not isinstance(push_mark, bool):
+        raise UserInputError(f"push mark: expected true or false, got {push_mark!r}")
 
 
 def check_finger_width(finger_width: Any) -> None:

@@ -46,6 +46,7 @@ from copper_probe.data.sim.env import (
     check_arm_start,
     check_blue_size,
     check_finger_width,
+    check_push_mark,
     make_env,
 )
 from copper_probe.data.sim.expert import ReplanningExpert, expert
@@ -128,8 +129,7 @@ class SimulateConfig:
         check_blue_size(self.blue_size)
         check_arm_start(self.arm_start)
         check_finger_width(self.finger_width)
-        if not isinstance(self.push_mark, bool):
-            raise UserInputError(f"push mark: expected true or false, got {self.push_mark!r}")
+        check_push_mark(self.push_mark)
         make_layout(self.layout, self.sizes())
 
     def sizes(self) -> dict[str, tuple[int, int]]:
