@@ -11,8 +11,9 @@
 #   PUSH_MARK=1      draw the red block's start footprint in push_red_left (simulate --push-mark; default 0)
 #   FINGER_WIDTH=M   width in m of each finger pad across the closing direction (simulate --finger-width; default 0.024)
 #   TRAIN_FLAGS="…"  further copper-probe train flags for every variant (default "--state-dropout 0.5 --hold-world")
-#   LANES=1|2        runs at a time (default 1). With --hold-world at 400 episodes per task a run holds ~16 GB,
-#                    so a 24 GB machine trains one at a time; without it (~9 GB) LANES=2 runs two, one core each.
+#   LANES=1|2        runs at a time, one core each (default 1). Every run maps its decoded views and held world
+#                    tokens from WORK_DIR/cache (train --feature-cache: written by the first run, ~14 GB at 400
+#                    episodes per task), so two runs share one copy in memory and LANES=2 fits in 24 GB.
 # Every step is resumable: rerun the script after an interruption and each run continues from
 # its last checkpoint (simulation is skipped once the dataset exists).
 set -euo pipefail
@@ -38,14 +39,15 @@ if [ ! -f "$work/train_ds/simulation.json" ]; then
 fi
 train() {  # VARIANT [STEPS]
   copper-probe train "$work/train_ds" --out "$work/$1" --variant "$1" --steps "${2:-$steps}" --seed 0 --threads 1 \
-    --checkpoint-every 500 --world-pool "$pool" ${extra[@]+"${extra[@]}"} >> "$work/$1.log" 2>&1
+    --checkpoint-every 500 --world-pool "$pool" --feature-cache "$work/cache" ${extra[@]+"${extra[@]}"} >> "$work/$1.log" 2>&1
 }
 # One lane, or two (one core each). The state-only reference sees no image, so more steps cannot give it vision:
 # it trains 2000 steps (its loss has flattened by then); every variant trains $steps.
 if [ "${LANES:-1}" = 1 ]; then
   train full && train no_future && train no_vision && train no_future_no_vision && train no_world && train state_only 2000
 else
-  (train full && train no_future_no_vision && train state_only 2000) &
+  train full  # writes the cache entries the other runs map
+  (train no_future_no_vision && train state_only 2000) &
   (train no_future && train no_vision && train no_world) &
   wait
 fi

@@ -118,8 +118,9 @@ python tools/closed_loop_study.py build/study --replicate-seed 1 --train-ds buil
    compactor adds no position of its own). Text = frozen word table (seed {tc['text_seed']}). torch {full['torch_version']},
    1 thread per run. `--state-dropout {tc.get('state_dropout', 0):g}` shows that share of training samples the dataset's
    mean state instead of their own, so the policy must find the arm and the objects in the images;
-   `--hold-world` (the same numbers, ~1.6× the steps/s, ~16 GB at 400 episodes per task) keeps the pooled pixel tokens in
-   memory, so the runs go one at a time on a 24 GB machine (`LANES=1`, the script's default).
+   `--hold-world` (the same numbers, ~1.6× the steps/s, ~14 GB at 400 episodes per task) keeps the pooled pixel tokens in
+   memory, mapped with the decoded views from `WORK/cache` (`--feature-cache`), so `LANES=2` trains two runs at once on a
+   24 GB machine, sharing one copy (`LANES=1`, one at a time, is the script's default).
 3. `copper-probe evaluate VARIANT --rollouts 10 --perturbations` for all six, surgery in the loop on `full`, and
    `copper-probe evaluate VARIANT --closed-loop-only --rollouts 50` for the clean rates with narrower intervals,
    and each trained variant trained again with `--seed 1` (the same recipe otherwise, checked against its

@@ -71,6 +71,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--hold-world", action="store_true",
                    help="hold --world-pool's tokens in memory instead of recomputing them each step: the same "
                         "numbers, ~1.6x the steps/s, ~70 KB more memory per frame (7 GB at 400 episodes per task)")
+    p.add_argument("--feature-cache", default=None, metavar="DIR",
+                   help="write the decoded views and held world tokens once into DIR and memory-map them in every "
+                        "later run on the same data: concurrent runs share one copy in memory (two --hold-world runs "
+                        "at 400 episodes per task fit in 24 GB) and skip decoding; the same numbers (default: none)")
     p.add_argument("--overwrite", action="store_true", help="start afresh even if OUT holds a run")
     p.add_argument("--no-resume", action="store_true", help="refuse to continue a run found in OUT")
     p.add_argument("--stop-after", type=int, default=None, help=argparse.SUPPRESS)
@@ -127,7 +131,7 @@ def run_train(args: argparse.Namespace) -> int:
                        **world_pool_settings(args.world_pool), **init_settings(args.init))  # fmt: skip
     record = train(args.dataset, args.out, tcfg, resume=not args.no_resume, overwrite=args.overwrite,
                    stop_after=args.stop_after, show_progress=sys.stderr.isatty(), init=args.init,
-                   hold_world=args.hold_world)  # fmt: skip
+                   hold_world=args.hold_world, feature_cache=args.feature_cache)  # fmt: skip
     last = record["log"][-1] if record["log"] else {}
     losses = ", ".join(f"{k} {v:.4f}" for k, v in last.items() if k not in ("step", "lr"))
     state = "complete" if record["complete"] else "stopped (resume with the same command)"

@@ -24,6 +24,7 @@ Conventions (stated, since the release's training code is not public):
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -41,9 +42,9 @@ from copper_probe.models.processor import (
     relative_dims,
     zscore_entry,
 )
+from copper_probe.training.feature_cache import EntryWriter, FeatureCache
 
 logger = logging.getLogger(__name__)
-
 
 
 @dataclass
@@ -112,6 +113,8 @@ def load_training_data(
     show_progress: bool = False,
     hold_pooled: bool = False,
     relative: Sequence[int] = (),
+    cache: FeatureCache | None = None,
+    fingerprint: str | None = None,
 ) -> TrainingData:
     """Decode and prepare ``episodes`` of the dataset ``ds`` for the model ``cfg``.
 
@@ -128,10 +131,10 @@ def load_training_data(
         relative: action channels to store relative to the state at each chunk's first frame (a_d - s_d(t));
             their statistics are then taken over every chunk entry. Ignored when ``normalization`` is given: its
             action entry's ``relative_to_state`` decides.
+        cache: a :class:`~copper_probe.training.feature_cache.FeatureCache`: the uint8 views and the world tokens
+            are mapped from it when an entry for these inputs exists, and written into it (then mapped) otherwise.
+        fingerprint: the dataset's fingerprint (``dataset_record``), which keys the cache; required with ``cache``.
     """
-    from tqdm import tqdm
-
-
     if not episodes:
         raise UserInputError("training data: expected at least one episode, got none")
     if ds.state_key is None or ds.action_key is None:
@@ -144,41 +147,49 @@ def load_training_data(
     sizes = [(v.height, v.width) for v in cfg.views]
     # Filled in place (no list of per-episode copies to concatenate: peak memory is the data once).
     total = sum(ds.episode(e).length for e in episodes)
-    views = [torch.empty(total, 3, h, w, dtype=torch.uint8) for h, w in sizes]
-    world: torch.Tensor | None = None
-    states, actions, chunk_rows, fut_rows, tasks, eps, frames = [], [], [], [], [], [], []
-    instructions = sorted({ds.episode(e).task for e in episodes})
     recompute_world = world_encoder is not None and recomputed_per_batch(world_encoder)
-    offset = 0
-    for e in tqdm(list(episodes), desc="load episodes", unit="episode", disable=not show_progress):
-        info = ds.episode(e)
-        length = info.length
-        table = ds.table(e, [ds.state_key, ds.action_key])
-        decoded = ds.frames(e, list(range(length)), list(cameras))
-        for cam, size in zip(cameras, sizes, strict=True):
-            if tuple(decoded[cam].shape[1:3]) != tuple(size):
-                raise UserInputError(
-                    f"{ds.root}: camera {cam} is {decoded[cam].shape[1]}x{decoded[cam].shape[2]}, the model reads "
-                    f"{size[0]}x{size[1]}; build the model from this dataset"
-                )
-        per_view = preprocess_views(decoded, list(cameras), sizes)  # [T, 3, h, w] each, in [-1, 1]
-        for i, cam in enumerate(cameras):
-            views[i][offset : offset + length] = torch.from_numpy(np.ascontiguousarray(decoded[cam])).movedim(-1, -3)
-        if world_encoder is not None and not recompute_world:
-            with torch.inference_mode():
-                for j in range(0, length, 64):
-                    w = world_encoder([v[j : j + 64].unsqueeze(2) for v in per_view])
-                    if world is None:
-                        world = torch.empty(total, *w.shape[1:], dtype=w.dtype)
-                    world[offset + j : offset + j + w.shape[0]] = w
-        states.append(table[ds.state_key].reshape(length, -1))
-        actions.append(table[ds.action_key].reshape(length, -1))
-        chunk_rows.append(offset + chunk_indices(length, horizon))
-        fut_rows.append(offset + future_frames(length, horizon, nodes))
-        tasks.append(np.full(length, instructions.index(info.task)))
-        eps.append(np.full(length, int(e)))
-        frames.append(np.arange(length))
-        offset += length
+    held_world = world_encoder is not None and (not recompute_world or hold_pooled)
+    if cache is not None and fingerprint is None:
+        raise ValueError("load_training_data: a feature cache needs the dataset's fingerprint")
+    views_id = {"fingerprint": fingerprint, "cameras": list(cameras), "sizes": [list(s) for s in sizes],
+                "episodes": [int(e) for e in episodes]}  # fmt: skip
+    # The tokens of a source depend on its settings and, in their last bits, on torch and its thread count.
+    world_id = {**views_id, "torch": torch.__version__, "threads": torch.get_num_threads(),
+                "source": dataclasses.asdict(world_encoder.config) if world_encoder is not None else None}  # fmt: skip
+    view_shapes = {f"view{i}": (total, 3, h, w) for i, (h, w) in enumerate(sizes)}
+    mapped = cache.open("views", views_id, view_shapes) if cache is not None else None
+    mapped_world = None
+    if mapped is not None and held_world:
+        # The token grid's shape is the entry's (None: any), its frame count must be this data's.
+        mapped_world = (cache.open("world", world_id, {"world": (total, None, None)}) or {}).get("world")
+    views_out = cache.writer("views", views_id) if cache is not None and mapped is None else None
+    world_out = cache.writer("world", world_id) if cache is not None and held_world and mapped_world is None else None
+    if mapped is not None:
+        views = [mapped[f"view{i}"] for i in range(len(sizes))]
+    elif views_out is not None:
+        views = [views_out.empty(f"view{i}", (total, 3, h, w), torch.uint8) for i, (h, w) in enumerate(sizes)]
+    else:
+        views = [torch.empty(total, 3, h, w, dtype=torch.uint8) for h, w in sizes]
+    instructions = sorted({ds.episode(e).task for e in episodes})
+    # At load, a held source not found in the cache is computed from each episode's frames as they are decoded.
+    load_world = world_encoder if world_encoder is not None and not recompute_world and mapped_world is None else None
+    try:
+        world, per_episode = _read_episodes(ds, episodes, cameras, sizes, instructions, horizon, nodes, views,
+                                            mapped is None, load_world, world_out, mapped_world, total, show_progress)  # fmt: skip
+        if recompute_world and hold_pooled:
+            if world is None:
+                world = _held_tokens(world_encoder, views, total, out=world_out)
+            recompute_world = False
+    except BaseException:
+        for w in (views_out, world_out):
+            if w is not None:
+                w.abort()
+        raise
+    states, actions, chunk_rows, fut_rows, tasks, eps, frames = per_episode
+    if views_out is not None:
+        views_out.commit()
+    if world_out is not None:
+        world_out.commit()
     state = np.concatenate(states)
     action = np.concatenate(actions)
     if state.shape[1] != cfg.proprio_dim or action.shape[1] != cfg.action_dim:
@@ -208,9 +219,6 @@ def load_training_data(
             normalization = {"action": zscore_entry(action), "proprio": zscore_entry(state)}
         action_n = torch.from_numpy(apply_zscore(action, normalization["action"]))
         chunks = action_n[torch.from_numpy(rows)]  # (F, H, A)
-    if recompute_world and hold_pooled:
-        world = _held_tokens(world_encoder, views, total)
-        recompute_world = False
     return TrainingData(
         views=views,
         world=world,
@@ -226,18 +234,70 @@ def load_training_data(
     )
 
 
-def _held_tokens(world_encoder: Any, views: list[torch.Tensor], total: int, block: int = 256) -> torch.Tensor:
+def _read_episodes(ds: Any, episodes: Sequence[int], cameras: Sequence[str], sizes: list[tuple[int, int]],
+                   instructions: list[str], horizon: int, nodes: int, views: list[torch.Tensor], fill_views: bool,
+                   world_encoder: Any | None, world_out: EntryWriter | None, world: torch.Tensor | None,
+                   total: int, show_progress: bool) -> tuple[torch.Tensor | None, tuple[list[np.ndarray], ...]]:  # fmt: skip
+    """Each episode's state, actions and indices; its frames decoded into ``views`` (``fill_views``) and through
+    ``world_encoder`` into the world tokens (allocated in ``world_out`` when given) when either needs them."""
+    from tqdm import tqdm
+
+    states, actions, chunk_rows, fut_rows, tasks, eps, frames = [], [], [], [], [], [], []
+    offset = 0
+    for e in tqdm(list(episodes), desc="load episodes", unit="episode", disable=not show_progress):
+        info = ds.episode(e)
+        length = info.length
+        table = ds.table(e, [ds.state_key, ds.action_key])
+        if fill_views or world_encoder is not None:
+            decoded = ds.frames(e, list(range(length)), list(cameras))
+            for cam, size in zip(cameras, sizes, strict=True):
+                if tuple(decoded[cam].shape[1:3]) != tuple(size):
+                    raise UserInputError(
+                        f"{ds.root}: camera {cam} is {decoded[cam].shape[1]}x{decoded[cam].shape[2]}, the model reads "
+                        f"{size[0]}x{size[1]}; build the model from this dataset"
+                    )
+            if fill_views:
+                for i, cam in enumerate(cameras):
+                    frames_i = torch.from_numpy(np.ascontiguousarray(decoded[cam])).movedim(-1, -3)
+                    views[i][offset : offset + length] = frames_i
+            if world_encoder is not None:
+                per_view = preprocess_views(decoded, list(cameras), sizes)  # [T, 3, h, w] each, in [-1, 1]
+                with torch.inference_mode():
+                    for j in range(0, length, 64):
+                        w = world_encoder([v[j : j + 64].unsqueeze(2) for v in per_view])
+                        if world is None:
+                            world = _empty(world_out, (total, *w.shape[1:]), w.dtype)
+                        world[offset + j : offset + j + w.shape[0]] = w
+        states.append(table[ds.state_key].reshape(length, -1))
+        actions.append(table[ds.action_key].reshape(length, -1))
+        chunk_rows.append(offset + chunk_indices(length, horizon))
+        fut_rows.append(offset + future_frames(length, horizon, nodes))
+        tasks.append(np.full(length, instructions.index(info.task)))
+        eps.append(np.full(length, int(e)))
+        frames.append(np.arange(length))
+        offset += length
+    return world, (states, actions, chunk_rows, fut_rows, tasks, eps, frames)
+
+
+def _held_tokens(world_encoder: Any, views: list[torch.Tensor], total: int, block: int = 256,
+                 out: EntryWriter | None = None) -> torch.Tensor:  # fmt: skip
     """A per-batch source's tokens of every frame, each block computed as a batch would (``model_range`` of the
-    uint8 views, then the encoder: both per frame, so a token does not depend on the block it is computed in)."""
-    out: torch.Tensor | None = None
+    uint8 views, then the encoder: both per frame, so a token does not depend on the block it is computed in).
+    With ``out`` (a cache entry being written) the tokens are written into its file."""
+    held: torch.Tensor | None = None
     with torch.inference_mode():
         for i in range(0, total, block):
             w = world_encoder([v.unsqueeze(2) for v in model_range(views, torch.arange(i, min(i + block, total)))])
-            if out is None:
-                out = torch.empty(total, *w.shape[1:], dtype=w.dtype)
-            out[i : i + w.shape[0]] = w
-    assert out is not None
-    return out
+            if held is None:
+                held = _empty(out, (total, *w.shape[1:]), w.dtype)
+            held[i : i + w.shape[0]] = w
+    assert held is not None
+    return held
+
+
+def _empty(out: EntryWriter | None, shape: tuple[int, ...], dtype: torch.dtype) -> torch.Tensor:
+    """An uninitialised tensor: in memory, or in the cache entry being written."""
+    return torch.empty(*shape, dtype=dtype) if out is None else out.empty("world", shape, dtype)
 
 
 def recomputed_per_batch(world_encoder: Any) -> bool:

@@ -65,6 +65,7 @@ from copper_probe.models.world_encoder import (
     pixel_world_encoder as shared_pixel_world_encoder,
 )
 from copper_probe.training.data import load_training_data
+from copper_probe.training.feature_cache import FeatureCache
 from copper_probe.training.text import word_table_embeddings, write_word_table
 
 logger = logging.getLogger(__name__)
@@ -527,7 +528,8 @@ def _write_checkpoint(out: Path, cfg: Any, policy: Any, normalization: dict[str,
 def train(dataset: str | Path, out: str | Path, tcfg: TrainConfig, *, resume: bool = True, overwrite: bool = False,
           stop_after: int | None = None, show_progress: bool = False,
           on_log: Callable[[dict[str, Any]], None] | None = None,
-          init: str | Path | None = None, hold_world: bool = False) -> dict[str, Any]:  # fmt: skip
+          init: str | Path | None = None, hold_world: bool = False,
+          feature_cache: str | Path | None = None) -> dict[str, Any]:  # fmt: skip
     """Train one variant on a LeRobot dataset; returns the ``training.json`` record.
 
     Args:
@@ -542,6 +544,9 @@ def train(dataset: str | Path, out: str | Path, tcfg: TrainConfig, *, resume: bo
         hold_world: hold a pooled pixel source's tokens in memory instead of recomputing them each batch (the
             same numbers, faster steps, ~70 KB more per frame); not a setting of the run, so a run resumes
             with or without it.
+        feature_cache: a folder where the decoded views and held world tokens are written once and memory-mapped
+            by every later run on the same data (:mod:`copper_probe.training.feature_cache`): concurrent runs share
+            one copy in memory and skip decoding. The same numbers; not a setting of the run.
     """
     import shutil
 
@@ -572,8 +577,12 @@ def train(dataset: str | Path, out: str | Path, tcfg: TrainConfig, *, resume: bo
     out.mkdir(parents=True, exist_ok=True)
 
     world = pixel_world_encoder(cfg) if cfg.use_world else None
+    dataset_rec = {**dataset_record(ds.root), "episodes": len(ds.episodes), "cameras": keys,
+                   "heldout_sha256": {str(e): episode_sha256(ds, e, keys) for e in held}}  # fmt: skip
+    cache = FeatureCache(feature_cache) if feature_cache is not None else None
     data = load_training_data(ds, cfg, keys, train_eps, world, show_progress=show_progress, hold_pooled=hold_world,
-                              relative=tcfg.relative_actions)  # fmt: skip
+                              relative=tcfg.relative_actions, cache=cache,
+                              fingerprint=dataset_rec["fingerprint"])  # fmt: skip
     text = word_table_embeddings(data.instructions, cfg.text_max_tokens, cfg.text_dim, tcfg.text_seed)
     all_instructions = sorted({e.task for e in ds.episodes})
     write_word_table(out / TEXT_EMBEDDINGS_FILE, all_instructions, cfg.text_max_tokens, cfg.text_dim, tcfg.text_seed)
@@ -597,8 +606,6 @@ def train(dataset: str | Path, out: str | Path, tcfg: TrainConfig, *, resume: bo
         logger.info("resuming %s at step %d of %d", out, step, tcfg.steps)
     n = data.num_frames
     weights = frame_weights(data.frame, tcfg)
-    dataset_rec = {**dataset_record(ds.root), "episodes": len(ds.episodes), "cameras": keys,
-                   "heldout_sha256": {str(e): episode_sha256(ds, e, keys) for e in held}}  # fmt: skip
 
     def record_at(step: int) -> dict[str, Any]:
         return {
