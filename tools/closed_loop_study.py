@@ -23,7 +23,7 @@ with step 4's results and command, and ``replicates`` with step 5's) and the
 plot ``reports/demo/closed_loop.png`` (success against condition, one line per variant).
 
 Usage: python tools/closed_loop_study.py WORK_DIR [--rollouts 10] [--clean-rollouts 50] [--jobs 2]
-                                        [--replicate-seed 1 --train-ds DS]
+                                        [--replicate-seed 1 --train-ds DS [--train-lanes 2] [--feature-cache DIR]]
 Deterministic: the same inputs give the same JSON. Each step is skipped when its output exists.
 """
 
@@ -35,7 +35,7 @@ import os
 import shlex
 import subprocess
 import sys
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -53,12 +53,14 @@ CLEAN_ROLLOUTS = 50  # per task: the paper's LIBERO protocol
 REPLICATED = ("full", "no_future", "no_vision", "no_future_no_vision", "no_world")  # the trained variants (not the reference)
 
 
-def train_command(variant: str, seed: int, ds: str, out: str) -> list[str]:
-    """The shipped variant's training command with another seed (its recipe's flags from its training.json)."""
+def train_command(variant: str, seed: int, ds: str, out: str, cache: str | None = None) -> list[str]:
+    """The shipped variant's training command with another seed (its recipe's flags from its training.json);
+    ``cache``: the --feature-cache folder (the same numbers; lets two runs share their held inputs)."""
     tc = json.loads((ASSETS / variant / "training.json").read_text())["train_config"]
     return ["copper-probe", "train", ds, "--out", out, "--variant", variant, "--steps", str(tc["steps"]),
             "--seed", str(seed), "--threads", "1", "--checkpoint-every", str(tc["checkpoint_every"]),
-            *shlex.split(recipe_flags(tc)), "--hold-world"]  # fmt: skip
+            *shlex.split(recipe_flags(tc)), "--hold-world",
+            *(["--feature-cache", cache] if cache is not None else [])]  # fmt: skip
 
 
 def same_recipe(variant: str, run_dir: Path, seed: int) -> dict:
@@ -102,6 +104,11 @@ def main() -> int:
                         "clean closed loop as step 4 does (default: no replicates)")
     p.add_argument("--train-ds", type=Path, default=None,
                    help="the shipped variants' training dataset, for --replicate-seed runs not yet trained")
+    p.add_argument("--feature-cache", type=Path, default=None, metavar="DIR",
+                   help="the replicate runs' train --feature-cache (default WORK_DIR/cache)")
+    p.add_argument("--train-lanes", type=int, default=1, choices=(1, 2),
+                   help="replicate runs trained at once, one core each (default 1; 2 fits in 24 GB as the runs "
+                        "share their held inputs through the feature cache)")
     a = p.parse_args()
     work = a.work.resolve()
     work.mkdir(parents=True, exist_ok=True)
@@ -152,24 +159,28 @@ def main() -> int:
     replicated = [v for v in REPLICATED if v in a.variants and (ASSETS / v / "config.json").is_file()]
     seed = a.replicate_seed
     if seed is not None and a.clean_rollouts:
-        # One training at a time (a run holding its world tokens takes most of a 24 GB machine); each finished
-        # run's evaluation goes on beside the next training.
-        with ThreadPoolExecutor(1) as pool:
-            jobs = []
-            for v in replicated:
-                out = work / f"replicate{seed}_clean_{v}.json"
-                run_dir = work / f"seed{seed}" / v
-                if out.is_file():
-                    continue
-                done = (run_dir / "training.json").is_file() and json.loads((run_dir / "training.json").read_text()).get("complete")
-                if not done:
-                    if a.train_ds is None:
-                        raise SystemExit(f"--replicate-seed {seed}: {run_dir} is not trained yet; pass --train-ds DS")
-                    run(train_command(v, seed, str(a.train_ds), str(run_dir)))
-                same_recipe(v, run_dir, seed)
-                jobs.append(pool.submit(run, ["copper-probe", "evaluate", str(run_dir), *clean_args, "--json", str(out)]))
-            for j in jobs:
-                j.result()
+        # --train-lanes trainings at a time (they share one copy of the held inputs through the feature cache);
+        # each finished run's evaluation goes on beside the next training.
+        cache = str(a.feature_cache or work / "cache")
+
+        def replicate(v: str, evaluations: ThreadPoolExecutor) -> Future | None:
+            out = work / f"replicate{seed}_clean_{v}.json"
+            run_dir = work / f"seed{seed}" / v
+            if out.is_file():
+                return None
+            done = (run_dir / "training.json").is_file() and json.loads((run_dir / "training.json").read_text()).get("complete")
+            if not done:
+                if a.train_ds is None:
+                    raise SystemExit(f"--replicate-seed {seed}: {run_dir} is not trained yet; pass --train-ds DS")
+                run(train_command(v, seed, str(a.train_ds), str(run_dir), cache))
+            same_recipe(v, run_dir, seed)
+            return evaluations.submit(run, ["copper-probe", "evaluate", str(run_dir), *clean_args, "--json", str(out)])
+
+        with ThreadPoolExecutor(1) as evaluations, ThreadPoolExecutor(a.train_lanes) as lanes:
+            trained = [lanes.submit(replicate, v, evaluations) for v in replicated]
+            for f in [t.result() for t in trained]:
+                if f is not None:
+                    f.result()
 
     merged: dict = {"config": None, "conditions": None, "variants": {}, "surgery": None}
     for v in a.variants:

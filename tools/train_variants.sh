@@ -58,5 +58,6 @@ for v in full no_future no_vision no_future_no_vision no_world state_only; do
   cp "$work/$v"/{config.json,model.safetensors,text_embeddings.safetensors,training.json} "$dest/$v/"
 done
 # The closed-loop study evaluates the shipped variants by name, so it runs after the copy.
-python "$here/closed_loop_study.py" "$work/study" --rollouts 10 --replicate-seed 1 --train-ds "$work/train_ds"
+python "$here/closed_loop_study.py" "$work/study" --rollouts 10 --replicate-seed 1 --train-ds "$work/train_ds" \
+  --feature-cache "$work/cache" --train-lanes "${LANES:-1}"
 python "$here/variants_build_md.py" "$work"

@@ -178,6 +178,7 @@ def test_the_study_s_second_runs_use_the_shipped_recipe_and_are_checked_against_
     assert cmd[:8] == ["copper-probe", "train", "DS", "--out", "OUT", "--variant", "full", "--steps"]
     assert cmd[cmd.index("--steps") + 1] == str(shipped["steps"]) and cmd[cmd.index("--seed") + 1] == "1"
     assert "--world-pool" in cmd and cmd[-1] == "--hold-world"
+    assert study.train_command("full", 1, "DS", "OUT", "CACHE")[-3:] == ["--hold-world", "--feature-cache", "CACHE"]
     assert cmd[cmd.index("--state-dropout") + 1] == f"{shipped['state_dropout']:g}"
     # The shipped record at another seed passes; one other setting, an unfinished run or another dataset do not.
     run = tmp_path / "full"
