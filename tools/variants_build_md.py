@@ -23,7 +23,7 @@ VARIANTS = ("full", "no_future", "no_vision", "no_future_no_vision", "no_world",
 # Training flags that differ from the defaults are part of the recipe's command (name in train_config, flag).
 RECIPE_FLAGS = (("world_pool", "--world-pool"), ("augment_shift", "--augment-shift"), ("state_dropout", "--state-dropout"),
                 ("early_frames", "--early-frames"), ("early_weight", "--early-weight"), ("weights_ema", "--weights-ema"),
-                ("relative_actions", "--relative-actions"))
+                ("relative_actions", "--relative-actions"), ("future_weight", "--future-weight"))
 
 
 def _flag_value(value: object) -> str:

@@ -81,6 +81,8 @@ def test_build_md_names_the_recipe_flags_that_differ_from_the_defaults():
     assert build.recipe_flags({"world_pool": 2, "state_dropout": 0.5}) == " --world-pool 2 --state-dropout 0.5"
     assert build.recipe_flags({"relative_actions": [], "weights_ema": 0.0}) == ""
     assert build.recipe_flags({"relative_actions": [0, 1, 2, 3]}) == " --relative-actions 0,1,2,3"
+    assert build.recipe_flags({"future_weight": 1.0}) == ""
+    assert build.recipe_flags({"world_pool": 2, "future_weight": 0.1}) == " --world-pool 2 --future-weight 0.1"
     assert "2×2 pixel cells (192 channels" in build.world_source({"world_pool": 2, "world_dim": 224, "world_position_dims": 32})
     assert "orthogonal projection to 96 dims" in build.world_source({"world_pool": 0, "world_dim": 128, "world_position_dims": 32})
 
