@@ -63,6 +63,14 @@ def train_command(variant: str, seed: int, ds: str, out: str, cache: str | None 
             *(["--feature-cache", cache] if cache is not None else [])]  # fmt: skip
 
 
+def bases_world(variant: str) -> list[str]:
+    """The ``simulate`` world flags of the variant's training dataset, so the bases are fitted in its world."""
+    from copper_probe.data.sim.recipe import world_flags
+
+    recipe = (json.loads((ASSETS / variant / "training.json").read_text()).get("dataset") or {}).get("recipe") or {}
+    return world_flags(recipe.get("simulate"))
+
+
 def same_recipe(variant: str, run_dir: Path, seed: int) -> dict:
     """The replicate's record, after checking that its settings are the shipped variant's but for the seed."""
     shipped = json.loads((ASSETS / variant / "training.json").read_text())
@@ -128,7 +136,7 @@ def main() -> int:
         ds = work / "bases_ds"
         if not (ds / "simulation.json").is_file():
             run(["copper-probe", "simulate", str(ds), "--episodes-per-task", str(a.bases_episodes), "--seed", str(BASES_SEED), "--image",
-                 *[x for s in sizes for x in ("--image-size", s)], "--workers", "1"])
+                 *[x for s in sizes for x in ("--image-size", s)], *bases_world(variant), "--workers", "1"])
         export = work / f"export_{variant}"
         if not (export / "manifest.json").is_file():
             run(["copper-probe", "extract", variant, "--dataset", str(ds), "--out", str(export), "--overwrite"])
@@ -194,8 +202,9 @@ def main() -> int:
     merged["surgery"] = {
         "variant": SURGERY_VARIANT,
         "rank": RANK,
-        "bases": {"fitted_on": f"copper-probe simulate --episodes-per-task {a.bases_episodes} --seed {BASES_SEED} (the variant's "
-                  "image sizes), copper-probe extract, copper-probe geometry --rank 8 --export-bases",
+        "bases": {"fitted_on": f"copper-probe simulate --episodes-per-task {a.bases_episodes} --seed {BASES_SEED} "
+                  f"{shlex.join(bases_world(SURGERY_VARIANT))} (the variant's image sizes and world), copper-probe "
+                  "extract, copper-probe geometry --rank 8 --export-bases".replace("  ", " "),
                   "sha256": geometry["bases"]["sha256"], "dim": geometry["bases"]["dim"],
                   "rank": geometry["bases"]["rank"]},
         "none": merged["variants"][SURGERY_VARIANT]["closed_loop"],

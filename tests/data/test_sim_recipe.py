@@ -107,3 +107,11 @@ def test_bad_workers_is_one_line(tmp_path, capsys):
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "--workers: expected an integer from 1 to 64, got 0" in err
     assert not (tmp_path / "x").exists()
+
+
+def test_world_flags_name_only_the_settings_that_differ_from_the_defaults():
+    from copper_probe.data.sim.recipe import world_flags
+
+    assert world_flags(None) == [] and world_flags({"blue_size": 0.04, "arm_start": "over", "finger_width": 0.024}) == []
+    assert world_flags({"blue_size": 0.08, "push_mark": True, "finger_width": 0.05, "arm_start": "behind"}) == [
+        "--blue-size", "0.08", "--arm-start", "behind", "--push-mark", "--finger-width", "0.05"]  # fmt: skip

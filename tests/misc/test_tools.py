@@ -181,6 +181,11 @@ def test_the_study_s_second_runs_use_the_shipped_recipe_and_are_checked_against_
     assert cmd[cmd.index("--steps") + 1] == str(shipped["steps"]) and cmd[cmd.index("--seed") + 1] == "1"
     assert "--world-pool" in cmd and cmd[-1] == "--hold-world"
     assert study.train_command("full", 1, "DS", "OUT", "CACHE")[-3:] == ["--hold-world", "--feature-cache", "CACHE"]
+    # The bases' dataset comes from the shipped full's training world, each setting only where it is not the default.
+    world = json.loads((study.ASSETS / "full" / "training.json").read_text())["dataset"]["recipe"]["simulate"]
+    flags = study.bases_world("full")
+    assert ("--push-mark" in flags) == bool(world.get("push_mark"))
+    assert ("--blue-size" in flags) == (world.get("blue_size", 0.04) != 0.04)
     assert cmd[cmd.index("--state-dropout") + 1] == f"{shipped['state_dropout']:g}"
     # The shipped record at another seed passes; one other setting, an unfinished run or another dataset do not.
     run = tmp_path / "full"

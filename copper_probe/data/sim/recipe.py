@@ -45,6 +45,21 @@ def dataset_fingerprint(root: str | Path) -> str:
     return h.hexdigest()
 
 
+def world_flags(config: dict[str, Any] | None) -> list[str]:
+    """The ``simulate`` flags of a recorded config's world settings, each only where it differs from its default."""
+    config = config or {}
+    args: list[str] = []
+    if config.get("blue_size", BLUE_SIZE_DEFAULT) != BLUE_SIZE_DEFAULT:
+        args += ["--blue-size", repr(float(config["blue_size"]))]
+    if config.get("arm_start", ARM_START_DEFAULT) != ARM_START_DEFAULT:
+        args += ["--arm-start", str(config["arm_start"])]
+    if config.get("push_mark"):
+        args.append("--push-mark")
+    if config.get("finger_width", FINGER_WIDTH_DEFAULT) != FINGER_WIDTH_DEFAULT:
+        args += ["--finger-width", repr(float(config["finger_width"]))]
+    return args
+
+
 def simulate_command(config: dict[str, Any], storage: dict[str, Any], out: str = "train_ds") -> str:
     """The ``copper-probe simulate`` command line that makes a dataset with these settings."""
     args = ["copper-probe", "simulate", out, "--tasks", *config["tasks"],
@@ -56,14 +71,7 @@ def simulate_command(config: dict[str, Any], storage: dict[str, Any], out: str =
         args.append("--masks")
     if config.get("action_noise"):
         args += ["--action-noise", repr(float(config["action_noise"]))]
-    if config.get("blue_size", BLUE_SIZE_DEFAULT) != BLUE_SIZE_DEFAULT:
-        args += ["--blue-size", repr(float(config["blue_size"]))]
-    if config.get("arm_start", ARM_START_DEFAULT) != ARM_START_DEFAULT:
-        args += ["--arm-start", str(config["arm_start"])]
-    if config.get("push_mark"):
-        args.append("--push-mark")
-    if config.get("finger_width", FINGER_WIDTH_DEFAULT) != FINGER_WIDTH_DEFAULT:
-        args += ["--finger-width", repr(float(config["finger_width"]))]
+    args += world_flags(config)
     if config.get("policy_episodes_per_task"):
         args += ["--policy", str(config["policy"]), "--policy-episodes-per-task", str(config["policy_episodes_per_task"]),
                  "--policy-execute", str(config.get("policy_execute", 8))]  # fmt: skip
