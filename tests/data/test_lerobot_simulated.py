@@ -58,5 +58,30 @@ def test_simulating_again_reproduces_the_committed_fixture(tmp_path):
             a, b = json.loads((FIXTURE / rel).read_text()), json.loads((out / rel).read_text())
             a.pop("out", None), b.pop("out", None)
             assert a == b
+        elif rel.suffix == ".parquet" and _parquet_writer(FIXTURE / rel) != _parquet_writer(out / rel):
+            # Another pyarrow writes the same table in other bytes (its version is in the file): compare what it holds.
+            assert _parquet_content(FIXTURE / rel) == _parquet_content(out / rel), rel
         else:
             assert hashlib.sha256((FIXTURE / rel).read_bytes()).digest() == hashlib.sha256((out / rel).read_bytes()).digest(), rel
+
+
+def _parquet_writer(path: Path) -> str:
+    import pyarrow.parquet as pq
+
+    return pq.ParquetFile(path).metadata.created_by
+
+
+def _parquet_content(path: Path) -> tuple:
+    """A parquet file's schema, key-value metadata (less the writing libraries' versions), row-group sizes and every
+    column's values."""
+    import pyarrow.parquet as pq
+
+    f = pq.ParquetFile(path)
+    table = f.read()
+    meta = dict(table.schema.metadata or {})
+    if b"pandas" in meta:
+        pandas = json.loads(meta[b"pandas"])
+        pandas.pop("creator", None), pandas.pop("pandas_version", None)
+        meta[b"pandas"] = pandas
+    groups = [f.metadata.row_group(i).num_rows for i in range(f.metadata.num_row_groups)]
+    return str(table.schema.remove_metadata()), meta, groups, table.to_pydict()
