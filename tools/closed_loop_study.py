@@ -12,9 +12,10 @@ Runs, with the toolkit's own commands (each printed before it runs):
 4. ``evaluate --closed-loop-only --rollouts 50`` of every variant (``--clean-rollouts``: the
    paper's LIBERO protocol of 50 per task, on the same scene seeds), for clean rates with
    intervals a quarter as wide as those of step 1's per-condition rollouts;
-5. with ``--replicate-seed S --train-ds DS``: every trained variant trained again by ``copper-probe
-   train`` with the shipped recipe but ``--seed S`` (checked: the run's settings equal the shipped
-   ones but for the seed), one run at a time, and step 4's evaluation of each, so the study
+5. with ``--replicate-seed S --train-ds DS``: every trained variant (or those ``--replicate-variants``
+   names) trained again by ``copper-probe train`` with the shipped recipe but ``--seed S`` (checked:
+   the run's settings equal the shipped ones but for the seed), ``--train-lanes`` runs at a time, and
+   step 4's evaluation of each, so the study
    states how far a variant's success moves between two training runs;
 
 then writes ``copper_probe/assets/variants/evaluation.json`` (the evaluation, plus
@@ -23,7 +24,8 @@ with step 4's results and command, and ``replicates`` with step 5's) and the
 plot ``reports/demo/closed_loop.png`` (success against condition, one line per variant).
 
 Usage: python tools/closed_loop_study.py WORK_DIR [--rollouts 10] [--clean-rollouts 50] [--jobs 2]
-                                        [--replicate-seed 1 --train-ds DS [--train-lanes 2] [--feature-cache DIR]]
+                                        [--replicate-seed 1 --train-ds DS [--train-lanes 2] [--feature-cache DIR]
+                                         [--replicate-variants V ...]]
 Deterministic: the same inputs give the same JSON. Each step is skipped when its output exists.
 """
 
@@ -112,6 +114,9 @@ def main() -> int:
                         "clean closed loop as step 4 does (default: no replicates)")
     p.add_argument("--train-ds", type=Path, default=None,
                    help="the shipped variants' training dataset, for --replicate-seed runs not yet trained")
+    p.add_argument("--replicate-variants", nargs="+", default=list(REPLICATED), choices=REPLICATED, metavar="V",
+                   help="the variants trained again with --replicate-seed (default every trained variant: "
+                        f"{' '.join(REPLICATED)})")
     p.add_argument("--feature-cache", type=Path, default=None, metavar="DIR",
                    help="the replicate runs' train --feature-cache (default WORK_DIR/cache)")
     p.add_argument("--train-lanes", type=int, default=1, choices=(1, 2),
@@ -164,7 +169,8 @@ def main() -> int:
         for j in jobs:
             j.result()
 
-    replicated = [v for v in REPLICATED if v in a.variants and (ASSETS / v / "config.json").is_file()]
+    replicated = [v for v in REPLICATED if v in a.variants and v in a.replicate_variants
+                  and (ASSETS / v / "config.json").is_file()]
     seed = a.replicate_seed
     if seed is not None and a.clean_rollouts:
         # --train-lanes trainings at a time (they share one copy of the held inputs through the feature cache);
@@ -226,7 +232,9 @@ def main() -> int:
         }  # fmt: skip
     merged["regenerate"] = "python tools/closed_loop_study.py WORK_DIR --rollouts %d" % a.rollouts + (
         "" if a.clean_rollouts == CLEAN_ROLLOUTS else f" --clean-rollouts {a.clean_rollouts}") + (
-        "" if seed is None else f" --replicate-seed {seed} --train-ds TRAIN_DS")
+        "" if seed is None else f" --replicate-seed {seed} --train-ds TRAIN_DS") + (
+        "" if seed is None or set(a.replicate_variants) == set(REPLICATED)
+        else " --replicate-variants " + " ".join(v for v in REPLICATED if v in a.replicate_variants))
     target = a.out if a.out is not None else ASSETS / "evaluation.json"
     target.write_text(json.dumps(merged, indent=2, sort_keys=True) + "\n")
     from copper_probe.reports.closed_loop import closed_loop_plot

@@ -163,7 +163,11 @@ def _replicates_section(evaluation: dict[str, Any], first: list[dict[str, Any]])
     """Every variant trained a second time (another seed, the same recipe and scenes): its success beside the shipped
     run's, the clean checks on the second runs, and whether each check's verdict holds in both runs."""
     rep = evaluation["replicates"]
-    lines = [f"A second training run of every variant, the same recipe with `--seed {rep['seed']}` "
+    shipped = [n for n in (evaluation.get("clean") or {}).get("variants", {}) if n != "state_only"]
+    which = ("of every variant" if set(shipped) <= set(rep["variants"])
+             else "of " + ", ".join(f"`{n}`" for n in rep["variants"]) + " (not of "
+             + ", ".join(f"`{n}`" for n in shipped if n not in rep["variants"]) + ")")  # fmt: skip
+    lines = [f"A second training run {which}, the same recipe with `--seed {rep['seed']}` "
              f"(`{next(iter(rep['train'].values()))}` for `{next(iter(rep['train']))}`; the others alike), evaluated "
              "on the same scenes, shows how far success moves between two runs of one recipe:", "",
              replicate_markdown(evaluation), "", "| claim (second runs) | difference | mean [95% CI] | verdict |",

@@ -210,6 +210,45 @@ def test_the_study_s_second_runs_use_the_shipped_recipe_and_are_checked_against_
             study.same_recipe("full", run, 1)
 
 
+def test_the_study_merges_the_steps_outputs_with_replicates_of_some_variants(tmp_path, monkeypatch, capsys):
+    import json
+
+    study = _load("closed_loop_study")
+    shipped = json.loads((study.ASSETS / "evaluation.json").read_text())
+    work = tmp_path / "work"
+    work.mkdir()
+    (work / "bases_full.npz").write_bytes(b"")  # every step's output exists, so the study only merges
+
+    def write(name: str, doc: dict) -> None:
+        (work / name).write_text(json.dumps(doc))
+
+    for v in ("full", "no_future"):
+        write(f"evaluate_{v}.json", {"config": shipped["config"], "conditions": shipped["conditions"],
+                                     "variants": {v: shipped["variants"][v]}})  # fmt: skip
+        write(f"clean_{v}.json", {"variants": {v: {"closed_loop": shipped["clean"]["variants"][v]}}})
+    write("geometry_full.json", {"bases": shipped["surgery"]["bases"]})
+    for m in study.MODES:
+        write(f"surgery_{m}.json", {"variants": {"full": {"closed_loop": shipped["surgery"][m]}}})
+    write("replicate1_clean_full.json", {"variants": {"seed1/full": {"closed_loop": shipped["clean"]["variants"]["no_future"]}}})
+    out = tmp_path / "evaluation.json"
+    monkeypatch.setattr(sys, "argv", ["closed_loop_study.py", str(work), "--variants", "full", "no_future",
+                                      "--replicate-seed", "1", "--replicate-variants", "full", "--out", str(out)])  # fmt: skip
+    assert study.main() == 0
+    merged = json.loads(out.read_text())
+    assert list(merged["variants"]) == ["full", "no_future"] and list(merged["clean"]["variants"]) == ["full", "no_future"]
+    assert list(merged["replicates"]["variants"]) == ["full"] and list(merged["replicates"]["train"]) == ["full"]
+    assert merged["replicates"]["variants"]["full"] == shipped["clean"]["variants"]["no_future"]
+    assert merged["regenerate"].endswith("--replicate-seed 1 --train-ds TRAIN_DS --replicate-variants full")
+    assert (tmp_path / "closed_loop.png").is_file()
+    first = out.read_bytes()
+    assert study.main() == 0 and out.read_bytes() == first  # deterministic
+    monkeypatch.setattr(sys, "argv", ["closed_loop_study.py", str(work), "--replicate-seed", "1",
+                                      "--replicate-variants", "state_only"])  # fmt: skip
+    with pytest.raises(SystemExit, match="2"):
+        study.main()
+    assert "--replicate-variants: invalid choice: 'state_only'" in capsys.readouterr().err
+
+
 PLAIN = {"blue_size": 0.04, "arm_start": "over", "push_mark": False, "finger_width": 0.024}
 
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import pytest
 
 from copper_probe.reports.findings import paper_orderings, verdict
@@ -154,3 +156,10 @@ def test_findings_say_whether_a_clean_verdict_survives_a_second_training_run():
     assert ("success(full) − success(no_future): reproduces in the shipped runs, opposite in the second "
             "(**the verdict changes with the training run**)") in md
     assert "success(full) − success(no_world): reproduces in the shipped runs, reproduces in the second (the same verdict)" in md
+    # Replicates of some variants only: the section names which were trained again and which were not.
+    part = json.loads(json.dumps(ev))
+    part["replicates"]["variants"].pop("no_world")
+    md = findings_markdown([], part, {"training": "8000 steps each", "episodes": 40, "seed": 0}, training_seed=7,
+                           probe_grid=(19, 5))  # fmt: skip
+    assert "A second training run of `full`, `no_future` (not of `no_world`), the same recipe with `--seed 1`" in md
+    assert "success(full) − success(no_world): reproduces in the shipped runs" not in md
