@@ -6,11 +6,14 @@
 #   EPISODES=N       expert episodes per task (default 400)
 #   WORLD_POOL=PX    train with --world-pool PX (default 2: each patch as the means of its 2x2 pixel cells;
 #                    0 gives the fixed orthogonal pixel projection)
-#   BLUE_SIZE=M      side in m of the blue block's base (default 0.04, the 4 cm cube; simulate --blue-size)
+#   BLUE_SIZE=M      side in m of the blue block's base (default 0.08, the 8 cm slab; 0.04 is the 4 cm cube;
+#                    simulate --blue-size)
 #   ARM_START=R      where the arm starts: over | behind (simulate --arm-start; default over)
-#   PUSH_MARK=1      draw the red block's start footprint in push_red_left (simulate --push-mark; default 0)
-#   FINGER_WIDTH=M   width in m of each finger pad across the closing direction (simulate --finger-width; default 0.024)
-#   TRAIN_FLAGS="…"  further copper-probe train flags for every variant (default "--state-dropout 0.5 --hold-world")
+#   PUSH_MARK=0|1    draw the red block's start footprint in push_red_left (simulate --push-mark; default 1)
+#   FINGER_WIDTH=M   width in m of each finger pad across the closing direction (simulate --finger-width; default
+#                    0.05; the simulator's own default is 0.024)
+#   TRAIN_FLAGS="…"  further copper-probe train flags for every variant
+#                    (default "--state-dropout 0.5 --future-weight 0.1 --hold-world")
 #   LANES=1|2        runs at a time, one core each (default 1). Every run maps its decoded views and held world
 #                    tokens from WORK_DIR/cache (train --feature-cache: written by the first run, ~14 GB at 400
 #                    episodes per task), so two runs share one copy in memory and LANES=2 fits in 24 GB.
@@ -22,10 +25,10 @@ work="${1:-variants-build}"
 steps="${STEPS:-8000}"
 episodes="${EPISODES:-400}"
 pool="${WORLD_POOL:-2}"
-blue="${BLUE_SIZE:-0.04}"
-world=(--arm-start "${ARM_START:-over}" --finger-width "${FINGER_WIDTH:-0.024}")
-[ "${PUSH_MARK:-0}" = 1 ] && world+=(--push-mark)
-read -r -a extra <<< "${TRAIN_FLAGS---state-dropout 0.5 --hold-world}"
+blue="${BLUE_SIZE:-0.08}"
+world=(--arm-start "${ARM_START:-over}" --finger-width "${FINGER_WIDTH:-0.05}")
+[ "${PUSH_MARK:-1}" = 1 ] && world+=(--push-mark)
+read -r -a extra <<< "${TRAIN_FLAGS---state-dropout 0.5 --future-weight 0.1 --hold-world}"
 here="$(cd "$(dirname "$0")" && pwd)"
 mkdir -p "$work"
 if [ ! -f "$work/train_ds/simulation.json" ]; then
@@ -60,4 +63,8 @@ done
 # The closed-loop study evaluates the shipped variants by name, so it runs after the copy.
 python "$here/closed_loop_study.py" "$work/study" --rollouts 10 --replicate-seed 1 --train-ds "$work/train_ds" \
   --feature-cache "$work/cache" --train-lanes "${LANES:-1}"
-python "$here/variants_build_md.py" "$work"
+if [ "${LANES:-1}" = 1 ]; then
+  python "$here/variants_build_md.py" "$work" --speeds "the runs trained one at a time (LANES=1)"
+else
+  python "$here/variants_build_md.py" "$work" --speeds "the runs trained two at a time (LANES=2), one core each"
+fi

@@ -1,8 +1,9 @@
 """Write copper_probe/assets/variants/BUILD.md from the shipped variants' training records.
 
-Usage: python tools/variants_build_md.py BUILD_DIR   (run by tools/train_variants.sh after copying the variants;
+Usage: python tools/variants_build_md.py BUILD_DIR [--speeds NOTE]   (run by tools/train_variants.sh after copying the variants;
 BUILD_DIR is where the runs' ``speed.json`` files lie, for the steps/s column: without every one of them the
-file is not written, so that a run elsewhere cannot blank the column)
+file is not written, so that a run elsewhere cannot blank the column; NOTE, how the runs shared the machine, is
+appended to the table's note on speeds)
 """
 
 from __future__ import annotations
@@ -24,6 +25,11 @@ VARIANTS = ("full", "no_future", "no_vision", "no_future_no_vision", "no_world",
 RECIPE_FLAGS = (("world_pool", "--world-pool"), ("augment_shift", "--augment-shift"), ("state_dropout", "--state-dropout"),
                 ("early_frames", "--early-frames"), ("early_weight", "--early-weight"), ("weights_ema", "--weights-ema"),
                 ("relative_actions", "--relative-actions"), ("future_weight", "--future-weight"))
+
+
+# steps/s come from each run's own timing, so they say how fast the run went where it ran, not how fast it can go.
+SPEED_NOTE = ("steps/s: each run's `speed.json` (the steps it trained in one go, from a resume on, over their wall time), "
+              "measured wherever and beside whatever the run trained")
 
 
 def _flag_value(value: object) -> str:
@@ -49,9 +55,14 @@ def world_source(tc: dict) -> str:
 
 
 def main() -> None:
-    if len(sys.argv) != 2:
-        raise SystemExit("usage: python tools/variants_build_md.py BUILD_DIR (the folder of the runs' speed.json files)")
-    build = Path(sys.argv[1])
+    args = sys.argv[1:]
+    note = ""
+    if len(args) == 3 and args[1] == "--speeds":
+        note, args = f"; {args[2]}", args[:1]
+    if len(args) != 1:
+        raise SystemExit("usage: python tools/variants_build_md.py BUILD_DIR [--speeds 'how the runs shared the machine'] "
+                         "(BUILD_DIR: the folder of the runs' speed.json files)")
+    build = Path(args[0])
     missing = [v for v in VARIANTS if (ROOT / v / "training.json").is_file() and not (build / v / "speed.json").is_file()]
     if missing:
         raise SystemExit(f"{build} lacks speed.json for {', '.join(missing)}; give the folder the runs trained in")
@@ -145,7 +156,7 @@ depend on where the objects are (positions uniform over 26 × 20 cm).""" + (
 
 | variant | trainable parameters | files | steps | steps/s (1 thread) | action loss (first → last log window) | prediction loss |
 |---|---|---|---|---|---|---|
-""" + "\n".join(rows) + "\n"
+""" + "\n".join(rows) + "\n\n" + SPEED_NOTE + note + ".\n"
     (ROOT / "BUILD.md").write_text(text, encoding="utf-8")
     print(f"wrote {ROOT / 'BUILD.md'}")
 

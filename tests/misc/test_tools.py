@@ -98,6 +98,29 @@ def test_build_md_is_not_written_without_every_runs_speed(tmp_path, monkeypatch)
     assert (build.ROOT / "BUILD.md").read_bytes() == before
 
 
+def test_build_md_states_how_the_runs_shared_the_machine(tmp_path, monkeypatch):
+    import json
+    import shutil
+
+    build = _load("variants_build_md")
+    root, runs = tmp_path / "variants", tmp_path / "runs"
+    for v in build.VARIANTS:
+        if (build.ROOT / v / "training.json").is_file():
+            shutil.copytree(build.ROOT / v, root / v)
+            (runs / v).mkdir(parents=True)
+            (runs / v / "speed.json").write_text(json.dumps({"steps_per_second": 2.5}))
+    monkeypatch.setattr(build, "ROOT", root)
+    for argv, tail in ((["x", str(runs)], "beside whatever the run trained.\n"),
+                       (["x", str(runs), "--speeds", "two at a time"], "beside whatever the run trained; two at a time.\n")):  # fmt: skip
+        monkeypatch.setattr(sys, "argv", argv)
+        build.main()
+        text = (root / "BUILD.md").read_text()
+        assert text.endswith(tail) and "| `full` | " in text and " | 2.50 | " in text
+    monkeypatch.setattr(sys, "argv", ["x", str(runs), "--speeds"])
+    with pytest.raises(SystemExit, match="usage: python tools/variants_build_md.py BUILD_DIR \\[--speeds"):
+        build.main()
+
+
 @pytest.fixture(scope="module")
 def supervised():
     return _load("supervised_localisation")

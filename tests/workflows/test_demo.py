@@ -30,12 +30,13 @@ def test_the_demo_simulates_the_world_the_variants_were_trained_in(tmp_path):
     from copper_probe.workflows.demo import training_world
 
     shipped = training_world(shipped_variants()["full"])
-    assert shipped == {"blue_size": 0.04, "arm_start": "over", "push_mark": False, "finger_width": 0.024}
+    # The shipped variants' world: the 8 cm slab, the push mark and 5 cm finger pads (BUILD.md).
+    assert shipped == {"blue_size": 0.08, "arm_start": "over", "push_mark": True, "finger_width": 0.05}
     world = {"arm_start": "behind", "push_mark": True, "finger_width": 0.05, "blue_size": 0.08}
     (tmp_path / "training.json").write_text(json.dumps({"dataset": {"recipe": {"simulate": {"seed": 7, **world}}}}))
     assert training_world(tmp_path) == world
     (tmp_path / "training.json").write_text(json.dumps({"dataset": {"recipe": None}}))  # not simulated: the default
-    assert training_world(tmp_path) == shipped
+    assert training_world(tmp_path) == {"blue_size": 0.04, "arm_start": "over", "push_mark": False, "finger_width": 0.024}
 
 
 def test_the_shipped_variants_are_complete():
