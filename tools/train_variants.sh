@@ -63,8 +63,6 @@ done
 # The closed-loop study evaluates the shipped variants by name, so it runs after the copy.
 python "$here/closed_loop_study.py" "$work/study" --rollouts 10 --replicate-seed 1 --train-ds "$work/train_ds" \
   --feature-cache "$work/cache" --train-lanes "${LANES:-1}"
-if [ "${LANES:-1}" = 1 ]; then
-  python "$here/variants_build_md.py" "$work" --speeds "the runs trained one at a time (LANES=1)"
-else
-  python "$here/variants_build_md.py" "$work" --speeds "the runs trained two at a time (LANES=2), one core each"
-fi
+speeds="the runs trained one at a time (LANES=1)"
+[ "${LANES:-1}" = 1 ] || speeds="the runs trained two at a time (LANES=2), one core each"
+python "$here/variants_build_md.py" "$work" --speeds "$speeds"
