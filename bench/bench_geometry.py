@@ -394,6 +394,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--spaces", default="channel,flat", help="spaces timed end to end (default channel,flat)")
     parser.add_argument("--growth", action="store_true",
                         help="also time the fast route at 4x the episodes and at 4x the token width (no exact route)")
+    parser.add_argument("--growth-rows", default="episodes,width",
+                        help="with --growth, which rows: episodes and/or width, comma-separated (default both)")
     parser.add_argument("--step", choices=("e2e", "wide"), help=argparse.SUPPRESS)
     parser.add_argument("--solvers", default="fast,exact", help=argparse.SUPPRESS)
     parser.add_argument("--no-yardstick", action="store_true", help=argparse.SUPPRESS)
@@ -404,6 +406,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--n", type=int, help=argparse.SUPPRESS)
     parser.add_argument("--d", type=int, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
+    rows = tuple(x for x in args.growth_rows.split(",") if x)
+    if not rows or set(rows) - {"episodes", "width"}:
+        parser.error(f"--growth-rows takes episodes and/or width, comma-separated; got {args.growth_rows!r}")
     if args.step == "e2e":
         print(json.dumps(e2e_step(args.features, args.space, args.seed, args.solvers, not args.no_yardstick)))
         return 0
@@ -439,8 +444,9 @@ def main(argv: list[str] | None = None) -> int:
             run_e2e(features, args.seed, results, failures, {"channel": args.channel_solvers, "flat": args.flat_solvers},
                     spaces=spaces)
             if args.growth:
-                for label, change in (("4x episodes", {"episodes_per_task": spec.episodes_per_task * 4}),
-                                      ("4x token width", {"dim": spec.dim * 4})):  # fmt: skip
+                growth = {"episodes": ("4x episodes", {"episodes_per_task": spec.episodes_per_task * 4}),
+                          "width": ("4x token width", {"dim": spec.dim * 4})}  # fmt: skip
+                for label, change in (growth[r] for r in ("episodes", "width") if r in rows):
                     big = tmp / "big.safetensors"
                     save_feature_file(synthetic_table(dataclasses.replace(spec, **change)), big)
                     run_e2e(big, args.seed, results, failures, solvers="fast", label=label, yardstick=False, spaces=spaces)

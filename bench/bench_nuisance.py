@@ -47,6 +47,11 @@ ACCURACY_TOL = 0.01  # largest accepted |Δ balanced accuracy| between the route
 
 DEMO_SCALE = SyntheticSpec(tasks=4, episodes_per_task=10, frames=64, tokens=16, dim=64, v_tokens=8, v_dim=64,
                            frames_per_episode=16, horizon=8, action_dim=5, noise=0.3)  # fmt: skip
+# The paper's RoboTwin scale (as bench/bench_geometry.py): 100 episodes × 16 sampled frames × (clean + 5 kinds), z of
+# 36 × 384 = 13,824 features: 9,600 rows, D > n, so every fold is fitted in the dual.
+PAPER_SCALE = SyntheticSpec(tasks=4, episodes_per_task=25, frames=49, tokens=36, dim=384, v_tokens=1, v_dim=16,
+                            frames_per_episode=16, horizon=32, action_dim=14)  # fmt: skip
+SCALES = {"demo": DEMO_SCALE, "paper": PAPER_SCALE}
 
 
 def yardstick(table, rep: str) -> float:
@@ -64,9 +69,9 @@ def yardstick(table, rep: str) -> float:
     return secs
 
 
-def _describe(export: Path | None) -> str:
+def _describe(export: Path | None, scale: str = "demo") -> str:
     """The input as the results may name it: the export's folder name, never a machine's path."""
-    return f"export folder {export.resolve().name!r}" if export else "synthetic demo scale"
+    return f"export folder {export.resolve().name!r}" if export else f"synthetic {scale} scale"
 
 
 def main() -> int:
@@ -76,24 +81,30 @@ def main() -> int:
     p.add_argument("--json", type=Path, default=None)
     p.add_argument("--threads", type=int, default=THREADS)
     p.add_argument("--solvers", default="path,full", help="routes timed (default path,full; full is the accuracy reference)")
+    p.add_argument("--scale", choices=sorted(SCALES), default="demo",
+                   help="the synthetic table without --export: the demo's scale (default) or the paper's (9,600 x 13,824)")
+    p.add_argument("--splits", type=int, default=5,
+                   help="splits of the probe (default PROTOCOL.md's 5; fewer times a part of the work, e.g. 1 at the paper's scale)")
     args = p.parse_args()
+    if not 1 <= args.splits <= 5:
+        p.error(f"--splits takes 1 to 5, got {args.splits}")
     torch.set_num_threads(THREADS)
-    results: dict = {"machine_start": machine_line("start"), "input": _describe(args.export),
-                     "rep": args.rep}  # fmt: skip
-    table = load_export(args.export) if args.export else synthetic_table(DEMO_SCALE)
+    results: dict = {"machine_start": machine_line("start"), "input": _describe(args.export, args.scale),
+                     "rep": args.rep, "splits": args.splits}  # fmt: skip
+    table = load_export(args.export) if args.export else synthetic_table(SCALES[args.scale])
     base = yardstick(table, args.rep)
     runs = {}
     solvers = args.solvers.split(",")
     if not set(solvers) <= {"path", "full"} or "path" not in solvers:
         p.error(f"--solvers takes path or path,full, got {args.solvers!r}")
     for solver in solvers:
-        doc, secs = timed(lambda s=solver: nuisance_probe(table, args.rep, ProbeConfig(solver=s)))
+        doc, secs = timed(lambda s=solver: nuisance_probe(table, args.rep, ProbeConfig(solver=s, n_splits=args.splits)))
         runs[solver] = {"s": secs, "balanced_accuracy": doc["balanced_accuracy"], "features": doc["features"],
                         "splits": doc["splits"]}  # fmt: skip
     path = runs["path"]
     if "full" not in runs:
         results.update(yardstick_s=base, runs=runs, ratio_path=path["s"] / base, peak_rss_mb=rss_mb())
-        print_table("nuisance probe, PROTOCOL.md's grid (19 strengths x 5 folds x 5 splits)",
+        print_table(f"nuisance probe, PROTOCOL.md's grid (19 strengths x 5 folds x {args.splits} of 5 splits)",
                     ["route", "seconds", "/ yardstick", "balanced accuracy"],
                     [["numpy thin SVD (yardstick)", base, 1.0, "-"],
                      ["path", path["s"], path["s"] / base, path["balanced_accuracy"]["mean"]]])  # fmt: skip
@@ -104,7 +115,7 @@ def main() -> int:
     results.update(yardstick_s=base, runs=runs, max_abs_delta_balanced_accuracy=d_acc, same_strengths=same_alpha,
                    ratio_path=path["s"] / base, ratio_full=full["s"] / base, speedup_full_over_path=full["s"] / path["s"],
                    peak_rss_mb=rss_mb())  # fmt: skip
-    print_table("nuisance probe, PROTOCOL.md's grid (19 strengths x 5 folds x 5 splits)",
+    print_table(f"nuisance probe, PROTOCOL.md's grid (19 strengths x 5 folds x {args.splits} of 5 splits)",
                 ["route", "seconds", "/ yardstick", "balanced accuracy"],
                 [["numpy thin SVD (yardstick)", base, 1.0, "-"],
                  ["path", path["s"], path["s"] / base, path["balanced_accuracy"]["mean"]],

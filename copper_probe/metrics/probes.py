@@ -135,8 +135,10 @@ def eigen_coordinates(x_train: torch.Tensor, *others: torch.Tensor) -> tuple[tor
     keep = lam > lam.max().clamp_min(0) * 1e-12
     v, lam = v[:, keep], lam[keep]
     scale = v / lam.sqrt()  # (n, r)
-    # Z = X Xᵀ V / sqrt(λ): the kernel against the training rows, never a D × r basis.
-    return lam, [(x @ x_train.T) @ scale for x in (x_train, *others)]
+    # Z = X Xᵀ V / sqrt(λ): the kernel against the training rows, never a D × r basis. For the training rows
+    # themselves X Xᵀ V = V Λ, so Z = V sqrt(λ) without forming the Gram a second time (at D = 13,824 and 6,144
+    # rows that product is ~1e12 operations per fold).
+    return lam, [v * lam.sqrt(), *((x @ x_train.T) @ scale for x in others)]
 
 
 def ridge_path(x_train: torch.Tensor, y_train: torch.Tensor, x_test: torch.Tensor, alphas: Sequence[float]) -> torch.Tensor:

@@ -71,6 +71,10 @@ _SEGMENT_ROWS = 4096
 _MOMENT_BLOCK = 64
 # Float64 elements per column block when accumulating the Gram (~256 MiB).
 _BLOCK_ELEMENTS = 1 << 25
+# Rows per block of the Gram's products (blocks on and above the diagonal only): smaller blocks multiply fewer
+# entries twice (the diagonal blocks whole); at D = 13,824 float32 GEMMs of 1,024-row blocks run as fast as of
+# 2,427-row ones, and the paper-scale benchmark's Gram takes ~12% fewer operations.
+_GRAM_ROWS = 1024
 
 
 @dataclasses.dataclass(frozen=True)
@@ -263,29 +267,25 @@ class SharedStatistics:
         flat_r = self.randoms.permute(1, 0, 2).reshape(d, -1)  # (D, draws·r_max)
         self._p_n = torch.empty(n_n, flat_r.shape[1], dtype=torch.float64)
         gram = torch.empty(n_all, n_all, dtype=torch.float64)
-        rows = max(1, _BLOCK_ELEMENTS // d)
-        starts = list(range(0, n_all, rows))
+        rows = max(1, min(_BLOCK_ELEMENTS // d, _GRAM_ROWS))
+        # Row blocks of δ_N, then of δ_T (none spans both, so none is a copy): (start in [δ_N; δ_T], its rows).
+        spans = [(i, min(i + rows, n_n)) for i in range(0, n_n, rows)]
+        spans += [(n_n + i, n_n + min(i + rows, n_t)) for i in range(0, n_t, rows)]
 
-        def block(i: int) -> torch.Tensor:  # rows i .. i + rows of [δ_N; δ_T], in the products' precision
-            hi = min(i + rows, n_all)
-            parts = []
-            if i < n_n:
-                parts.append(cv.nuisance[i : min(hi, n_n)])
-            if hi > n_n:
-                parts.append(cv.temporal[max(i, n_n) - n_n : hi - n_n])
-            return _product_precision(torch.cat(parts) if len(parts) > 1 else parts[0])
+        def block(lo: int, hi: int) -> torch.Tensor:  # rows lo .. hi of [δ_N; δ_T], in the products' precision
+            return _product_precision(cv.nuisance[lo:hi] if lo < n_n else cv.temporal[lo - n_n : hi - n_n])
 
-        flat_r = flat_r.to(block(0).dtype)  # the random bases in the products' precision, converted once
-        for a, i in enumerate(starts):
-            bi = block(i)
+        flat_r = flat_r.to(block(*spans[0]).dtype)  # the random bases in the products' precision, converted once
+        for a, (i, i_hi) in enumerate(spans):
+            bi = block(i, i_hi)
             if i < n_n:
-                self._p_n[i : min(i + rows, n_n)] = bi[: min(i + rows, n_n) - i] @ flat_r
-            for j in starts[a:]:
-                bj = bi if j == i else block(j)
+                self._p_n[i:i_hi] = bi @ flat_r
+            for j, j_hi in spans[a:]:
+                bj = bi if j == i else block(j, j_hi)
                 g = bi @ bj.T
-                gram[i : i + rows, j : j + rows] = g
+                gram[i:i_hi, j:j_hi] = g
                 if j != i:
-                    gram[j : j + rows, i : i + rows] = g.T
+                    gram[j:j_hi, i:i_hi] = g.T
         self.g_nn = gram[:n_n, :n_n]
         self.g_nt = gram[:n_n, n_n:]
         self.g_tt = gram[n_n:, n_n:]
@@ -319,7 +319,7 @@ class SharedStatistics:
         else:
             rows = self.rows(g)
             block = self.g_tt if g.space == "T" else self.g_nn
-            sub = block[rows][:, rows]
+            sub = block[rows[:, None], rows]  # one gather (two chained ones copy the rows' whole width first)
             if float(torch.trace(sub)) <= 0:
                 return self._explicit(g) if required else None
             # Past 3n products (~6 n³ operations) a full eigendecomposition (~11 n³) is the cheaper way on.
@@ -328,7 +328,7 @@ class SharedStatistics:
                 eig = dense_eigenpairs(sub, self.r_max)
             else:
                 eig = top_eigenpairs(lambda q: sub @ q, n, self.r_max, seed, GRAM_TOLERANCE, dense=lambda: sub,
-                                     budget=3 * n)  # fmt: skip
+                                     budget=3 * n, start=self._warm_start(g, rows), slow=True)  # fmt: skip
             theta = eig.values[: self.r_max]
             if bool((theta <= theta[0] * 1e-20).any()):
                 # Fewer independent vectors than the rank: complete the basis as the exact route does.
@@ -336,6 +336,17 @@ class SharedStatistics:
             out = Fit(g, eig, rows=rows, coef=eig.vectors / theta.sqrt())
         self.fits.append(out)
         return out
+
+    def _warm_start(self, g: Group, rows: torch.Tensor) -> torch.Tensor | None:
+        """A start for the block Krylov fit of ``g``: its rows' coordinates on the basis of the latest implicit fit
+        of the same group in another split (the splits' training parts share most of their episodes, so those
+        coordinates lie close to the leading eigenvectors of ``g``'s sub-block; 2,328 products against 2,619 from a
+        Gaussian start on the paper-scale benchmark's second split). None where there is no such fit."""
+        for f in reversed(self.fits):
+            h = f.group
+            if f.coef is not None and (h.space, h.part, h.kind) == (g.space, g.part, g.kind) and h.split != g.split:
+                return self.project(g.space, rows, f)
+        return None
 
     def _explicit(self, g: Group) -> Fit:
         rows = self.rows(g)
@@ -356,7 +367,14 @@ class SharedStatistics:
         """The coordinates of change vectors ``rows`` of ``space`` on U of ``f``: float64 [len(rows), r]."""
         if f.u is not None:
             return self._vectors(space, rows) @ f.u
-        return self._gram_block(space, f.group.space)[rows][:, f.rows] @ f.coef
+        gram = self._gram_block(space, f.group.space)
+        # G[rows, f.rows] V Σ⁻¹ as G [rows, :] C, C the coefficients scattered to f's rows (zeros elsewhere): no
+        # copy of the [rows, f.rows] block; where ``rows`` are most of G's rows, all of G C and then its rows.
+        coef = torch.zeros(gram.shape[1], f.coef.shape[1], dtype=f.coef.dtype)
+        coef[f.rows] = f.coef
+        if 2 * rows.numel() >= gram.shape[0]:
+            return (gram @ coef)[rows]
+        return gram[rows] @ coef
 
     def energies(self, f: Fit, g: Group) -> tuple[dict[int, float], dict[int, float], int]:
         """Energy fractions of the δ_N of ``g`` in span(U_f[:, :k]) per swept rank (as ``energy_sweep``)."""

@@ -170,6 +170,15 @@ def project_out(z: torch.Tensor, mean: torch.Tensor, basis: torch.Tensor) -> tor
 KRYLOV_TOLERANCE = 1e-8
 # A subspace whose Davis–Kahan angle bound exceeds this is reported as ill-determined.
 ANGLE_TOLERANCE = 1e-6
+# The Krylov space for spectra without a gap near k (``top_eigenpairs(..., slow=True)``): blocks before a thick
+# restart, while its basis and image (16 n · blocks · b bytes) stay within KRYLOV_MAX_BYTES, Ritz vectors a restart
+# keeps (2b), and blocks added between Rayleigh–Ritz checks (each an eigendecomposition of the projected matrix, up to
+# 1,164 × 1,164 at k = 64). On the paper-scale benchmark's 6,400-row flat-space fits (σ_k / σ_(k+1) ≈ 1.0001) this
+# took 2,587 products and 15.3 s per fit against 3,363 and 21.6 s with the default (8 blocks, b kept, a check after
+# every block); on the wide fit's gapped spectrum (σ_64/σ_65 ≈ 4.4) it took 679 products against the default's 582.
+KRYLOV_BLOCKS = 12
+KRYLOV_CHECK_EVERY = 2
+KRYLOV_MAX_BYTES = 1 << 30
 
 
 @dataclasses.dataclass(frozen=True)
@@ -245,13 +254,17 @@ def top_eigenpairs(
     start: torch.Tensor | None = None,
     fallback: bool = True,
     ritz_block: bool = False,
+    slow: bool = False,
 ) -> EigenFit:
     """Leading ``k`` eigenpairs (and θ_{k+1}) of a symmetric PSD operator ``A`` on R^n.
 
     Restarted block Krylov with full reorthogonalisation, all in float64: the
     Krylov space [Q, AQ, A²Q, ...] of a seeded Gaussian block of b = k + max(8, k/2) + 1
     columns grows until the Rayleigh–Ritz pairs satisfy max_i ||A y_i − θ_i y_i|| <=
-    ``tol`` · θ_1 (i <= k + 1), restarting from the Ritz vectors when it reaches 8 blocks.
+    ``tol`` · θ_1 (i <= k + 1), restarting from its leading b Ritz vectors when it reaches 8 blocks
+    (with ``slow``, for a spectrum without a gap near k: checked every ``KRYLOV_CHECK_EVERY`` blocks and
+    before a restart, restarting from its leading 2b Ritz vectors at ``KRYLOV_BLOCKS`` blocks, or 8 where
+    that space would exceed ``KRYLOV_MAX_BYTES``).
     Where n is small against the block (n <= 16 b), or the iteration has not
     converged after 60 restarts or within ``budget`` products (a spectrum without a
     gap near k converges slowly, and a full eigendecomposition is then cheaper), the
@@ -268,6 +281,7 @@ def top_eigenpairs(
         ritz_block: a start for a more precise iteration, not a result: return, converged or not, the leading b
             Ritz pairs reached (``vectors`` [n, b], ``values`` and ``residuals`` [b]) without the final
             certificate pass; implies ``fallback=False``.
+        slow: the larger Krylov space, kept at restarts and checked less often, for a flat spectrum.
     """
     if not 1 <= k <= n:
         raise UserInputError(f"rank {k} is not feasible for an operator of size {n}")
@@ -287,10 +301,13 @@ def top_eigenpairs(
         return EigenFit(theta[:m].clone(), y[:, :k].contiguous(), res[:k].clone(), "krylov", products,
                         float(res[k]) if m > k else 0.0)  # fmt: skip
 
-    if n <= 16 * b:  # the Krylov space (up to 8 blocks) would be a large part of R^n: a full eigh is cheaper
+    if n <= 16 * b:  # the Krylov space (up to 12 blocks) would be a large part of R^n: a full eigh is cheaper
         return _eigh()
     gen = torch.Generator().manual_seed(seed)
-    cap = 8 * b  # columns of the Krylov space before a restart
+    blocks = KRYLOV_BLOCKS if slow and 16 * n * KRYLOV_BLOCKS * b <= KRYLOV_MAX_BYTES else 8
+    cap = blocks * b  # columns of the Krylov space before a restart
+    keep = min(2 * b, cap - b) if slow else b  # Ritz vectors a restart keeps
+    every = KRYLOV_CHECK_EVERY if slow else 1
     basis = torch.empty(n, cap, dtype=torch.float64)
     image = torch.empty(n, cap, dtype=torch.float64)
     t = torch.empty(cap, cap, dtype=torch.float64)
@@ -303,7 +320,22 @@ def top_eigenpairs(
     t[:b, :b] = q.T @ image[:, :b]
     c, products = b, b
     for _ in range(60):
+        grown = 0  # blocks added since the last Rayleigh–Ritz check
         while True:
+            full = c + b > cap or c + b > n
+            if not full and grown < every:
+                w = image[:, c - b : c]
+                for _ in range(2):  # block Gram–Schmidt twice ("twice is enough"), then within the block
+                    w = w - basis[:, :c] @ (basis[:, :c].T @ w)
+                    w = _orthonormal(w)
+                basis[:, c : c + b], image[:, c : c + b] = w, apply(w)
+                t[: c + b, c : c + b] = basis[:, : c + b].T @ image[:, c : c + b]
+                t[c : c + b, :c] = t[:c, c : c + b].T
+                c += b
+                products += b
+                grown += 1
+                continue
+            grown = 0
             tc = t[:c, :c]
             theta, s = torch.linalg.eigh((tc + tc.T) / 2)
             theta, s = theta.flip(0), s.flip(1)
@@ -325,24 +357,16 @@ def top_eigenpairs(
                 return EigenFit(theta[:m].clone(), y[:, :k].contiguous(), res[:k].clone(), "krylov", products + m, nxt)
             if budget is not None and products >= budget:
                 return _eigh() if fallback and not ritz_block else _reached(theta, y, res, products)
-            if c + b > cap or c + b > n:
+            if full:
                 break
-            w = image[:, c - b : c]
-            for _ in range(2):  # block Gram–Schmidt twice ("twice is enough"), then within the block
-                w = w - basis[:, :c] @ (basis[:, :c].T @ w)
-                w = _orthonormal(w)
-            basis[:, c : c + b], image[:, c : c + b] = w, apply(w)
-            t[: c + b, c : c + b] = basis[:, : c + b].T @ image[:, c : c + b]
-            t[c : c + b, :c] = t[:c, c : c + b].T
-            c += b
-            products += b
-        # Thick restart from the leading b Ritz vectors; A of them is known: A (K s) = (A K) s.
-        q, aq = basis[:, :c] @ s[:, :b], image[:, :c] @ s[:, :b]
+        # Thick restart from the leading Ritz vectors (2b where c allows); A of them is known: A (K s) = (A K) s.
+        kept = min(keep, c)
+        q, aq = basis[:, :c] @ s[:, :kept], image[:, :c] @ s[:, :kept]
         r = _orthonormalizer(q)
         q, aq = q @ r, aq @ r
-        basis[:, :b], image[:, :b] = q, aq
-        t[:b, :b] = q.T @ aq
-        c = b
+        basis[:, :kept], image[:, :kept] = q, aq
+        t[:kept, :kept] = q.T @ aq
+        c = kept
     if ritz_block:  # the loop ended on a thick restart: basis[:, :b] holds the leading b Ritz vectors
         q, aq = basis[:, :b].clone(), image[:, :b]
         theta_b = (q * aq).sum(dim=0)
@@ -376,7 +400,7 @@ def fast_singular_subspace(x: torch.Tensor, k: int, seed: int = 0,
     a float32 ``x`` is iterated first with float32 products (no conversion of the data)
     to 1e-5, then in float64 from those Ritz vectors to ``tol``, and the basis is
     mapped back, U = Xᵀ V Σ⁻¹, in one more pass. Memory beyond ``x``: one float64 block and
-    the Krylov space (k + max(8, k/2) + 1 columns per block, at most 8 blocks).
+    the Krylov space (k + max(8, k/2) + 1 columns per block, at most KRYLOV_BLOCKS blocks).
     """
     n, d = x.shape
     if not 1 <= k <= min(n, d):

@@ -395,3 +395,20 @@ def test_a_fold_without_coordinates_is_refused():
         _Fold(torch.ones(2, dtype=torch.float64), None, z, None, y)
     with pytest.raises(ValueError, match="needs its fitting rows and their mean"):
         _Fold(torch.ones(2, dtype=torch.float64), None, z, None, y, shared=_Shared(z, z.T.contiguous(), y))
+
+
+@pytest.mark.parametrize("shape", [(60, 25), (40, 300)])  # primal and dual
+def test_eigen_coordinates_preserve_the_inner_products_and_diagonalise_the_gram(shape):
+    from copper_probe.metrics.probes import eigen_coordinates, standardize
+
+    g = torch.Generator().manual_seed(7)
+    n, d = shape
+    x = torch.randn(n, d, generator=g, dtype=torch.float64)
+    other = torch.randn(9, d, generator=g, dtype=torch.float64)
+    xs, os_ = standardize(x, other)
+    lam, (z, z_o) = eigen_coordinates(xs, os_)
+    assert lam.numel() == min(d, n - 1)  # centring removes one direction where D >= n
+    torch.testing.assert_close(z.T @ z, torch.diag(lam), rtol=0, atol=1e-9 * float(lam.max()))
+    # The coordinates keep every inner product with the training rows: a model on them is a model on the features.
+    torch.testing.assert_close(z @ z.T, xs @ xs.T, rtol=0, atol=1e-9 * float(lam.max()))
+    torch.testing.assert_close(z_o @ z.T, os_ @ xs.T, rtol=0, atol=1e-9 * float(lam.max()))

@@ -8,6 +8,7 @@ import torch
 from tablemakers import angle_table
 
 import copper_probe.metrics.shared_fits as shared_fits
+import copper_probe.metrics.subspace as subspace
 from copper_probe.cli import main
 from copper_probe.errors import UserInputError
 from copper_probe.io import save_feature_file
@@ -73,7 +74,9 @@ def test_the_fast_route_gives_the_exact_numbers_on_a_planted_subspace(planted, s
         assert fast["overlap"]["mean"] == pytest.approx(math.cos(0.6) ** 2, abs=5e-3)
     cert = fast["certificate"]
     assert cert["solver"] == "fast" and cert["statistics"] == statistics and cert["fits"] == 3 * (3 + 2 * 3)
-    assert cert["max_relative_residual"] < 1e-9
+    # The stopping rule bounds every eigen-residual by KRYLOV_TOLERANCE θ_1, so the singular triplets' relative
+    # residuals (over σ_i σ_1) by KRYLOV_TOLERANCE σ_1 / σ_i: a warm-started fit stops just inside it (1.05e-8 here).
+    assert cert["max_relative_residual"] < 10 * KRYLOV_TOLERANCE
     assert 3 not in cert["ill_determined_ranks"]  # the planted rank has a gap
     by_rank = {r["rank"]: r for r in cert["ranks"]}
     assert by_rank[3]["angle_bound"] < ANGLE_TOLERANCE
@@ -206,6 +209,49 @@ def test_an_unconverged_iteration_returns_what_it_reached_or_falls_back():
     fell_back = top_eigenpairs(lambda x: a @ x, n, k, seed=0, budget=34)
     assert fell_back.route == "eigh"
     torch.testing.assert_close(fell_back.values[:k], lam[:k], rtol=0, atol=1e-12)
+
+
+def test_a_restarted_iteration_keeps_its_ritz_vectors_and_converges_to_the_exact_pairs():
+    g = torch.Generator().manual_seed(4)
+    n, k = 1500, 6
+    b = k + 8 + 1
+    q = torch.linalg.qr(torch.randn(n, n, generator=g, dtype=torch.float64))[0]
+    # A slowly decaying spectrum: more than 8 (or, for a slow spectrum, KRYLOV_BLOCKS) blocks are needed, so the
+    # iteration restarts.
+    lam = torch.cat([torch.linspace(10.0, 9.0, k + 1, dtype=torch.float64), torch.linspace(8.9, 0.0, n - k - 1, dtype=torch.float64)])
+    a = (q * lam) @ q.T
+    for slow, blocks in ((False, 8), (True, subspace.KRYLOV_BLOCKS)):
+        fit = top_eigenpairs(lambda x: a @ x, n, k, seed=0, slow=slow)
+        assert fit.route == "krylov" and fit.products > blocks * b  # restarted at least once
+        torch.testing.assert_close(fit.values[:k], lam[:k], rtol=0, atol=1e-9)
+        assert float(fit.residuals.max()) <= KRYLOV_TOLERANCE * 10 * 1.01
+        assert float(((q[:, :k].T @ fit.vectors) ** 2).sum() / k) == pytest.approx(1.0, abs=1e-12)
+
+
+def test_the_gram_fits_start_from_the_previous_split_and_give_the_same_numbers(planted, monkeypatch):
+    monkeypatch.setattr(shared_fits, "MOMENTS_MAX_BYTES", 0)
+    monkeypatch.setattr(shared_fits, "GRAM_DENSE_MAX", 0)
+    cfg = GeometryConfig(rank=3, ranks=(1, 2, 3, 4), n_splits=3, space="flat")
+    starts = []
+    warm_start = shared_fits.SharedStatistics._warm_start
+
+    def spy(self, g, rows):
+        out = warm_start(self, g, rows)
+        starts.append((g, out is not None))
+        return out
+
+    monkeypatch.setattr(shared_fits.SharedStatistics, "_warm_start", spy)
+    warm = geometry(planted, "z", cfg)
+    # A group's first split starts cold, every later split from the group's fit in the split before.
+    first = {}
+    for g, started in starts:
+        key = (g.space, g.part, g.kind)
+        assert started == (key in first), g
+        first.setdefault(key, g.split)
+    monkeypatch.setattr(shared_fits.SharedStatistics, "_warm_start", lambda self, g, rows: None)
+    cold = geometry(planted, "z", cfg)
+    assert _max_difference(warm, cold) < 1e-9
+    assert warm["certificate"]["products"] < cold["certificate"]["products"]
 
 
 @pytest.mark.parametrize("d", [5, 64, 130, 384])
