@@ -400,7 +400,7 @@ def fast_singular_subspace(x: torch.Tensor, k: int, seed: int = 0,
     a float32 ``x`` is iterated first with float32 products (no conversion of the data)
     to 1e-5, then in float64 from those Ritz vectors to ``tol``, and the basis is
     mapped back, U = Xᵀ V Σ⁻¹, in one more pass. Memory beyond ``x``: one float64 block and
-    the Krylov space (k + max(8, k/2) + 1 columns per block, at most KRYLOV_BLOCKS blocks).
+    the Krylov space (k + max(8, k/2) + 1 columns per block, at most 8 blocks).
     """
     n, d = x.shape
     if not 1 <= k <= min(n, d):
