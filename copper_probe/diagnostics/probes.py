@@ -59,6 +59,12 @@ class ProbeOptions:
                          help="logistic fits of --target perturbation: path (preconditioned L-BFGS to a gradient "
                               "tolerance, the strength path stopped past the CV minimum) or full (every strength, "
                               "plain L-BFGS for a fixed iteration count) (default {default})")
+    tol: float = option(_D.tol, "--tol",
+                        help="--solver path: a logistic fit stops when every preconditioned gradient component is at "
+                             "most this; smaller fits the weak strengths closer to their optimum, at more iterations "
+                             "(default {default})")
+    max_iter: int = option(_D.max_iter, "--max-iter",
+                           help="L-BFGS iterations at most per logistic fit, both solvers (default {default})")
 
     def __post_init__(self) -> None:
         self.config()  # the metrics' checks, before any input is read
@@ -66,7 +72,7 @@ class ProbeOptions:
     def config(self) -> ProbeConfig:
         """The metrics' settings."""
         return ProbeConfig(n_splits=self.n_splits, test_fraction=self.test_fraction, seed=self.seed, cv_folds=self.cv_folds,
-                           solver=self.solver)
+                           solver=self.solver, tol=self.tol, max_iter=self.max_iter)
 
 
 def run(table: RepresentationTable, options: ProbeOptions = ProbeOptions(), variant: str | None = None) -> dict[str, Any]:

@@ -15,7 +15,10 @@ Both work in the eigenbasis of the standardised training features: with
 D <= n that is the primal eigenbasis of XᵀX, with D > n the dual (kernel) form,
 whose n-dimensional coordinates span the training rows. An L2-regularised linear
 model's solution lies in that row span, so the reduction is exact, and in it the
-ridge path for all strengths costs one eigendecomposition.
+ridge path for all strengths costs one eigendecomposition. The logistic path's dual
+form needs coordinates Z with Z Zᵀ = X Xᵀ, not eigenvectors, and takes them from a
+Cholesky factor of the kernel, rotated onto its leading directions
+(:func:`kernel_coordinates`): about a fifth of an eigendecomposition's work.
 
 The logistic fits have two solvers (``ProbeConfig.solver``). ``"path"`` (the default)
 rescales the eigen coordinates by the objective's starting curvature, stops each fit at
@@ -67,14 +70,16 @@ class ProbeConfig:
     def __post_init__(self) -> None:
         if self.solver not in LOGISTIC_SOLVERS:
             raise UserInputError(f"probe solver must be one of {', '.join(LOGISTIC_SOLVERS)}, got {self.solver!r}")
-        if not self.tol > 0:
-            raise UserInputError(f"probe tolerance must be > 0, got {self.tol!r}")
+        if not 0 < self.tol < math.inf:
+            raise UserInputError.setting("ProbeConfig", "tol", self.tol, "a finite number > 0 (the largest preconditioned "
+                                         "gradient component at which a logistic fit stops)", "e.g. 1e-4")  # fmt: skip
         if not self.alphas or any(not a > 0 for a in self.alphas):
             raise UserInputError(f"probe strengths must be positive, got {list(self.alphas)}")
         if self.cv_folds < 2:
             raise UserInputError(f"cross-validation needs >= 2 folds, got {self.cv_folds}")
         if self.max_iter < 1:
-            raise UserInputError(f"max_iter must be >= 1, got {self.max_iter}")
+            raise UserInputError.setting("ProbeConfig", "max_iter", self.max_iter, "an integer >= 1 (L-BFGS iterations "
+                                         "at most per logistic fit)", "e.g. 100")  # fmt: skip
 
 
 def parse_rep(rep: str) -> list[str]:
@@ -139,6 +144,83 @@ def eigen_coordinates(x_train: torch.Tensor, *others: torch.Tensor) -> tuple[tor
     # themselves X Xᵀ V = V Λ, so Z = V sqrt(λ) without forming the Gram a second time (at D = 13,824 and 6,144
     # rows that product is ~1e12 operations per fold).
     return lam, [v * lam.sqrt(), *((x @ x_train.T) @ scale for x in others)]
+
+
+KERNEL_ROWS = 1024  # row blocks of the kernel X Xᵀ: only the blocks on and below the diagonal are multiplied
+ROTATION_RANK = 256  # leading directions the dual coordinates are rotated onto (their exact curvature scale)
+ROTATION_POWER = 3  # subspace-iteration products with the kernel that estimate those directions
+ROTATION_SEED = 0  # the subspace iteration's Gaussian start (fixed: the coordinates are deterministic)
+PIVOT_FLOOR = 1e-10  # smallest squared Cholesky pivot, relative to the kernel's largest diagonal, that is kept
+
+
+def symmetric_gram(x: torch.Tensor, rows: int = KERNEL_ROWS) -> torch.Tensor:
+    """X Xᵀ [n, n] from the row blocks on and below the diagonal (about half the products of ``x @ x.T``),
+    mirrored; exactly symmetric."""
+    n = x.shape[0]
+    out = torch.empty(n, n, dtype=x.dtype)
+    for i in range(0, n, rows):
+        j = min(i + rows, n)
+        out[i:j, :j] = x[i:j] @ x[:j].T
+    lower = torch.tril(out)
+    return lower + torch.tril(out, diagonal=-1).T
+
+
+def kernel_coordinates(
+    x_train: torch.Tensor, *others: torch.Tensor, rank: int = ROTATION_RANK, power: int = ROTATION_POWER,
+) -> tuple[torch.Tensor, list[torch.Tensor]]:
+    """Dual coordinates Z [n, n] of centred training rows (Z Zᵀ = X Xᵀ) from a Cholesky factor, no eigendecomposition.
+
+    The kernel of centred rows is singular (K 1 = 0), so the factor is that of K + c 11ᵀ (c its mean
+    diagonal), the kernel of the rows with one constant feature √c appended: L Lᵀ = K + c 11ᵀ. Its rows
+    L = X̃ B with B = X̃ᵀ L⁻ᵀ, whose columns are orthonormal (BᵀB = I), so a model z W on them is the model
+    X̃ (B W) with the same penalty ||W||²; the constant feature's weight is the intercept's, which costs
+    nothing, so at the optimum it is 0 and the fit is that of X itself. Centred on their mean (a shift the
+    intercept takes), the coordinates satisfy Z Zᵀ = K exactly. Other rows x map to (x X̃ᵀ + c) L⁻ᵀ, shifted the
+    same way.
+
+    The coordinates are then rotated, by an orthogonal Q (``rank`` Householder reflections, orthogonal to
+    rounding whatever they were built from), so that their first ``rank`` columns lie along the leading
+    right singular directions of Z, estimated by ``power`` seeded subspace-iteration products with K: there
+    ZᵀZ is close to diagonal, and diag(ZᵀZ) (returned as λ) is the curvature scale the logistic fit's
+    preconditioner reads (:func:`logistic_fit_preconditioned`), as the eigenvalues are in
+    :func:`eigen_coordinates`. Where the factor fails (K + c 11ᵀ not numerically positive definite: rows
+    that repeat, or fewer features than rows; a squared pivot at most PIVOT_FLOOR of the largest diagonal)
+    this falls back to :func:`eigen_coordinates`, which drops the null directions.
+
+    Args:
+        x_train: float64 [n, D] training features, centred (standardised) on these rows.
+        others: float64 [m, D] features to map the same way.
+
+    Returns:
+        (λ = diag(ZᵀZ) [n], [training coordinates [n, n], *other coordinates [m, n]]).
+    """
+    n = x_train.shape[0]
+    k = symmetric_gram(x_train)
+    c = float(k.diagonal().mean())
+    chol, info = torch.linalg.cholesky_ex(k + c)
+    # A pivot d_i² is at least the kernel's smallest eigenvalue; one far below the diagonal means a (numerically)
+    # singular kernel, whose factor would amplify rounding in the other rows' solves.
+    if int(info) != 0 or not c > 0 or float(chol.diagonal().min()) ** 2 <= PIVOT_FLOOR * float(k.diagonal().max() + c):
+        logger.debug("kernel factor unusable (minor %d); eigendecomposition instead", int(info))
+        return eigen_coordinates(x_train, *others)
+    mu = chol.mean(dim=0)
+    z = (chol - mu).contiguous()  # cholesky_ex returns a column-major factor; products read rows
+    outs = [(torch.linalg.solve_triangular(chol, (x @ x_train.T + c).T, upper=False).T - mu).contiguous()
+            for x in others]  # fmt: skip
+    del chol
+    rank = min(rank, n - 1)
+    if rank > 0:
+        g = torch.Generator().manual_seed(ROTATION_SEED)
+        basis = torch.randn(n, rank + min(16, n - rank), generator=g, dtype=torch.float64)
+        for _ in range(max(1, power)):
+            basis = torch.linalg.qr(k @ basis).Q
+        # the leading Ritz vectors, largest first
+        ritz = torch.linalg.eigh(basis.T @ (k @ basis)).eigenvectors[:, -rank:].flip(1)
+        reflectors, tau = torch.geqrf(z.T @ (basis @ ritz))  # right singular directions of Z: Zᵀ V
+        # ormqr returns column-major results; the fits' products read rows, ~2.5x slower on a transposed layout
+        z = torch.ormqr(reflectors, tau, z, left=False).contiguous()
+        outs = [torch.ormqr(reflectors, tau, o, left=False).contiguous() for o in outs]
+    return (z * z).sum(dim=0), [z, *outs]
 
 
 def ridge_path(x_train: torch.Tensor, y_train: torch.Tensor, x_test: torch.Tensor, alphas: Sequence[float]) -> torch.Tensor:
@@ -691,9 +773,9 @@ def nuisance_probe(table: RepresentationTable, rep: str = "z", cfg: ProbeConfig 
             else:  # dual: each fold's L2 solution lies in the span of its own fitting rows
                 folds = []
                 for fit, val in masks:
-                    lam, (z_fit, z_val) = eigen_coordinates(*standardize(x[fit], x[val]))
+                    lam, (z_fit, z_val) = kernel_coordinates(*standardize(x[fit], x[val]))
                     folds.append(_Fold(lam, z_fit, z_val, y[fit], y[val]))
-                lam, (z_tr, z_te) = eigen_coordinates(xs_tr, xs_te)
+                lam, (z_tr, z_te) = kernel_coordinates(xs_tr, xs_te)
                 final_t = None
             loss, path = _cv_path(folds, n_classes, cfg.alphas, cfg.tol, cfg.max_iter)
             best = int(torch.argmin(loss))

@@ -103,6 +103,17 @@ def test_paired_and_probe_outputs(features, tmp_path, capsys):
     assert abs(full["results"]["z"]["balanced_accuracy"]["mean"] - doc["results"]["z"]["balanced_accuracy"]["mean"]) < 0.05
     rc, out, err = _run(capsys, "probe", features, "--target", "perturbation", "--solver", "newton")
     assert rc == 2 and "invalid choice: 'newton'" in err and err.count("\n") == 1
+    rc, out, err = _run(capsys, "probe", features, "--target", "perturbation", "--rep", "z", "--splits", "2",
+                        "--tol", "1e-7", "--max-iter", "400", "--json", js)  # fmt: skip
+    assert rc == 0, err
+    tight = json.loads(js.read_text())
+    assert tight["settings"]["tol"] == 1e-7 and tight["settings"]["max_iter"] == 400
+    assert "gradient tolerance of 1e-07 (at most 400 iterations)" in tight["readings"]["logistic"]
+    assert abs(tight["results"]["z"]["balanced_accuracy"]["mean"] - doc["results"]["z"]["balanced_accuracy"]["mean"]) < 0.05
+    rc, out, err = _run(capsys, "probe", features, "--target", "perturbation", "--tol", "0")
+    assert rc == 2 and err.startswith("copper-probe: error: --tol: expected a finite number > 0") and err.count("\n") == 1
+    rc, out, err = _run(capsys, "probe", features, "--target", "perturbation", "--max-iter", "0")
+    assert rc == 2 and err.startswith("copper-probe: error: --max-iter: expected an integer >= 1") and err.count("\n") == 1
 
 
 def test_export_directory_gives_the_same_numbers(features, tmp_path, capsys):

@@ -220,8 +220,11 @@ def test_path_and_full_solvers_agree_on_separable_and_random_classes():
 def test_probe_solver_settings_are_checked():
     with pytest.raises(UserInputError, match="probe solver must be one of path, full, got 'newton'"):
         ProbeConfig(solver="newton")
-    with pytest.raises(UserInputError, match="probe tolerance must be > 0, got 0"):
-        ProbeConfig(tol=0)
+    for bad in (0, -1e-4, float("nan"), float("inf")):
+        with pytest.raises(UserInputError, match=r"ProbeConfig.tol: expected a finite number > 0 .*, got .*; e.g. 1e-4"):
+            ProbeConfig(tol=bad)
+    with pytest.raises(UserInputError, match=r"ProbeConfig.max_iter: expected an integer >= 1 .*, got 0; e.g. 100"):
+        ProbeConfig(max_iter=0)
 
 
 def test_one_split_eigenbasis_poses_each_folds_own_problem():
@@ -412,3 +415,105 @@ def test_eigen_coordinates_preserve_the_inner_products_and_diagonalise_the_gram(
     # The coordinates keep every inner product with the training rows: a model on them is a model on the features.
     torch.testing.assert_close(z @ z.T, xs @ xs.T, rtol=0, atol=1e-9 * float(lam.max()))
     torch.testing.assert_close(z_o @ z.T, os_ @ xs.T, rtol=0, atol=1e-9 * float(lam.max()))
+
+
+@pytest.mark.parametrize("rank", [0, 5, 200])  # no rotation, a partial one, more than the rows (clamped)
+def test_kernel_coordinates_keep_every_inner_product(rank):
+    from copper_probe.metrics.probes import kernel_coordinates, standardize
+
+    g = torch.Generator().manual_seed(11)
+    n, d = 50, 300
+    x = torch.randn(n, d, generator=g, dtype=torch.float64) * torch.logspace(0, 1, d, dtype=torch.float64)
+    other = torch.randn(9, d, generator=g, dtype=torch.float64)
+    xs, os_ = standardize(x, other)
+    lam, (z, z_o) = kernel_coordinates(xs, os_, rank=rank)
+    scale = float((xs * xs).sum(dim=1).max())
+    assert z.shape == (n, n) and z_o.shape == (9, n) and z.is_contiguous() and z_o.is_contiguous()
+    # Z Zᵀ = X Xᵀ and Z_o Zᵀ = X_o Xᵀ: a model on the coordinates is a model on the features, for every row.
+    torch.testing.assert_close(z @ z.T, xs @ xs.T, rtol=0, atol=1e-10 * scale)
+    torch.testing.assert_close(z_o @ z.T, os_ @ xs.T, rtol=0, atol=1e-10 * scale)
+    torch.testing.assert_close(z.sum(dim=0), torch.zeros(n, dtype=torch.float64), rtol=0, atol=1e-9 * scale**0.5)
+    torch.testing.assert_close(lam, (z * z).sum(dim=0), rtol=1e-12, atol=0)
+
+
+def test_kernel_coordinates_rotate_onto_the_leading_directions():
+    """A planted kernel with five dominant directions: after the rotation the first five coordinates carry the
+    five leading eigenvalues, uncoupled from the rest (ZᵀZ diagonal there), as the eigen coordinates would."""
+    from copper_probe.metrics.probes import kernel_coordinates
+
+    g = torch.Generator().manual_seed(12)
+    n, d = 60, 400
+    scales = torch.tensor([40.0, 30.0, 20.0, 12.0, 8.0], dtype=torch.float64)
+    loadings = torch.randn(5, d, generator=g, dtype=torch.float64)
+    x = (torch.randn(n, 5, generator=g, dtype=torch.float64) * scales) @ loadings
+    x = x + 0.01 * torch.randn(n, d, generator=g, dtype=torch.float64)
+    x = x - x.mean(dim=0)
+    lam, (z,) = kernel_coordinates(x, rank=5)
+    top = torch.linalg.eigvalsh(x @ x.T).flip(0)[:5]
+    torch.testing.assert_close(lam[:5], top, rtol=1e-9, atol=0)
+    gram = z.T @ z
+    assert float(gram[:5, 5:].abs().max()) < 1e-7 * float(top[-1])
+    off = gram[:5, :5] - torch.diag(torch.diagonal(gram[:5, :5]))
+    assert float(off.abs().max()) < 1e-7 * float(top[-1])
+    again = kernel_coordinates(x, rank=5)
+    assert torch.equal(again[1][0], z)  # seeded: the same coordinates on every run
+
+
+@pytest.mark.parametrize("case", ["fewer features than rows", "repeated rows"])
+def test_kernel_coordinates_fall_back_to_the_eigenbasis_on_a_singular_kernel(case):
+    from copper_probe.metrics.probes import eigen_coordinates, kernel_coordinates, standardize
+
+    g = torch.Generator().manual_seed(13)
+    x = torch.randn(30, 5 if case == "fewer features than rows" else 200, generator=g, dtype=torch.float64)
+    if case == "repeated rows":
+        x[7] = x[3]
+    other = torch.randn(4, x.shape[1], generator=g, dtype=torch.float64)
+    xs, os_ = standardize(x, other)
+    lam, (z, z_o) = kernel_coordinates(xs, os_)
+    lam_e, (z_e, z_oe) = eigen_coordinates(xs, os_)
+    assert torch.equal(lam, lam_e) and torch.equal(z, z_e) and torch.equal(z_o, z_oe)
+    assert lam.numel() == (5 if case == "fewer features than rows" else 28)  # centring and the repeat: two fewer
+
+
+def _wide_nuisance_table(n_eps: int = 6, dim: int = 160) -> RepresentationTable:
+    """Clean rows and two perturbations of them, features (dim) outnumbering the rows: the dual route."""
+    g = torch.Generator().manual_seed(14)
+    z = torch.randn(n_eps * 5, 1, dim, generator=g, dtype=torch.float64)
+    ep = torch.arange(n_eps).repeat_interleave(5)
+    shift = torch.zeros(2, 1, dim, dtype=torch.float64)
+    shift[0, 0, :8], shift[1, 0, 8:16] = 0.6, 0.6  # weakly separable: the strength matters
+    p_row = torch.arange(n_eps * 5).repeat(2)
+    p_kind = torch.arange(2).repeat_interleave(n_eps * 5)
+    p_z = z[p_row] + shift[p_kind] + 0.5 * torch.randn(p_row.numel(), 1, dim, generator=g, dtype=torch.float64)
+    return validate_table(RepresentationTable(
+        reps={"z": z}, episode=ep, frame=torch.arange(5).repeat(n_eps),
+        perturbed=PerturbedViews(reps={"z": p_z}, row=p_row, kind=p_kind, names=("a", "b")),
+    ))  # fmt: skip
+
+
+def test_nuisance_probe_in_kernel_coordinates_chooses_as_in_eigen_coordinates():
+    """The dual route (features outnumber every fold's rows) in Cholesky coordinates against the eigen
+    coordinates it replaced, both fitted to a tight tolerance: the same strengths and balanced accuracies."""
+    import copper_probe.metrics.probes as probes
+
+    table = _wide_nuisance_table()
+    cfg = ProbeConfig(n_splits=2, alphas=(1e-1, 1.0, 10.0, 1e2, 1e3), tol=1e-7, max_iter=5000)
+    calls = []
+    real = probes.kernel_coordinates
+
+    def counted(*a, **kw):
+        calls.append(a[0].shape)
+        return real(*a, **kw)
+
+    try:
+        probes.kernel_coordinates = counted
+        new = nuisance_probe(table, "z", cfg)
+        probes.kernel_coordinates = probes.eigen_coordinates
+        reference = nuisance_probe(table, "z", cfg)
+    finally:
+        probes.kernel_coordinates = real
+    assert len(calls) == 2 * 6 and all(n < 160 for n, _ in calls)  # five folds and the final fit, per split
+    assert [(d["alpha"], d["balanced_accuracy"]) for d in new["splits"]] == \
+        [(d["alpha"], d["balanced_accuracy"]) for d in reference["splits"]]
+    assert all(d["fits_short_of_tol"] == 0 for d in new["splits"])
+    assert 0.5 < new["balanced_accuracy"]["mean"] < 1.0  # neither chance nor trivially separable
