@@ -161,8 +161,7 @@ def symmetric_gram(x: torch.Tensor, rows: int = KERNEL_ROWS) -> torch.Tensor:
     for i in range(0, n, rows):
         j = min(i + rows, n)
         out[i:j, :j] = x[i:j] @ x[:j].T
-    lower = torch.tril(out)
-    return lower + torch.tril(out, diagonal=-1).T
+    return torch.tril(out) + torch.tril(out, diagonal=-1).T  # the blocks above the diagonal were never written
 
 
 def kernel_coordinates(

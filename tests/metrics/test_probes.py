@@ -417,6 +417,16 @@ def test_eigen_coordinates_preserve_the_inner_products_and_diagonalise_the_gram(
     torch.testing.assert_close(z_o @ z.T, os_ @ xs.T, rtol=0, atol=1e-9 * float(lam.max()))
 
 
+@pytest.mark.parametrize("rows", [7, 50, 64])  # blocks that do not divide n, one block exactly, one larger block
+def test_symmetric_gram_is_the_exactly_symmetric_kernel(rows):
+    from copper_probe.metrics.probes import symmetric_gram
+
+    x = torch.randn(50, 30, generator=torch.Generator().manual_seed(10), dtype=torch.float64)
+    k = symmetric_gram(x, rows)
+    assert torch.equal(k, k.T) and torch.isfinite(k).all()
+    torch.testing.assert_close(k, x @ x.T, rtol=0, atol=1e-12)
+
+
 @pytest.mark.parametrize("rank", [0, 5, 200])  # no rotation, a partial one, more than the rows (clamped)
 def test_kernel_coordinates_keep_every_inner_product(rank):
     from copper_probe.metrics.probes import kernel_coordinates, standardize
@@ -491,7 +501,7 @@ def _wide_nuisance_table(n_eps: int = 6, dim: int = 160) -> RepresentationTable:
     ))  # fmt: skip
 
 
-def test_nuisance_probe_in_kernel_coordinates_chooses_as_in_eigen_coordinates():
+def test_nuisance_probe_in_kernel_coordinates_chooses_as_in_eigen_coordinates(monkeypatch):
     """The dual route (features outnumber every fold's rows) in Cholesky coordinates against the eigen
     coordinates it replaced, both fitted to a tight tolerance: the same strengths and balanced accuracies."""
     import copper_probe.metrics.probes as probes
@@ -505,13 +515,10 @@ def test_nuisance_probe_in_kernel_coordinates_chooses_as_in_eigen_coordinates():
         calls.append(a[0].shape)
         return real(*a, **kw)
 
-    try:
-        probes.kernel_coordinates = counted
-        new = nuisance_probe(table, "z", cfg)
-        probes.kernel_coordinates = probes.eigen_coordinates
-        reference = nuisance_probe(table, "z", cfg)
-    finally:
-        probes.kernel_coordinates = real
+    monkeypatch.setattr(probes, "kernel_coordinates", counted)
+    new = nuisance_probe(table, "z", cfg)
+    monkeypatch.setattr(probes, "kernel_coordinates", probes.eigen_coordinates)
+    reference = nuisance_probe(table, "z", cfg)
     assert len(calls) == 2 * 6 and all(n < 160 for n, _ in calls)  # five folds and the final fit, per split
     assert [(d["alpha"], d["balanced_accuracy"]) for d in new["splits"]] == \
         [(d["alpha"], d["balanced_accuracy"]) for d in reference["splits"]]
