@@ -18,7 +18,9 @@ model's solution lies in that row span, so the reduction is exact, and in it the
 ridge path for all strengths costs one eigendecomposition. The logistic path's dual
 form needs coordinates Z with Z Zᵀ = X Xᵀ, not eigenvectors, and takes them from a
 Cholesky factor of the kernel, rotated onto its leading directions
-(:func:`kernel_coordinates`): about a fifth of an eigendecomposition's work.
+(:func:`kernel_coordinates`): about a fifth of an eigendecomposition's work. Its kernels
+are multiplied in the features' precision (:func:`kernel_precision`), float64 where a
+float32 kernel is too coarse for its factor.
 
 The logistic fits have two solvers (``ProbeConfig.solver``). ``"path"`` (the default)
 rescales the eigen coordinates by the objective's starting curvature, stops each fit at
@@ -108,15 +110,28 @@ def training_sd(x_train: torch.Tensor) -> torch.Tensor:
     return torch.where(sd > 0, sd, torch.ones_like(sd))
 
 
-def standardize(x_train: torch.Tensor, *others: torch.Tensor) -> list[torch.Tensor]:
-    """(x − mean) / sd with training statistics (sd with ddof 0), in float64.
+def standardize(x_train: torch.Tensor, *others: torch.Tensor, dtype: torch.dtype = torch.float64) -> list[torch.Tensor]:
+    """(x − mean) / sd with training statistics (sd with ddof 0), in ``dtype`` (float64 by default).
 
+    The statistics are float64 whatever ``dtype``; in float32 (for features that arrived in float32 or lower,
+    :func:`kernel_precision`) the centred values are rounded to about the features' own precision.
     A feature constant on the training rows has sd 0; it is centred only (its sd set
     to 1), since it carries nothing a linear model could use.
     """
     mu = x_train.to(torch.float64).mean(dim=0)
     sd = training_sd(x_train)
+    if dtype != torch.float64:
+        mu, inv = mu.to(dtype), (1.0 / sd).to(dtype)
+        return [(x.to(dtype) - mu).mul_(inv) for x in (x_train, *others)]
     return [(x.to(torch.float64) - mu) / sd for x in (x_train, *others)]
+
+
+def kernel_precision(x: torch.Tensor) -> torch.dtype:
+    """The precision of the dual route's kernel products for features ``x``: float64 for float64 features, else
+    float32, the features' own precision or more (as the geometry's products: an export's float32 rows carry a
+    rounding of ~6e-8 of each value; a float32 kernel of 6,144 standardised rows of 13,824 features is off by ~5e-7
+    of its diagonal in norm, measured, and float32 products run ~1.7x faster than float64 here)."""
+    return torch.float64 if x.dtype == torch.float64 else torch.float32
 
 
 def eigen_coordinates(x_train: torch.Tensor, *others: torch.Tensor) -> tuple[torch.Tensor, list[torch.Tensor]]:
@@ -151,21 +166,30 @@ ROTATION_RANK = 256  # leading directions the dual coordinates are rotated onto 
 ROTATION_POWER = 3  # subspace-iteration products with the kernel that estimate those directions
 ROTATION_SEED = 0  # the subspace iteration's Gaussian start (fixed: the coordinates are deterministic)
 PIVOT_FLOOR = 1e-10  # smallest squared Cholesky pivot, relative to the kernel's largest diagonal, that is kept
+# The same for a kernel of float32 products: its rounding (~5e-7 of the diagonal in norm at 13,824 features) must stay
+# below ~1e-3 of every pivot², so that no direction of the factor is mostly rounding; else the kernel is multiplied
+# again in float64 (and PIVOT_FLOOR applies).
+PIVOT_FLOOR_FLOAT32 = 1e-4
 
 
 def symmetric_gram(x: torch.Tensor, rows: int = KERNEL_ROWS) -> torch.Tensor:
-    """X Xᵀ [n, n] from the row blocks on and below the diagonal (about half the products of ``x @ x.T``),
-    mirrored; exactly symmetric."""
+    """X Xᵀ [n, n] as float64 from the row blocks on and below the diagonal (about half the products of
+    ``x @ x.T``), mirrored block by block; exactly symmetric. The products are taken in x's precision."""
     n = x.shape[0]
-    out = torch.empty(n, n, dtype=x.dtype)
+    out = torch.empty(n, n, dtype=torch.float64)
     for i in range(0, n, rows):
         j = min(i + rows, n)
-        out[i:j, :j] = x[i:j] @ x[:j].T
-    return torch.tril(out) + torch.tril(out, diagonal=-1).T  # the blocks above the diagonal were never written
+        blk = x[i:j] @ x[:j].T  # [rows, j]: the blocks left of and on the diagonal
+        out[i:j, :j] = blk
+        out[:i, i:j] = out[i:j, :i].T  # their mirror above the diagonal
+        d = out[i:j, i:j]
+        d.copy_(torch.tril(d) + torch.tril(d, diagonal=-1).T)  # the diagonal block from its lower triangle
+    return out
 
 
 def kernel_coordinates(
     x_train: torch.Tensor, *others: torch.Tensor, rank: int = ROTATION_RANK, power: int = ROTATION_POWER,
+    products: torch.dtype = torch.float64, record: dict[str, int] | None = None,
 ) -> tuple[torch.Tensor, list[torch.Tensor]]:
     """Dual coordinates Z [n, n] of centred training rows (Z Zᵀ = X Xᵀ) from a Cholesky factor, no eigendecomposition.
 
@@ -186,27 +210,58 @@ def kernel_coordinates(
     that repeat, or fewer features than rows; a squared pivot at most PIVOT_FLOOR of the largest diagonal)
     this falls back to :func:`eigen_coordinates`, which drops the null directions.
 
+    The kernels (X Xᵀ and the other rows' X_o Xᵀ, the only products with D columns) are multiplied in
+    ``products`` and kept in float64; everything after them is float64. A float32 kernel is kept only where
+    its factor's squared pivots all exceed PIVOT_FLOOR_FLOAT32 of the largest diagonal, so that its rounding
+    is small against every direction of the factor; else it is multiplied again in float64.
+
     Args:
-        x_train: float64 [n, D] training features, centred (standardised) on these rows.
-        others: float64 [m, D] features to map the same way.
+        x_train: [n, D] training features, centred (standardised) on these rows (float64, or float32 with
+            ``products`` float32).
+        others: [m, D] features to map the same way.
+        products: the precision of the products with the features (float32: :func:`kernel_precision`).
+        record: where given, counts the route taken under "float32", "float64" or "eigen" (the fallback).
 
     Returns:
         (λ = diag(ZᵀZ) [n], [training coordinates [n, n], *other coordinates [m, n]]).
     """
+    lam, z, _, outs = _kernel_coordinates(x_train, *others, rank=rank, power=power, products=products, record=record)
+    return lam, [z, *outs]
+
+
+def _kernel_coordinates(
+    x_train: torch.Tensor, *others: torch.Tensor, rank: int, power: int, products: torch.dtype,
+    record: dict[str, int] | None,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, list[torch.Tensor]]:
+    """:func:`kernel_coordinates` as (λ, Z, Zᵀ, [other coordinates]): Z and Zᵀ both contiguous, as the fits read them
+    (the factor and the rotation come column-major, so Zᵀ is theirs without a copy)."""
     n = x_train.shape[0]
-    k = symmetric_gram(x_train)
-    c = float(k.diagonal().mean())
-    chol, info = torch.linalg.cholesky_ex(k + c)
-    # A pivot d_i² is at least the kernel's smallest eigenvalue; one far below the diagonal means a (numerically)
-    # singular kernel, whose factor would amplify rounding in the other rows' solves.
-    if int(info) != 0 or not c > 0 or float(chol.diagonal().min()) ** 2 <= PIVOT_FLOOR * float(k.diagonal().max() + c):
-        logger.debug("kernel factor unusable (minor %d); eigendecomposition instead", int(info))
-        return eigen_coordinates(x_train, *others)
+    tries = [torch.float32, torch.float64] if products == torch.float32 else [torch.float64]
+    for dtype in tries:
+        xp = x_train.to(dtype)
+        k = symmetric_gram(xp)
+        c = float(k.diagonal().mean())
+        chol, info = torch.linalg.cholesky_ex(k + c)
+        # A pivot d_i² is at least the kernel's smallest eigenvalue; one far below the diagonal means a (numerically)
+        # singular kernel, whose factor would amplify rounding in the other rows' solves.
+        floor = PIVOT_FLOOR_FLOAT32 if dtype == torch.float32 else PIVOT_FLOOR
+        if int(info) == 0 and c > 0 and float(chol.diagonal().min()) ** 2 > floor * float(k.diagonal().max() + c):
+            break
+        logger.debug("%s kernel factor unusable (minor %d)", dtype, int(info))
+    else:
+        logger.debug("kernel factor unusable; eigendecomposition instead")
+        if record is not None:
+            record["eigen"] = record.get("eigen", 0) + 1
+        lam, (z, *outs) = eigen_coordinates(x_train.to(torch.float64), *(o.to(torch.float64) for o in others))
+        return lam, z, z.T.contiguous(), outs
+    if record is not None:
+        name = str(dtype).removeprefix("torch.")
+        record[name] = record.get(name, 0) + 1
     mu = chol.mean(dim=0)
-    z = (chol - mu).contiguous()  # cholesky_ex returns a column-major factor; products read rows
-    outs = [(torch.linalg.solve_triangular(chol, (x @ x_train.T + c).T, upper=False).T - mu).contiguous()
-            for x in others]  # fmt: skip
-    del chol
+    z = chol - mu  # column-major, as cholesky_ex returns the factor (and as ormqr takes it: no copy)
+    outs = [(torch.linalg.solve_triangular(chol, (x.to(dtype) @ xp.T).to(torch.float64).add_(c).T,
+                                           upper=False).T - mu).contiguous() for x in others]  # fmt: skip
+    del chol, xp
     rank = min(rank, n - 1)
     if rank > 0:
         g = torch.Generator().manual_seed(ROTATION_SEED)
@@ -216,10 +271,12 @@ def kernel_coordinates(
         # the leading Ritz vectors, largest first
         ritz = torch.linalg.eigh(basis.T @ (k @ basis)).eigenvectors[:, -rank:].flip(1)
         reflectors, tau = torch.geqrf(z.T @ (basis @ ritz))  # right singular directions of Z: Zᵀ V
-        # ormqr returns column-major results; the fits' products read rows, ~2.5x slower on a transposed layout
-        z = torch.ormqr(reflectors, tau, z, left=False).contiguous()
+        z = torch.ormqr(reflectors, tau, z, left=False)  # column-major, as LAPACK returns it
         outs = [torch.ormqr(reflectors, tau, o, left=False).contiguous() for o in outs]
-    return (z * z).sum(dim=0), [z, *outs]
+    # The fits' products read rows of Z and of Zᵀ (~2.5x slower on a transposed layout): Zᵀ of the column-major
+    # Z is contiguous as it is, Z takes one copy.
+    z_t = z.T if z.T.is_contiguous() else z.T.contiguous()
+    return (z * z).sum(dim=0), z.contiguous(), z_t, outs
 
 
 def ridge_path(x_train: torch.Tensor, y_train: torch.Tensor, x_test: torch.Tensor, alphas: Sequence[float]) -> torch.Tensor:
@@ -599,8 +656,8 @@ class _Fold:
             if self.z_fit is None or self.y_fit is None:
                 raise ValueError("a fold needs its fitting coordinates or shared ones")
             self.shared = _Shared(self.z_fit, self.z_fit.T.contiguous(), self.y_fit)
-        elif self.rows is None or self.mean is None:
-            raise ValueError("a fold on shared coordinates needs its fitting rows and their mean")
+        elif (self.rows is None) != (self.mean is None):  # shared rows of its own (all fitted), or a subset of them
+            raise ValueError("a fold on a subset of shared coordinates needs its fitting rows and their mean")
 
     def fitting(self) -> tuple[torch.Tensor, torch.Tensor]:
         """(centred fitting coordinates, their classes), made on demand where they are shared."""
@@ -746,6 +803,7 @@ def nuisance_probe(table: RepresentationTable, rep: str = "z", cfg: ProbeConfig 
     task = None if table.task is None else torch.cat([table.task[clean_rows], table.task[pert.row]])
     splits = episode_splits(episode_tasks(episode, task), cfg.n_splits, cfg.test_fraction, cfg.seed)
     accs, detail = [], []
+    prec = kernel_precision(x)  # the dual route's kernel products
     for s in tqdm(splits, desc=f"nuisance probe {rep}{busy_note()}", unit="split", disable=None, leave=False):
         tr = _rows_of(episode, s.train)
         te = _rows_of(episode, s.test)
@@ -759,8 +817,9 @@ def nuisance_probe(table: RepresentationTable, rep: str = "z", cfg: ProbeConfig 
             logp = _logistic_path(x[tr], y[tr], x[te], n_classes, [cfg.alphas[best]], cfg.max_iter)[0]
         else:
             masks = _fold_rows(episode, tr, s, cfg.cv_folds)
-            xs_tr, xs_te = standardize(x[tr], x[te])
+            kernels: dict[str, int] = {}
             if x.shape[1] <= min(int(fit.sum()) for fit, _ in masks):  # primal: the split's eigenbasis serves all
+                xs_tr, xs_te = standardize(x[tr], x[te])
                 lam, q = torch.linalg.eigh(xs_tr.T @ xs_tr)
                 z_tr, z_te = xs_tr @ q, xs_te @ q
                 final_t = z_tr.T.contiguous()
@@ -770,13 +829,22 @@ def nuisance_probe(table: RepresentationTable, rep: str = "z", cfg: ProbeConfig 
                     lam, z_tr, z_te = lam[keep], z_tr[:, keep], z_te[:, keep]
                     final_t = None
             else:  # dual: each fold's L2 solution lies in the span of its own fitting rows
+                # Kernels in the features' precision (kernel_precision); once a float32 kernel was too coarse for its
+                # factor, the rest are multiplied in float64 at once (one wasted product per probe at most).
                 folds = []
                 for fit, val in masks:
-                    lam, (z_fit, z_val) = kernel_coordinates(*standardize(x[fit], x[val]))
-                    folds.append(_Fold(lam, z_fit, z_val, y[fit], y[val]))
-                lam, (z_tr, z_te) = kernel_coordinates(xs_tr, xs_te)
-                final_t = None
+                    lam, z_fit, z_fit_t, (z_val,) = _kernel_coordinates(
+                        *standardize(x[fit], x[val], dtype=prec), rank=ROTATION_RANK, power=ROTATION_POWER,
+                        products=prec, record=kernels)  # fmt: skip
+                    folds.append(_Fold(lam, None, z_val, None, y[val], shared=_Shared(z_fit, z_fit_t, y[fit])))
+                    prec = torch.float64 if set(kernels) - {"float32"} else prec
+                lam, z_tr, final_t, (z_te,) = _kernel_coordinates(
+                    *standardize(x[tr], x[te], dtype=prec), rank=ROTATION_RANK, power=ROTATION_POWER, products=prec,
+                    record=kernels)  # fmt: skip
+                prec = torch.float64 if set(kernels) - {"float32"} else prec
             loss, path = _cv_path(folds, n_classes, cfg.alphas, cfg.tol, cfg.max_iter)
+            if kernels:
+                path["kernels"] = dict(sorted(kernels.items()))
             best = int(torch.argmin(loss))
             w, b, ok, _ = logistic_fit_preconditioned(z_tr, lam, y[tr], n_classes, cfg.alphas[best], tol=cfg.tol,
                                                       max_iter=cfg.max_iter, z_t=final_t)  # fmt: skip

@@ -396,8 +396,13 @@ def test_a_fold_without_coordinates_is_refused():
     y = torch.zeros(4, dtype=torch.int64)
     with pytest.raises(ValueError, match="needs its fitting coordinates or shared ones"):
         _Fold(torch.ones(2, dtype=torch.float64), None, z, None, y)
+    shared = _Shared(z, z.T.contiguous(), y)
     with pytest.raises(ValueError, match="needs its fitting rows and their mean"):
-        _Fold(torch.ones(2, dtype=torch.float64), None, z, None, y, shared=_Shared(z, z.T.contiguous(), y))
+        _Fold(torch.ones(2, dtype=torch.float64), None, z, None, y, shared=shared, rows=torch.ones(4, dtype=torch.bool))
+    with pytest.raises(ValueError, match="needs its fitting rows and their mean"):
+        _Fold(torch.ones(2, dtype=torch.float64), None, z, None, y, shared=shared, mean=torch.zeros(2, dtype=torch.float64))
+    own = _Fold(torch.ones(2, dtype=torch.float64), None, z, None, y, shared=shared)  # all of the shared rows
+    assert own.fitting()[0] is z and own.problem().rows is None
 
 
 @pytest.mark.parametrize("shape", [(60, 25), (40, 300)])  # primal and dual
@@ -429,7 +434,7 @@ def test_symmetric_gram_is_the_exactly_symmetric_kernel(rows):
 
 @pytest.mark.parametrize("rank", [0, 5, 200])  # no rotation, a partial one, more than the rows (clamped)
 def test_kernel_coordinates_keep_every_inner_product(rank):
-    from copper_probe.metrics.probes import kernel_coordinates, standardize
+    from copper_probe.metrics.probes import _kernel_coordinates, kernel_coordinates, standardize
 
     g = torch.Generator().manual_seed(11)
     n, d = 50, 300
@@ -444,6 +449,8 @@ def test_kernel_coordinates_keep_every_inner_product(rank):
     torch.testing.assert_close(z_o @ z.T, os_ @ xs.T, rtol=0, atol=1e-10 * scale)
     torch.testing.assert_close(z.sum(dim=0), torch.zeros(n, dtype=torch.float64), rtol=0, atol=1e-9 * scale**0.5)
     torch.testing.assert_close(lam, (z * z).sum(dim=0), rtol=1e-12, atol=0)
+    _, z2, z_t, _ = _kernel_coordinates(xs, os_, rank=rank, power=3, products=torch.float64, record=None)
+    assert torch.equal(z2, z) and torch.equal(z_t, z.T) and z_t.is_contiguous()  # both layouts the fits read
 
 
 def test_kernel_coordinates_rotate_onto_the_leading_directions():
@@ -469,6 +476,73 @@ def test_kernel_coordinates_rotate_onto_the_leading_directions():
     assert torch.equal(again[1][0], z)  # seeded: the same coordinates on every run
 
 
+def test_kernel_coordinates_in_float32_products_keep_inner_products_to_float32_rounding():
+    from copper_probe.metrics.probes import kernel_coordinates, standardize
+
+    g = torch.Generator().manual_seed(15)
+    x = (torch.randn(80, 600, generator=g) * torch.logspace(0, 1, 600)).to(torch.float32)
+    other = torch.randn(9, 600, generator=g).to(torch.float32)
+    xs, os_ = standardize(x, other, dtype=torch.float32)
+    assert xs.dtype == os_.dtype == torch.float32
+    ref, ref_o = standardize(x, other)  # float64: the float32 rows are the same values rounded
+    torch.testing.assert_close(xs.double(), ref, rtol=0, atol=1e-6 * float(ref.abs().max()))
+    record: dict[str, int] = {}
+    lam, (z, z_o) = kernel_coordinates(xs, os_, products=torch.float32, record=record)
+    assert record == {"float32": 1} and z.dtype == z_o.dtype == lam.dtype == torch.float64
+    x64, o64 = xs.double(), os_.double()
+    scale = float((x64 * x64).sum(dim=1).max())
+    # Z Zᵀ = X Xᵀ to float32 rounding of the products (~1e-7 of the rows' squared norms), no worse.
+    torch.testing.assert_close(z @ z.T, x64 @ x64.T, rtol=0, atol=1e-6 * scale)
+    torch.testing.assert_close(z_o @ z.T, o64 @ x64.T, rtol=0, atol=1e-6 * scale)
+    assert float((z @ z.T - x64 @ x64.T).abs().max()) > 1e-12 * scale  # the products really were float32
+    again = kernel_coordinates(xs, os_, products=torch.float32)
+    assert torch.equal(again[1][0], z) and torch.equal(again[1][1], z_o)
+
+
+def test_a_float32_kernel_too_coarse_for_its_factor_is_multiplied_again_in_float64():
+    """Two rows that differ by 1e-3 of their norm: the kernel's smallest pivot² is ~1e-6 of its diagonal, inside
+    the float64 floor but below the float32 one, so the float32 kernel is dropped and the float64 one kept, giving
+    exactly the coordinates of float64 products."""
+    from copper_probe.metrics.probes import PIVOT_FLOOR, PIVOT_FLOOR_FLOAT32, kernel_coordinates, standardize
+
+    g = torch.Generator().manual_seed(16)
+    x = torch.randn(30, 200, generator=g)
+    x[7] = x[3] + 1e-3 * torch.randn(200, generator=g)
+    xs, os_ = standardize(x.to(torch.float32), torch.randn(4, 200, generator=g).to(torch.float32), dtype=torch.float32)
+    k = xs.double() @ xs.double().T
+    c = float(k.diagonal().mean())
+    pivot2 = float(torch.linalg.cholesky(k + c).diagonal().min()) ** 2 / float(k.diagonal().max() + c)
+    assert PIVOT_FLOOR < pivot2 < PIVOT_FLOOR_FLOAT32
+    record: dict[str, int] = {}
+    lam, (z, z_o) = kernel_coordinates(xs, os_, products=torch.float32, record=record)
+    assert record == {"float64": 1}
+    lam64, (z64, z_o64) = kernel_coordinates(xs.double(), os_.double())
+    assert torch.equal(lam, lam64) and torch.equal(z, z64) and torch.equal(z_o, z_o64)
+
+
+def test_nuisance_probe_multiplies_in_float64_once_a_float32_kernel_was_too_coarse(monkeypatch):
+    """Perturbed rows of one kind that differ from their clean rows by 1e-3: every fold's kernel is too coarse in
+    float32; the first is multiplied again in float64, and every later kernel in float64 at once."""
+    import copper_probe.metrics.probes as probes
+
+    table = _wide_nuisance_table(dtype=torch.float32)
+    p = table.perturbed
+    g = torch.Generator().manual_seed(17)
+    near = p.kind == 1
+    p.reps["z"][near] = table.reps["z"][p.row[near]] + 1e-3 * torch.randn(int(near.sum()), 1, 160, generator=g)
+    calls = []
+    real = probes._kernel_coordinates
+
+    def counted(*a, **kw):
+        calls.append(kw["products"])
+        return real(*a, **kw)
+
+    monkeypatch.setattr(probes, "_kernel_coordinates", counted)
+    out = nuisance_probe(table, "z", ProbeConfig(n_splits=2, alphas=(1.0, 10.0)))
+    assert calls == [torch.float32] + [torch.float64] * 11
+    assert [d["kernels"] for d in out["splits"]] == [{"float64": 6}, {"float64": 6}]
+
+
 @pytest.mark.parametrize("case", ["fewer features than rows", "repeated rows"])
 def test_kernel_coordinates_fall_back_to_the_eigenbasis_on_a_singular_kernel(case):
     from copper_probe.metrics.probes import eigen_coordinates, kernel_coordinates, standardize
@@ -485,7 +559,7 @@ def test_kernel_coordinates_fall_back_to_the_eigenbasis_on_a_singular_kernel(cas
     assert lam.numel() == (5 if case == "fewer features than rows" else 28)  # centring and the repeat: two fewer
 
 
-def _wide_nuisance_table(n_eps: int = 6, dim: int = 160) -> RepresentationTable:
+def _wide_nuisance_table(n_eps: int = 6, dim: int = 160, dtype: torch.dtype = torch.float64) -> RepresentationTable:
     """Clean rows and two perturbations of them, features (dim) outnumbering the rows: the dual route."""
     g = torch.Generator().manual_seed(14)
     z = torch.randn(n_eps * 5, 1, dim, generator=g, dtype=torch.float64)
@@ -496,30 +570,39 @@ def _wide_nuisance_table(n_eps: int = 6, dim: int = 160) -> RepresentationTable:
     p_kind = torch.arange(2).repeat_interleave(n_eps * 5)
     p_z = z[p_row] + shift[p_kind] + 0.5 * torch.randn(p_row.numel(), 1, dim, generator=g, dtype=torch.float64)
     return validate_table(RepresentationTable(
-        reps={"z": z}, episode=ep, frame=torch.arange(5).repeat(n_eps),
-        perturbed=PerturbedViews(reps={"z": p_z}, row=p_row, kind=p_kind, names=("a", "b")),
+        reps={"z": z.to(dtype)}, episode=ep, frame=torch.arange(5).repeat(n_eps),
+        perturbed=PerturbedViews(reps={"z": p_z.to(dtype)}, row=p_row, kind=p_kind, names=("a", "b")),
     ))  # fmt: skip
 
 
-def test_nuisance_probe_in_kernel_coordinates_chooses_as_in_eigen_coordinates(monkeypatch):
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_nuisance_probe_in_kernel_coordinates_chooses_as_in_eigen_coordinates(monkeypatch, dtype):
     """The dual route (features outnumber every fold's rows) in Cholesky coordinates against the eigen
-    coordinates it replaced, both fitted to a tight tolerance: the same strengths and balanced accuracies."""
+    coordinates it replaced, both fitted to a tight tolerance: the same strengths and balanced accuracies;
+    float32 features have their kernels multiplied in float32, float64 ones in float64."""
     import copper_probe.metrics.probes as probes
 
-    table = _wide_nuisance_table()
+    table = _wide_nuisance_table(dtype=dtype)
     cfg = ProbeConfig(n_splits=2, alphas=(1e-1, 1.0, 10.0, 1e2, 1e3), tol=1e-7, max_iter=5000)
     calls = []
-    real = probes.kernel_coordinates
+    real = probes._kernel_coordinates
 
     def counted(*a, **kw):
-        calls.append(a[0].shape)
+        calls.append((a[0].shape, kw["products"], a[0].dtype))
         return real(*a, **kw)
 
-    monkeypatch.setattr(probes, "kernel_coordinates", counted)
+    def eigen(*a, **kw):
+        lam, (z, *outs) = probes.eigen_coordinates(*(t.double() for t in a))
+        return lam, z, z.T.contiguous(), outs
+
+    monkeypatch.setattr(probes, "_kernel_coordinates", counted)
     new = nuisance_probe(table, "z", cfg)
-    monkeypatch.setattr(probes, "kernel_coordinates", probes.eigen_coordinates)
+    monkeypatch.setattr(probes, "_kernel_coordinates", eigen)
     reference = nuisance_probe(table, "z", cfg)
-    assert len(calls) == 2 * 6 and all(n < 160 for n, _ in calls)  # five folds and the final fit, per split
+    assert len(calls) == 2 * 6 and all(n < 160 for (n, _), _, _ in calls)  # five folds and the final fit, per split
+    assert all(p == dtype and d == dtype for _, p, d in calls)
+    name = str(dtype).removeprefix("torch.")
+    assert all(d["kernels"] == {name: 6} for d in new["splits"])  # every kernel kept in the features' precision
     assert [(d["alpha"], d["balanced_accuracy"]) for d in new["splits"]] == \
         [(d["alpha"], d["balanced_accuracy"]) for d in reference["splits"]]
     assert all(d["fits_short_of_tol"] == 0 for d in new["splits"])
