@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 
 import torch
 
@@ -262,7 +262,8 @@ def top_eigenpairs(
     Krylov space [Q, AQ, A²Q, ...] of a seeded Gaussian block of b = k + max(8, k/2) + 1
     columns grows until the Rayleigh–Ritz pairs satisfy max_i ||A y_i − θ_i y_i|| <=
     ``tol`` · θ_1 (i <= k + 1), restarting from its leading b Ritz vectors when it reaches 8 blocks
-    (with ``slow``, for a spectrum without a gap near k: checked every ``KRYLOV_CHECK_EVERY`` blocks and
+    (with ``slow``, for a spectrum without a gap near k: checked first after ``KRYLOV_CHECK_EVERY`` blocks, then
+    after half the blocks the residual's decay predicts it still needs (:func:`_blocks_to_next_check`), and
     before a restart, restarting from its leading 2b Ritz vectors at ``KRYLOV_BLOCKS`` blocks, or 8 where
     that space would exceed ``KRYLOV_MAX_BYTES``).
     Where n is small against the block (n <= 16 b), or the iteration has not
@@ -307,7 +308,8 @@ def top_eigenpairs(
     blocks = KRYLOV_BLOCKS if slow and 16 * n * KRYLOV_BLOCKS * b <= KRYLOV_MAX_BYTES else 8
     cap = blocks * b  # columns of the Krylov space before a restart
     keep = min(2 * b, cap - b) if slow else b  # Ritz vectors a restart keeps
-    every = KRYLOV_CHECK_EVERY if slow else 1
+    every = KRYLOV_CHECK_EVERY if slow else 1  # blocks added before the next Rayleigh–Ritz check
+    history: list[tuple[int, float]] = []  # slow: (products, log10 max relative residual) at each check
     basis = torch.empty(n, cap, dtype=torch.float64)
     image = torch.empty(n, cap, dtype=torch.float64)
     t = torch.empty(cap, cap, dtype=torch.float64)
@@ -357,6 +359,9 @@ def top_eigenpairs(
                 return EigenFit(theta[:m].clone(), y[:, :k].contiguous(), res[:k].clone(), "krylov", products + m, nxt)
             if budget is not None and products >= budget:
                 return _eigh() if fallback and not ritz_block else _reached(theta, y, res, products)
+            if slow:
+                history.append((products, math.log10(max(float(res[:k].max()) / top, 1e-300))))
+                every = _blocks_to_next_check(history, tol, b)
             if full:
                 break
         # Thick restart from the leading Ritz vectors (2b where c allows); A of them is known: A (K s) = (A K) s.
@@ -372,6 +377,23 @@ def top_eigenpairs(
         theta_b = (q * aq).sum(dim=0)
         return EigenFit(theta_b, q, (aq - q * theta_b).norm(dim=0), "krylov", products)
     return _eigh() if fallback else _reached(theta, y, res, products)
+
+
+def _blocks_to_next_check(history: Sequence[tuple[int, float]], tol: float, b: int) -> int:
+    """Blocks to add before the next Rayleigh–Ritz check of a slow fit: half of those the residual's decay over the
+    last two checks (decades per product, log-linear) predicts it needs to reach ``tol``, at least
+    KRYLOV_CHECK_EVERY, so that the checks close in on convergence geometrically instead of coming at a fixed
+    interval. A check (an eigendecomposition of the projected matrix, up to 1,164 × 1,164, and two products with
+    the basis) took 0.06–0.45 s against 0.32 s for one block of products on a 6,400-row fit (one thread); a
+    restart checks regardless."""
+    if len(history) < 2:
+        return KRYLOV_CHECK_EVERY
+    (p0, r0), (p1, r1) = history[-2], history[-1]
+    rate = (r0 - r1) / max(p1 - p0, 1)
+    if not rate > 0:
+        return KRYLOV_CHECK_EVERY
+    need = (r1 - math.log10(tol)) / rate  # products, at the last rate
+    return max(KRYLOV_CHECK_EVERY, int(0.5 * need / b))
 
 
 def _orthonormalizer(w: torch.Tensor) -> torch.Tensor:

@@ -228,6 +228,43 @@ def test_a_restarted_iteration_keeps_its_ritz_vectors_and_converges_to_the_exact
         assert float(((q[:, :k].T @ fit.vectors) ** 2).sum() / k) == pytest.approx(1.0, abs=1e-12)
 
 
+def test_a_slow_fit_checks_after_half_the_blocks_its_residual_decay_predicts():
+    from copper_probe.metrics.subspace import KRYLOV_CHECK_EVERY, _blocks_to_next_check
+
+    assert _blocks_to_next_check([], 1e-8, 10) == KRYLOV_CHECK_EVERY  # nothing measured yet
+    assert _blocks_to_next_check([(100, -2.0)], 1e-8, 10) == KRYLOV_CHECK_EVERY
+    # 2 decades in 100 products: the 4 left to 1e-8 need 200 products, 20 blocks of 10; half of them
+    assert _blocks_to_next_check([(100, -2.0), (200, -4.0)], 1e-8, 10) == 10
+    assert _blocks_to_next_check([(100, -2.0), (200, -2.0)], 1e-8, 10) == KRYLOV_CHECK_EVERY  # stalled
+    assert _blocks_to_next_check([(100, -6.0), (200, -7.9)], 1e-8, 10) == KRYLOV_CHECK_EVERY  # close: the minimum
+
+
+def test_a_slow_fit_checks_less_often_and_still_converges_to_the_exact_pairs(monkeypatch):
+    """A flat spectrum that needs several restarts: the slow fit's checks come at growing intervals, fewer than
+    one per KRYLOV_CHECK_EVERY blocks, and its pairs are the exact ones to the tolerance."""
+    g = torch.Generator().manual_seed(5)
+    n, k = 2000, 6
+    q = torch.linalg.qr(torch.randn(n, n, generator=g, dtype=torch.float64))[0]
+    lam = torch.cat([torch.linspace(10.0, 9.0, k + 1, dtype=torch.float64),
+                     torch.linspace(8.95, 0.0, n - k - 1, dtype=torch.float64)])  # fmt: skip
+    a = (q * lam) @ q.T
+    checks = []
+    real = subspace._blocks_to_next_check
+
+    def spy(history, tol, b):
+        checks.append(history[-1][0])
+        return real(history, tol, b)
+
+    monkeypatch.setattr(subspace, "_blocks_to_next_check", spy)
+    fit = top_eigenpairs(lambda x: a @ x, n, k, seed=0, slow=True)
+    b = k + 8 + 1
+    assert fit.route == "krylov" and fit.products > subspace.KRYLOV_BLOCKS * b  # restarted at least once
+    assert len(checks) < fit.products / (subspace.KRYLOV_CHECK_EVERY * b)
+    assert max(p1 - p0 for p0, p1 in zip(checks, checks[1:])) > subspace.KRYLOV_CHECK_EVERY * b  # some skipped
+    torch.testing.assert_close(fit.values[:k], lam[:k], rtol=0, atol=1e-9)
+    assert float(fit.residuals.max()) <= KRYLOV_TOLERANCE * 10 * 1.01
+
+
 def test_the_gram_fits_start_from_the_previous_split_and_give_the_same_numbers(planted, monkeypatch):
     monkeypatch.setattr(shared_fits, "MOMENTS_MAX_BYTES", 0)
     monkeypatch.setattr(shared_fits, "GRAM_DENSE_MAX", 0)
