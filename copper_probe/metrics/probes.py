@@ -230,8 +230,8 @@ def kernel_coordinates(
 
 
 def _kernel_coordinates(
-    x_train: torch.Tensor, *others: torch.Tensor, rank: int, power: int, products: torch.dtype,
-    record: dict[str, int] | None,
+    x_train: torch.Tensor, *others: torch.Tensor, rank: int = ROTATION_RANK, power: int = ROTATION_POWER,
+    products: torch.dtype = torch.float64, record: dict[str, int] | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, list[torch.Tensor]]:
     """:func:`kernel_coordinates` as (λ, Z, Zᵀ, [other coordinates]): Z and Zᵀ both contiguous, as the fits read them
     (the factor and the rotation come column-major, so Zᵀ is theirs without a copy)."""
@@ -274,9 +274,8 @@ def _kernel_coordinates(
         z = torch.ormqr(reflectors, tau, z, left=False)  # column-major, as LAPACK returns it
         outs = [torch.ormqr(reflectors, tau, o, left=False).contiguous() for o in outs]
     # The fits' products read rows of Z and of Zᵀ (~2.5x slower on a transposed layout): Zᵀ of the column-major
-    # Z is contiguous as it is, Z takes one copy.
-    z_t = z.T if z.T.is_contiguous() else z.T.contiguous()
-    return (z * z).sum(dim=0), z.contiguous(), z_t, outs
+    # Z is contiguous as it is (no copy), Z takes one.
+    return (z * z).sum(dim=0), z.contiguous(), z.T.contiguous(), outs
 
 
 def ridge_path(x_train: torch.Tensor, y_train: torch.Tensor, x_test: torch.Tensor, alphas: Sequence[float]) -> torch.Tensor:
@@ -831,17 +830,14 @@ def nuisance_probe(table: RepresentationTable, rep: str = "z", cfg: ProbeConfig 
             else:  # dual: each fold's L2 solution lies in the span of its own fitting rows
                 # Kernels in the features' precision (kernel_precision); once a float32 kernel was too coarse for its
                 # factor, the rest are multiplied in float64 at once (one wasted product per probe at most).
-                folds = []
-                for fit, val in masks:
-                    lam, z_fit, z_fit_t, (z_val,) = _kernel_coordinates(
-                        *standardize(x[fit], x[val], dtype=prec), rank=ROTATION_RANK, power=ROTATION_POWER,
-                        products=prec, record=kernels)  # fmt: skip
-                    folds.append(_Fold(lam, None, z_val, None, y[val], shared=_Shared(z_fit, z_fit_t, y[fit])))
+                coords = []
+                for fit, val in [*masks, (tr, te)]:  # the folds, then the final fit
+                    coords.append(_kernel_coordinates(*standardize(x[fit], x[val], dtype=prec), products=prec,
+                                                      record=kernels))  # fmt: skip
                     prec = torch.float64 if set(kernels) - {"float32"} else prec
-                lam, z_tr, final_t, (z_te,) = _kernel_coordinates(
-                    *standardize(x[tr], x[te], dtype=prec), rank=ROTATION_RANK, power=ROTATION_POWER, products=prec,
-                    record=kernels)  # fmt: skip
-                prec = torch.float64 if set(kernels) - {"float32"} else prec
+                *fold_coords, (lam, z_tr, final_t, (z_te,)) = coords
+                folds = [_Fold(lam_f, None, z_val, None, y[val], shared=_Shared(z_fit, z_fit_t, y[fit]))
+                         for (lam_f, z_fit, z_fit_t, (z_val,)), (fit, val) in zip(fold_coords, masks, strict=True)]
             loss, path = _cv_path(folds, n_classes, cfg.alphas, cfg.tol, cfg.max_iter)
             if kernels:
                 path["kernels"] = dict(sorted(kernels.items()))

@@ -553,7 +553,9 @@ def test_kernel_coordinates_fall_back_to_the_eigenbasis_on_a_singular_kernel(cas
         x[7] = x[3]
     other = torch.randn(4, x.shape[1], generator=g, dtype=torch.float64)
     xs, os_ = standardize(x, other)
-    lam, (z, z_o) = kernel_coordinates(xs, os_)
+    record: dict[str, int] = {}
+    lam, (z, z_o) = kernel_coordinates(xs, os_, record=record)
+    assert record == {"eigen": 1}
     lam_e, (z_e, z_oe) = eigen_coordinates(xs, os_)
     assert torch.equal(lam, lam_e) and torch.equal(z, z_e) and torch.equal(z_o, z_oe)
     assert lam.numel() == (5 if case == "fewer features than rows" else 28)  # centring and the repeat: two fewer
