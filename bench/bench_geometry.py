@@ -29,6 +29,7 @@ import argparse
 import dataclasses
 import functools
 import json
+import statistics
 import sys
 import tempfile
 from pathlib import Path
@@ -167,25 +168,40 @@ def _deltas(a: Any, b: Any, key: str = "") -> dict[str, float]:
 STAT_FAMILIES = ("overlap", "energy", "overlap_heldout", "energy_pooled", "random_overlap", "random_energy")
 
 
-def e2e_step(features: str, space: str, seed: int, solvers: str, yardstick: bool) -> dict[str, Any]:
-    """(child) geometry() end to end on a feature file, per solver, beside the yardstick: one thin SVD."""
+def e2e_step(features: str, space: str, seed: int, solvers: str, yardstick: bool, repeats: int = 1) -> dict[str, Any]:
+    """(child) geometry() end to end on a feature file, per solver, beside the yardstick: one thin SVD. With
+    ``repeats`` > 1 every solver and the yardstick run that many times, interleaved (geometry, SVD, geometry, ...),
+    and each time reported is the median of its runs (all runs are kept), since timings here vary by a third."""
     table, t_load = timed(lambda: load_feature_file(features))
     rss_before = rss_mb("VmRSS")
-    out: dict[str, Any] = {"space": space, "load_s": t_load, "rss_before_mb": rss_before, "solvers": {}}
+    out: dict[str, Any] = {"space": space, "load_s": t_load, "rss_before_mb": rss_before, "solvers": {},
+                           "repeats": repeats}  # fmt: skip
     results = {}
-    for solver in solvers.split(","):  # fast first: the peak RSS after it is its own
-        res, t = timed(lambda: geometry(table, "z", GeometryConfig(space=space, seed=seed, solver=solver)))
-        results[solver] = res
-        out["solvers"][solver] = {"geometry_s": t, "peak_rss_mb": rss_mb(), "overlap_r8": res["overlap"]["mean"],
-                                  "energy_r8": res["energy"]["mean"], "random_overlap_r8": res["random_overlap"]["mean"],
-                                  "certificate": res["certificate"]}  # fmt: skip
-        out.update({"ranks": [b["rank"] for b in res["sweep"]], "vectors": res["vectors"], "dim": res["dim"]})
+    runs: dict[str, list[float]] = {}
+    x = None
+    for _ in range(repeats):
+        for solver in solvers.split(","):  # fast first: the peak RSS after it is its own
+            res, t = timed(lambda: geometry(table, "z", GeometryConfig(space=space, seed=seed, solver=solver)))
+            runs.setdefault(solver, []).append(t)
+            if solver in results:
+                continue
+            results[solver] = res
+            out["solvers"][solver] = {"peak_rss_mb": rss_mb(), "overlap_r8": res["overlap"]["mean"],
+                                      "energy_r8": res["energy"]["mean"], "random_overlap_r8": res["random_overlap"]["mean"],
+                                      "certificate": res["certificate"]}  # fmt: skip
+            out.update({"ranks": [b["rank"] for b in res["sweep"]], "vectors": res["vectors"], "dim": res["dim"]})
+        if yardstick:  # its matrix is formed after the first geometry runs, whose peak RSS is then their own
+            if x is None:
+                x = split_sets(table, space, seed)["n_train"].numpy().astype(np.float64)
+            _, t_svd = timed(functools.partial(np.linalg.svd, x, full_matrices=False))
+            runs.setdefault("yardstick", []).append(t_svd)
+    for solver in results:
+        out["solvers"][solver].update({"geometry_s": statistics.median(runs[solver]), "runs_s": runs[solver]})
     if "fast" in results and "exact" in results:
         out["max_abs_delta_fast_vs_exact"] = _deltas(results["exact"], results["fast"])
-    if yardstick:
-        x = split_sets(table, space, seed)["n_train"].numpy().astype(np.float64)
-        _, t_svd = timed(functools.partial(np.linalg.svd, x, full_matrices=False))
-        out["yardstick"] = {"what": f"numpy thin SVD of split 0's training δ_N {list(x.shape)} float64", "seconds": t_svd}
+    if x is not None:
+        out["yardstick"] = {"what": f"numpy thin SVD of split 0's training δ_N {list(x.shape)} float64",
+                            "seconds": statistics.median(runs["yardstick"]), "runs_s": runs["yardstick"]}  # fmt: skip
     return out
 
 
@@ -293,14 +309,16 @@ def run_compare(table: Any, seed: int, results: dict[str, Any], failures: list[s
 
 
 def run_e2e(features: Path, seed: int, results: dict[str, Any], failures: list[str], solvers: Any = "fast,exact",
-            label: str = "paper scale", yardstick: bool = True, spaces: tuple[str, ...] = ("channel", "flat")) -> None:  # fmt: skip
+            label: str = "paper scale", yardstick: bool = True, spaces: tuple[str, ...] = ("channel", "flat"),
+            repeats: int = 1) -> None:  # fmt: skip
     """geometry() in both spaces, each in a child process reading ``features``, per solver, with the yardstick."""
     script = str(Path(__file__).resolve())
     e2e = {}
     for space in spaces:
         chosen = solvers if isinstance(solvers, str) else solvers[space]
         e2e[space] = run_child(script, ["--step", "e2e", "--features", str(features), "--space", space, "--seed", str(seed),
-                                        "--solvers", chosen, *([] if yardstick else ["--no-yardstick"])])  # fmt: skip
+                                        "--solvers", chosen, "--repeats", str(repeats),
+                                        *([] if yardstick else ["--no-yardstick"])])  # fmt: skip
     results.setdefault("end_to_end", {})[label] = e2e
     rows = []
     base = results["end_to_end"].get("paper scale", {})
@@ -396,6 +414,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="also time the fast route at 4x the episodes and at 4x the token width (no exact route)")
     parser.add_argument("--growth-rows", default="episodes,width",
                         help="with --growth, which rows: episodes and/or width, comma-separated (default both)")
+    parser.add_argument("--repeats", type=int, default=1,
+                        help="end to end: run each solver and the yardstick this many times, interleaved, and report "
+                             "the medians (default 1)")
     parser.add_argument("--step", choices=("e2e", "wide"), help=argparse.SUPPRESS)
     parser.add_argument("--solvers", default="fast,exact", help=argparse.SUPPRESS)
     parser.add_argument("--no-yardstick", action="store_true", help=argparse.SUPPRESS)
@@ -410,7 +431,7 @@ def main(argv: list[str] | None = None) -> int:
     if not rows or set(rows) - {"episodes", "width"}:
         parser.error(f"--growth-rows takes episodes and/or width, comma-separated; got {args.growth_rows!r}")
     if args.step == "e2e":
-        print(json.dumps(e2e_step(args.features, args.space, args.seed, args.solvers, not args.no_yardstick)))
+        print(json.dumps(e2e_step(args.features, args.space, args.seed, args.solvers, not args.no_yardstick, args.repeats)))
         return 0
     if args.step == "wide":
         print(json.dumps(wide_step(args.n, args.d, args.seed, args.method, args.out)))
@@ -442,7 +463,7 @@ def main(argv: list[str] | None = None) -> int:
             if not spaces or set(spaces) - {"channel", "flat"}:
                 parser.error(f"--spaces takes channel and/or flat, comma-separated; got {args.spaces!r}")
             run_e2e(features, args.seed, results, failures, {"channel": args.channel_solvers, "flat": args.flat_solvers},
-                    spaces=spaces)
+                    spaces=spaces, repeats=args.repeats)
             if args.growth:
                 growth = {"episodes": ("4x episodes", {"episodes_per_task": spec.episodes_per_task * 4}),
                           "width": ("4x token width", {"dim": spec.dim * 4})}  # fmt: skip

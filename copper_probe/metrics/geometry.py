@@ -17,6 +17,7 @@ U_T (expectation k/D).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import logging
 from collections.abc import Sequence
 from typing import Any
@@ -31,6 +32,7 @@ from copper_probe.metrics.shared_fits import (
     Fit,
     Group,
     SharedStatistics,
+    Workspace,
     certificate_of,
     route_for,
 )
@@ -83,17 +85,68 @@ class GeometryConfig:
             raise UserInputError.setting("GeometryConfig", "random_draws", self.random_draws, "an integer >= 1")
 
 
-@dataclasses.dataclass(frozen=True)
-class ChangeVectors:
-    """Stacked change vectors with the episode (and kind) each came from."""
+_CHUNK_ROWS = 8192  # rows of change vectors formed at a time when all of them are wanted at once
 
-    temporal: torch.Tensor  # float [nT, D]
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class ChangeVectors:
+    """Change vectors with the episode (and kind) each came from, formed from their ends on demand.
+
+    Row i of δ_T is ``clean[temporal_to[i]] − clean[temporal_from[i]]`` and row i of δ_N is
+    ``perturbed[i] − clean[nuisance_from[i]]``, in the vectors' own precision. The shared-statistics
+    route forms them a segment at a time (``temporal_rows``/``nuisance_rows``), so the stacked changes
+    (hundreds of MB at the paper's scale) are never written out; ``temporal`` and ``nuisance`` form
+    all of them once, for the routes that index them freely.
+    """
+
+    clean: torch.Tensor  # float [rows, D]: the clean vectors the changes start (and δ_T ends) at
+    perturbed: torch.Tensor  # float [nN, D]: the perturbed vectors, one per δ_N
+    temporal_from: torch.Tensor  # int64 [nT] rows of ``clean``
+    temporal_to: torch.Tensor  # int64 [nT] rows of ``clean``
+    nuisance_from: torch.Tensor  # int64 [nN] rows of ``clean``
     temporal_episode: torch.Tensor  # int64 [nT]
-    nuisance: torch.Tensor  # float [nN, D]
     nuisance_episode: torch.Tensor  # int64 [nN]
     nuisance_kind: torch.Tensor  # int64 [nN]
     dim: int
     temporal_spacing: dict[str, int]  # frame-id distance of the δ_T pairs
+
+    @property
+    def n_temporal(self) -> int:
+        return int(self.temporal_from.shape[0])
+
+    @property
+    def n_nuisance(self) -> int:
+        return int(self.nuisance_from.shape[0])
+
+    def temporal_rows(self, rows: torch.Tensor | slice, out: Workspace | None = None) -> torch.Tensor:
+        """δ_T at ``rows`` (indices, a mask or a slice): float [len, D], written into ``out`` when given."""
+        if out is not None:
+            return out.difference(self.clean, self.temporal_to[rows], self.clean, self.temporal_from[rows])
+        return self.clean[self.temporal_to[rows]] - self.clean[self.temporal_from[rows]]
+
+    def nuisance_rows(self, rows: torch.Tensor | slice, out: Workspace | None = None) -> torch.Tensor:
+        """δ_N at ``rows`` (indices, a mask or a slice): float [len, D], written into ``out`` when given."""
+        if out is not None:
+            index = isinstance(rows, torch.Tensor) and rows.dtype != torch.bool
+            to = rows if index else torch.arange(self.n_nuisance)[rows]  # the perturbed vectors' rows are the changes'
+            return out.difference(self.perturbed, to, self.clean, self.nuisance_from[rows])
+        return self.perturbed[rows] - self.clean[self.nuisance_from[rows]]
+
+    @functools.cached_property
+    def temporal(self) -> torch.Tensor:
+        """Every δ_T: float [nT, D] (formed once, in chunks)."""
+        return self._all(self.n_temporal, self.temporal_rows)
+
+    @functools.cached_property
+    def nuisance(self) -> torch.Tensor:
+        """Every δ_N: float [nN, D] (formed once, in chunks)."""
+        return self._all(self.n_nuisance, self.nuisance_rows)
+
+    def _all(self, n: int, rows_of: Any) -> torch.Tensor:
+        out = torch.empty(n, self.dim, dtype=self.clean.dtype)
+        for i in range(0, n, _CHUNK_ROWS):
+            out[i : i + _CHUNK_ROWS] = rows_of(slice(i, i + _CHUNK_ROWS))
+        return out
 
 
 def _next_rows(table: RepresentationTable) -> torch.Tensor:
@@ -106,20 +159,22 @@ def _next_rows(table: RepresentationTable) -> torch.Tensor:
     return nxt
 
 
-def _vectors(table: RepresentationTable, rep: str, x: torch.Tensor, rows: torch.Tensor, cfg: GeometryConfig) -> torch.Tensor:
-    """Per-row vectors in the chosen space: [n, T, d] (channel) or [n, 1, D] (flat)."""
+def _token_rows(rep: str, x: torch.Tensor, cfg: GeometryConfig) -> tuple[torch.Tensor, int]:
+    """``x`` [n, ...] as vectors of the chosen space, [n·T, D] (channel: row r's token t at r·T + t) or [n, D]
+    (flat), a view where the layout allows; and T."""
     v = rep_tokens(rep, x) if cfg.space == "channel" else flatten_rep(rep, x).unsqueeze(1)
-    if cfg.unit:
-        norms = v.norm(dim=-1, keepdim=True)
-        if bool((norms == 0).any()):
-            i = int((norms == 0).reshape(norms.shape[0], -1).any(dim=1).nonzero()[0, 0])
-            r = int(rows[i])
-            raise UserInputError(
-                f"--unit: episode {int(table.episode[r])} frame {int(table.frame[r])} has a zero "
-                f"'{rep}' vector that cannot be normalised; drop --unit or fix the export"
-            )
-        v = v / norms
-    return v
+    return v.reshape(-1, v.shape[-1]), int(v.shape[1])
+
+
+def _check_unit(table: RepresentationTable, rep: str, norms: torch.Tensor, rows: torch.Tensor) -> None:
+    """--unit needs every vector that a change starts or ends at to be non-zero: ``norms`` [len(rows), T]."""
+    zero = (norms == 0).any(dim=1)
+    if bool(zero.any()):
+        r = int(rows[int(zero.nonzero()[0, 0])])
+        raise UserInputError(
+            f"--unit: episode {int(table.episode[r])} frame {int(table.frame[r])} has a zero "
+            f"'{rep}' vector that cannot be normalised; drop --unit or fix the export"
+        )
 
 
 def change_vectors(table: RepresentationTable, rep: str, cfg: GeometryConfig) -> ChangeVectors:
@@ -127,7 +182,8 @@ def change_vectors(table: RepresentationTable, rep: str, cfg: GeometryConfig) ->
 
     The sampled frames are the clean rows with perturbed views; δ_T is taken there
     to the next recorded frame of the episode (``temporal_pairs="all"``: at every
-    row with a next frame).
+    row with a next frame). Without ``unit`` the result reads the table's tensors
+    in place; with it, the normalised vectors that the changes use are copied once.
     """
     clean = table.require_rep(rep)
     pert = table.require_perturbed(rep)
@@ -136,24 +192,37 @@ def change_vectors(table: RepresentationTable, rep: str, cfg: GeometryConfig) ->
     base = base[nxt[base] >= 0]
     if base.numel() == 0:
         raise UserInputError(f"no sampled frame of '{rep}' has a next recorded frame, so there is no temporal change")
-    a = _vectors(table, rep, clean[base], base, cfg)
-    b = _vectors(table, rep, clean[nxt[base]], nxt[base], cfg)
-    tokens = a.shape[1]
-    d_t = (b - a).reshape(-1, a.shape[-1])  # (nT·T, D)
-    ep_t = table.episode[base].repeat_interleave(tokens)
-    spacing = table.frame[nxt[base]] - table.frame[base]
-    pc = _vectors(table, rep, clean[pert.row], pert.row, cfg)
-    pp = _vectors(table, rep, pert.reps[rep], pert.row, cfg)
-    d_n = (pp - pc).reshape(-1, pc.shape[-1])  # (M·T, D)
-    ep_n = table.episode[pert.row].repeat_interleave(tokens)
-    kind_n = pert.kind.repeat_interleave(tokens)
+    to_rows = nxt[base]
+    src, tokens = _token_rows(rep, clean, cfg)
+    dst, _ = _token_rows(rep, pert.reps[rep], cfg)
+    from_t, to_t, from_n = base, to_rows, pert.row
+    if cfg.unit:
+        # Only the rows that the changes use are normalised (and checked, in the order the changes meet them).
+        used = torch.unique(torch.cat([base, to_rows, pert.row]))
+        norms = src.reshape(table.num_rows, tokens, -1).norm(dim=-1)  # [rows, T]
+        for rows in (base, to_rows, pert.row):
+            _check_unit(table, rep, norms[rows], rows)
+        p_norms = dst.norm(dim=-1, keepdim=True)
+        _check_unit(table, rep, p_norms.reshape(-1, tokens), pert.row)
+        used_tokens = (used[:, None] * tokens + torch.arange(tokens)).reshape(-1)
+        src = src[used_tokens] / norms[used].reshape(-1, 1)
+        dst = dst / p_norms
+        from_t, to_t, from_n = (torch.searchsorted(used, r) for r in (base, to_rows, pert.row))
+
+    def token_index(rows: torch.Tensor) -> torch.Tensor:  # row r -> its tokens' rows r·T .. r·T + T - 1
+        return (rows[:, None] * tokens + torch.arange(tokens)).reshape(-1)
+
+    spacing = table.frame[to_rows] - table.frame[base]
     return ChangeVectors(
-        temporal=d_t,
-        temporal_episode=ep_t,
-        nuisance=d_n,
-        nuisance_episode=ep_n,
-        nuisance_kind=kind_n,
-        dim=int(a.shape[-1]),
+        clean=src,
+        perturbed=dst,
+        temporal_from=token_index(from_t),
+        temporal_to=token_index(to_t),
+        nuisance_from=token_index(from_n),
+        temporal_episode=table.episode[base].repeat_interleave(tokens),
+        nuisance_episode=table.episode[pert.row].repeat_interleave(tokens),
+        nuisance_kind=pert.kind.repeat_interleave(tokens),
+        dim=int(src.shape[-1]),
         temporal_spacing={"min": int(spacing.min()), "max": int(spacing.max()), "median": int(spacing.median())},
     )
 
@@ -322,7 +391,7 @@ def geometry(table: RepresentationTable, rep: str = "z", cfg: GeometryConfig = G
     r_max = max(ranks)
     randoms = haar_subspaces(cv.dim, r_max, cfg.random_draws, cfg.seed)
     logger.info("geometry of %s: %d temporal / %d perturbation vectors of D=%d, ranks %s",
-                rep, cv.temporal.shape[0], cv.nuisance.shape[0], cv.dim, ranks)
+                rep, cv.n_temporal, cv.n_nuisance, cv.dim, ranks)
     overall: dict[str, dict[int, list[float]]] = {}
     per_kind: dict[int, dict[str, dict[int, list[float]]]] = {}
     skipped_total = 0
@@ -330,7 +399,7 @@ def geometry(table: RepresentationTable, rep: str = "z", cfg: GeometryConfig = G
     kinds = [k for k in range(len(pert.names)) if bool((cv.nuisance_kind == k).any())]
     route = "per fit"
     if cfg.solver == "fast":
-        route = route_for(cv.dim, cv.nuisance.shape[0], cv.temporal.shape[0], len(splits), len(kinds), r_max,
+        route = route_for(cv.dim, cv.n_nuisance, cv.n_temporal, len(splits), len(kinds), r_max,
                           cfg.test_fraction)  # fmt: skip
         if route == "per fit":
             logger.info("geometry of %s: the shared sums would not fit in memory; each subset is fitted by block Krylov", rep)
@@ -345,8 +414,9 @@ def geometry(table: RepresentationTable, rep: str = "z", cfg: GeometryConfig = G
             tr_t = torch.isin(cv.temporal_episode, torch.tensor(s.train))
             tr_n = torch.isin(cv.nuisance_episode, torch.tensor(s.train))
             te_n = torch.isin(cv.nuisance_episode, torch.tensor(s.test))
-            u_t = _fit(cv.temporal[tr_t], r_max, seen, per_fit_krylov)
-            res, skipped = _evaluate(u_t, cv.nuisance[tr_n], cv.nuisance[te_n], randoms, ranks, seen, per_fit_krylov)
+            u_t = _fit(cv.temporal_rows(tr_t), r_max, seen, per_fit_krylov)
+            res, skipped = _evaluate(u_t, cv.nuisance_rows(tr_n), cv.nuisance_rows(te_n), randoms, ranks, seen,
+                                     per_fit_krylov)  # fmt: skip
         skipped_total += skipped
         _merge(overall, res)
         main_overlap = res["overlap"][cfg.rank]
@@ -358,8 +428,8 @@ def geometry(table: RepresentationTable, rep: str = "z", cfg: GeometryConfig = G
                                          ranks)  # fmt: skip
             else:
                 kind = cv.nuisance_kind == k
-                kres, _ = _evaluate(u_t, cv.nuisance[tr_n & kind], cv.nuisance[te_n & kind], randoms, ranks, seen,
-                                    per_fit_krylov)  # fmt: skip
+                kres, _ = _evaluate(u_t, cv.nuisance_rows(tr_n & kind), cv.nuisance_rows(te_n & kind), randoms, ranks,
+                                    seen, per_fit_krylov)  # fmt: skip
             _merge(per_kind.setdefault(k, {}), kres)
     result = _block(overall, cfg.rank, cv.dim)
     result.update(
@@ -368,7 +438,7 @@ def geometry(table: RepresentationTable, rep: str = "z", cfg: GeometryConfig = G
             "unit": cfg.unit,
             "dim": cv.dim,
             "energy_skipped": skipped_total,
-            "vectors": {"temporal": int(cv.temporal.shape[0]), "perturbation": int(cv.nuisance.shape[0])},
+            "vectors": {"temporal": cv.n_temporal, "perturbation": cv.n_nuisance},
             "temporal_spacing": cv.temporal_spacing,
             "per_perturbation": {pert.names[k]: _block(acc, cfg.rank, cv.dim) for k, acc in sorted(per_kind.items())},
             "sweep": [_block(overall, k, cv.dim) for k in ranks],
@@ -394,7 +464,7 @@ def surgery_bases(table: RepresentationTable, rep: str = "z", cfg: GeometryConfi
         raise UserInputError.setting("GeometryConfig", "space", cfg.space, "channel (surgery bases exist in the channel space only: the token space that surgery projects)")
     cv = change_vectors(table, rep, cfg)
     ranks = sorted(set(cfg.ranks if cfg.ranks is not None else DEFAULT_RANKS) | {cfg.rank})
-    feasible = min(cv.dim, cv.temporal.shape[0], cv.nuisance.shape[0])
+    feasible = min(cv.dim, cv.n_temporal, cv.n_nuisance)
     if cfg.rank > feasible or (cfg.ranks is not None and max(ranks) > feasible):
         raise UserInputError.setting("GeometryConfig", "ranks", max(ranks), f"at most {feasible}: bases of a higher rank need more data", "pass smaller ranks")
     r_max = max(k for k in ranks if k <= feasible)

@@ -141,6 +141,7 @@ class SharedStatistics:
         self.cv, self.kinds, self.ranks, self.seed, self.route = cv, kinds, list(ranks), seed, route
         self.r_max = max(ranks)
         self.randoms = randoms  # float64 [draws, D, r_max]
+        self._flat_randoms: torch.Tensor | None = None
         self._episode_part = self._parts(splits)
         self.fits: list[Fit] = []
         self._traces: dict[Group, torch.Tensor] = {}  # random_energies' traces per held-out group
@@ -191,9 +192,10 @@ class SharedStatistics:
                     yield int(k), order[start : min(start + _SEGMENT_ROWS, lo + count)]
                 lo += count
 
+        work = Workspace(_SEGMENT_ROWS, d, cv.clean.dtype)  # every segment's change vectors are formed in it
         t_total = torch.zeros(d, d, dtype=torch.float64)
         for sig, rows in segments(lookup(cv.temporal_episode)):
-            m_t = _moment(cv.temporal[rows])
+            m_t = _moment(cv.temporal_rows(rows, out=work))
             t_total += m_t
             for split, part in zip(split_ids, by_signature[sig]):
                 if part != "train":
@@ -211,16 +213,20 @@ class SharedStatistics:
             sig, kind = divmod(k, kinds)
             held_in = [split for split, part in zip(split_ids, by_signature[sig]) if part == "test"]
             away = [split for split, part in zip(split_ids, by_signature[sig]) if part != "train"]
-            xn = _product_precision(cv.nuisance[rows])
+            xn = _product_precision(cv.nuisance_rows(rows, out=work))
             m = _moment(xn)
             self._add(kind, m, d, totals)
             for split in away:
                 self._add(Group("N", split, "train", kind), m, d, outside)
             if not held_in:
                 continue
-            norms = (xn.to(torch.float64) ** 2).sum(dim=1)
+            norms = work.squared_norms(xn)
             keep = norms > 0
-            mu = _moment(xn[keep] / norms[keep].sqrt().to(xn.dtype)[:, None])
+            if bool(keep.all()) and xn.dtype == work.starts.dtype:  # the usual case: no new tensor
+                unit = torch.div(xn, norms.sqrt().to(xn.dtype)[:, None], out=work.starts[: xn.shape[0]])
+            else:
+                unit = xn[keep] / norms[keep].sqrt().to(xn.dtype)[:, None]
+            mu = _moment(unit)
             counts = [int(keep.sum()), int((~keep).sum())]
             for split in held_in:
                 g = Group("N", split, "test", kind)
@@ -262,7 +268,7 @@ class SharedStatistics:
     def _gram(self) -> None:
         """Inner products of every pair of change vectors (δ_N first, then δ_T), symmetric: blocks I <= J only."""
         cv = self.cv
-        n_n, n_t, d = cv.nuisance.shape[0], cv.temporal.shape[0], cv.dim
+        n_n, n_t, d = cv.n_nuisance, cv.n_temporal, cv.dim
         n_all = n_n + n_t
         flat_r = self.randoms.permute(1, 0, 2).reshape(d, -1)  # (D, draws·r_max)
         self._p_n = torch.empty(n_n, flat_r.shape[1], dtype=torch.float64)
@@ -273,7 +279,8 @@ class SharedStatistics:
         spans += [(n_n + i, n_n + min(i + rows, n_t)) for i in range(0, n_t, rows)]
 
         def block(lo: int, hi: int) -> torch.Tensor:  # rows lo .. hi of [δ_N; δ_T], in the products' precision
-            return _product_precision(cv.nuisance[lo:hi] if lo < n_n else cv.temporal[lo - n_n : hi - n_n])
+            rows = cv.nuisance_rows(slice(lo, hi)) if lo < n_n else cv.temporal_rows(slice(lo - n_n, hi - n_n))
+            return _product_precision(rows)
 
         flat_r = flat_r.to(block(*spans[0]).dtype)  # the random bases in the products' precision, converted once
         for a, (i, i_hi) in enumerate(spans):
@@ -350,7 +357,7 @@ class SharedStatistics:
 
     def _explicit(self, g: Group) -> Fit:
         rows = self.rows(g)
-        x = (self.cv.temporal if g.space == "T" else self.cv.nuisance)[rows]
+        x = (self.cv.temporal_rows if g.space == "T" else self.cv.nuisance_rows)(rows)
         out = Fit(g, None, u=top_singular_subspace(x, self.r_max)[0])
         self.fits.append(out)
         return out
@@ -361,7 +368,7 @@ class SharedStatistics:
         return self.g_nt.T if b == "N" else self.g_tt
 
     def _vectors(self, space: str, rows: torch.Tensor) -> torch.Tensor:
-        return (self.cv.temporal if space == "T" else self.cv.nuisance)[rows].to(torch.float64)
+        return (self.cv.temporal_rows if space == "T" else self.cv.nuisance_rows)(rows).to(torch.float64)
 
     def project(self, space: str, rows: torch.Tensor, f: Fit) -> torch.Tensor:
         """The coordinates of change vectors ``rows`` of ``space`` on U of ``f``: float64 [len(rows), r]."""
@@ -419,7 +426,10 @@ class SharedStatistics:
             out = sum(self._random_traces(Group(g.space, g.split, g.part, k)) for k in kinds)
         else:
             mu = self.unit_sums[g]
-            out = (self.randoms * (mu @ self.randoms)).sum(dim=1).cumsum(dim=1)
+            if self._flat_randoms is None:  # (D, draws·r_max): one product per group instead of one per draw
+                self._flat_randoms = self.randoms.permute(1, 0, 2).reshape(self.randoms.shape[1], -1).contiguous()
+            r = self._flat_randoms
+            out = (r * (mu @ r)).sum(dim=0).reshape(self.randoms.shape[0], -1).cumsum(dim=1)
         cache[g] = out
         return out
 
@@ -478,6 +488,36 @@ def certificate_of(fits: Sequence[EigenFit], ranks: Sequence[int]) -> dict[str, 
         "ill_determined_ranks": [r["rank"] for r in rows if r["angle_bound"] is not None
                                  and r["angle_bound"] > ANGLE_TOLERANCE],  # fmt: skip
     }
+
+
+class Workspace:
+    """Two reusable [rows, D] buffers that change vectors are formed in, a segment at a time: a loop over
+    segments then allocates nothing (fresh multi-MB tensors per segment cost a page fault per 4 KiB)."""
+
+    def __init__(self, rows: int, dim: int, dtype: torch.dtype) -> None:
+        self.ends = torch.empty(rows, dim, dtype=dtype)
+        self.starts = torch.empty(rows, dim, dtype=dtype)
+        self._wide: torch.Tensor | None = None
+
+    def squared_norms(self, x: torch.Tensor) -> torch.Tensor:
+        """||x_i||² in float64 [n]: the same numbers as ``(x.to(torch.float64) ** 2).sum(dim=1)``, squared in a
+        float64 buffer of the workspace's instead of two new [n, D] tensors."""
+        n = x.shape[0]
+        if self._wide is None:
+            self._wide = torch.empty(self.ends.shape, dtype=torch.float64)
+        wide = self._wide[:n]
+        wide.copy_(x)
+        return wide.mul_(wide).sum(dim=1)
+
+    def difference(self, a: torch.Tensor, a_rows: torch.Tensor, b: torch.Tensor, b_rows: torch.Tensor) -> torch.Tensor:
+        """a[a_rows] − b[b_rows], the same numbers as the indexed difference, in the first buffer's leading rows."""
+        n = int(a_rows.shape[0])
+        if n > self.ends.shape[0]:
+            raise ValueError(f"{n} rows do not fit a workspace of {self.ends.shape[0]}")
+        ends, starts = self.ends[:n], self.starts[:n]
+        torch.index_select(a, 0, a_rows, out=ends)
+        torch.index_select(b, 0, b_rows, out=starts)
+        return ends.sub_(starts)
 
 
 def _held_out_only(g: Group) -> None:

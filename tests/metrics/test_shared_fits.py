@@ -378,3 +378,64 @@ def test_the_moments_routes_memory_estimate_covers_the_sums_it_holds(planted):
     assert shared_fits.moments_bytes(1536, 5, 5) < shared_fits.MOMENTS_MAX_BYTES  # 4x the paper's token width
     assert shared_fits.route_for(1536, 1_152_000, 230_400, 5, 5, 64) == "moments"
     assert shared_fits.route_for(13_824, 8_000, 1_600, 5, 5, 64) == "gram"
+
+
+@pytest.mark.parametrize("space", ["channel", "flat"])
+@pytest.mark.parametrize("unit", [False, True])
+def test_change_vectors_formed_on_demand_are_the_differences_of_their_ends(planted, space, unit):
+    cfg = GeometryConfig(space=space, unit=unit)
+    cv = change_vectors(planted, "z", cfg)
+    z, p = planted.reps["z"], planted.perturbed
+    nxt = {}  # the next recorded frame of each row of its episode
+    for ep in planted.episode.unique():
+        rows = (planted.episode == ep).nonzero()[:, 0]
+        rows = rows[torch.argsort(planted.frame[rows])]
+        nxt.update(zip(rows[:-1].tolist(), rows[1:].tolist()))
+    base = [r for r in torch.unique(p.row).tolist() if r in nxt]
+
+    def vec(x):  # [n, K, d] -> the space's vectors [n·T, D], normalised with --unit
+        v = x if space == "channel" else x.reshape(x.shape[0], 1, -1)
+        if unit:
+            v = v / v.norm(dim=-1, keepdim=True)
+        return v.reshape(-1, v.shape[-1])
+
+    d_t = vec(z[[nxt[r] for r in base]]) - vec(z[base])
+    d_n = vec(p.reps["z"]) - vec(z[p.row])
+    assert (cv.n_temporal, cv.n_nuisance) == (d_t.shape[0], d_n.shape[0])
+    torch.testing.assert_close(cv.temporal, d_t, rtol=0, atol=1e-14)
+    torch.testing.assert_close(cv.nuisance, d_n, rtol=0, atol=1e-14)
+    # Rows formed on demand, by indices, a mask or a slice, with or without a workspace, are the same numbers.
+    work = shared_fits.Workspace(64, cv.dim, cv.clean.dtype)
+    idx = torch.randperm(cv.n_nuisance, generator=torch.Generator().manual_seed(1))[:50]
+    mask = torch.zeros(cv.n_nuisance, dtype=torch.bool)
+    mask[idx] = True
+    assert torch.equal(cv.nuisance_rows(idx), cv.nuisance[idx])
+    assert torch.equal(cv.nuisance_rows(idx, out=work), cv.nuisance[idx])
+    assert torch.equal(cv.nuisance_rows(mask), cv.nuisance[mask])
+    assert torch.equal(cv.nuisance_rows(mask, out=work), cv.nuisance[mask])
+    assert torch.equal(cv.nuisance_rows(slice(7, 40), out=work), cv.nuisance[7:40])
+    t_idx = idx[idx < cv.n_temporal]
+    assert torch.equal(cv.temporal_rows(t_idx, out=work), cv.temporal[t_idx])
+    assert torch.equal(cv.temporal_rows(slice(3, 30)), cv.temporal[3:30])
+
+
+def test_the_moments_route_never_stacks_the_change_vectors(planted):
+    cv = change_vectors(planted, "z", GeometryConfig(space="channel"))
+    splits = episode_splits(episode_tasks(planted.episode, planted.task), 2, 0.2, 0)
+    stats = shared_fits.SharedStatistics(cv, splits, len(planted.perturbed.names), haar_subspaces(cv.dim, 2, 2, 0),
+                                         [1, 2], 0, "moments")  # fmt: skip
+    stats.fit(shared_fits.Group("T", 0, "train"), required=True)
+    assert "nuisance" not in vars(cv) and "temporal" not in vars(cv)  # the cached stacks were never formed
+    assert cv.clean.data_ptr() == planted.reps["z"].data_ptr()  # and the table's vectors are read in place
+
+
+def test_the_workspace_forms_differences_and_squared_norms_exactly():
+    g = torch.Generator().manual_seed(3)
+    a, b = torch.randn(40, 6, generator=g), torch.randn(30, 6, generator=g)
+    ia, ib = torch.randint(0, 40, (20,), generator=g), torch.randint(0, 30, (20,), generator=g)
+    work = shared_fits.Workspace(20, 6, torch.float32)
+    d = work.difference(a, ia, b, ib)
+    assert torch.equal(d, a[ia] - b[ib]) and d.data_ptr() == work.ends.data_ptr()
+    assert torch.equal(work.squared_norms(d), (d.to(torch.float64) ** 2).sum(dim=1))
+    with pytest.raises(ValueError, match="21 rows do not fit a workspace of 20"):
+        work.difference(a, torch.zeros(21, dtype=torch.int64), b, torch.zeros(21, dtype=torch.int64))
