@@ -461,8 +461,9 @@ class _LBFGS:
     R = triu(S Yᵀ), D = diag(S Yᵀ) and γ = sᵀy / yᵀy of the newest pair,
     H g = γ g + uᵀS − γ pᵀY, p = R⁻¹ S g, u = R⁻ᵀ (D p + γ Y Yᵀ p − γ Y g),
     a few dense products instead of 4m vector operations. Steps are accepted on the Armijo
-    condition, backtracking by safeguarded quadratic interpolation; the objective is convex, so
-    every accepted pair has sᵀy >= 0, and pairs with sᵀy at most 1e-10 sᵀs are skipped.
+    condition (where the objective's rounding hides the decrease, on the approximate Wolfe conditions),
+    backtracking by safeguarded quadratic interpolation; the objective is convex, so every accepted
+    pair has sᵀy >= 0, and pairs with sᵀy at most 1e-10 sᵀs are skipped.
     """
 
     HISTORY = 20
@@ -506,6 +507,19 @@ class _LBFGS:
             self.done = True
         return self.done
 
+    def _approximately_wolfe(self, f: float, g: torch.Tensor) -> bool:
+        """Hager and Zhang's (2005) approximate Wolfe test, for steps whose decrease the objective's rounding hides.
+
+        Near the optimum the Armijo decrease, about t·|gᵀd| ~ |g|², falls below the rounding of f (1e-16 |f|): a
+        gradient at 1e-9 needs f to 1e-18, and Armijo then rejects every step. The directional derivative is
+        computed to far better relative accuracy; the step is accepted where f has not risen beyond its rounding
+        (1e-12 |f|) and σ φ'(0) <= φ'(t) <= (2δ − 1) φ'(0), δ = 0.1, σ = 0.9 (curvature, and a decrease bound).
+        """
+        if f > self.f + 1e-12 * max(1.0, abs(self.f)):  # the rounding of sums of ~10^4 float64 terms
+            return False
+        dphi = float(g @ self.d)
+        return 0.9 * self.gtd <= dphi <= -0.8 * self.gtd
+
     def update(self, f: float, g: torch.Tensor) -> None:
         """Take the objective and gradient at :meth:`trial`'s point."""
         self.evals += 1
@@ -514,7 +528,7 @@ class _LBFGS:
             if not self._stop_if_stationary():
                 self._direction()
             return
-        if math.isfinite(f) and f <= self.f + self.C1 * self.t * self.gtd:  # accepted
+        if math.isfinite(f) and (f <= self.f + self.C1 * self.t * self.gtd or self._approximately_wolfe(f, g)):
             s, yv = self.t * self.d, g - self.g
             if float(s @ yv) > 1e-10 * float(s @ s):
                 if len(self.s) == self.HISTORY:

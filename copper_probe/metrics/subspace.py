@@ -418,10 +418,10 @@ def fast_singular_subspace(x: torch.Tensor, k: int, seed: int = 0,
     """:func:`top_singular_subspace` by block Krylov: (U float64 [D, k], σ float64 [k], its certificate).
 
     The operator is the smaller of XᵀX (D <= n) and X Xᵀ (D > n), applied in row blocks
-    of ``x`` without forming it (where forming it costs less, it is formed); for D > n
-    a float32 ``x`` is iterated first with float32 products (no conversion of the data)
-    to 1e-5, then in float64 from those Ritz vectors to ``tol``, and the basis is
-    mapped back, U = Xᵀ V Σ⁻¹, in one more pass. Memory beyond ``x``: one float64 block and
+    of ``x`` without forming it (where forming it costs less, it is formed); a float32
+    ``x`` is iterated first with float32 products (no conversion of the data) to 1e-5,
+    then in float64 from those Ritz vectors to ``tol``; for D > n the basis is mapped
+    back, U = Xᵀ V Σ⁻¹, in one more pass. Memory beyond ``x``: one float64 block and
     the Krylov space (k + max(8, k/2) + 1 columns per block, at most 8 blocks).
     """
     n, d = x.shape
@@ -441,7 +441,10 @@ def fast_singular_subspace(x: torch.Tensor, k: int, seed: int = 0,
                 out.addmm_(b.T, b @ q)
             return out
 
-        fit = top_eigenpairs(apply, d, k, seed, tol)
+        def apply32_t(q: torch.Tensor) -> torch.Tensor:  # the same in float32 products: no conversion of x
+            return (x.T @ (x @ q.to(torch.float32))).to(torch.float64)
+
+        fit = _two_precisions(apply, apply32_t if x.dtype == torch.float32 else None, d, k, seed, tol)
         u = fit.vectors
     else:
         rows = max(1, _BLOCK_ELEMENTS // d)

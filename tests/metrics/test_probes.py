@@ -369,6 +369,32 @@ def test_lbfgs_compact_direction_is_the_two_loop_recursions():
     assert opt.gtd < 0 and opt.t == 1.0
 
 
+def test_lbfgs_reaches_a_gradient_below_the_objectives_rounding_by_the_approximate_wolfe_test():
+    """Near the optimum the Armijo decrease (~|g|²) is below the objective's rounding: a quadratic whose value
+    carries 1e-13 of rounding-like noise stalls at |g| ~ 1e-9 on Armijo alone; the approximate Wolfe test, which
+    reads the accurately computed directional derivative, accepts the steps and reaches 1e-10 of the optimum."""
+    import math
+
+    from copper_probe.metrics.probes import _LBFGS
+
+    a = torch.logspace(0, 1, 12, dtype=torch.float64)
+
+    def solve(noise, wolfe=True):
+        opt = _LBFGS(torch.ones(12, dtype=torch.float64), 1e-9, 500)
+        if not wolfe:
+            opt._approximately_wolfe = lambda f, g: False
+        while not opt.done:
+            x = opt.trial()
+            opt.update(0.5 * float((a * x * x).sum()) + noise * (1 + math.sin(1e6 * float(x.sum()))), a * x)
+        return opt
+
+    for noise in (0.0, 1e-13):
+        opt = solve(noise)
+        assert opt.converged and float(opt.g.abs().max()) <= 1e-9 and float(opt.x.abs().max()) < 1e-9
+    assert not solve(1e-13, wolfe=False).converged  # Armijo alone stops short, truthfully
+    assert not solve(1e-11).converged  # a rise beyond 1e-12 |f| is not rounding: rejected, and said so
+
+
 def test_factored_penalties_on_one_basis_equal_their_matrices():
     from copper_probe.metrics.probes import _Factored, _logistic_fits, _Problem
 
