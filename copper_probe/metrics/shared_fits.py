@@ -18,7 +18,7 @@ kept in float64:
   group's sum (exact, D × D);
 * **Gram** (D large, the flat space): the inner products of every pair of change
   vectors (δ_N and δ_T); a fit is the top of its rows' sub-block, found by block
-  Krylov (:func:`~copper_probe.metrics.subspace.top_eigenpairs`), and its basis
+  Krylov, mostly in float32 (:func:`~copper_probe.metrics.subspace.mixed_top_eigenpairs`), and its basis
   is never formed: U = Xᵀ V Σ⁻¹, so projections, overlaps and energies are products
   of Gram blocks with V Σ⁻¹.
 
@@ -41,6 +41,7 @@ from copper_probe.metrics.subspace import (
     KRYLOV_TOLERANCE,
     EigenFit,
     dense_eigenpairs,
+    mixed_top_eigenpairs,
     top_eigenpairs,
     top_singular_subspace,
 )
@@ -61,6 +62,11 @@ GRAM_TOLERANCE = KRYLOV_TOLERANCE
 # Sub-blocks up to this size are fully eigendecomposed (at 1,600 rows, ~1 s against ~3 s of block Krylov on a flat
 # spectrum, measured on the paper-scale benchmark).
 GRAM_DENSE_MAX = 2048
+# Sub-blocks from this size are fitted mostly in float32 (``mixed_top_eigenpairs``): on the paper-scale benchmark's
+# 6,400-row fits ~3 s each against ~6.4 s in float64 alone. Below it the products are a small part of the work, and
+# the float64 iteration, which checks after whole blocks, usually overshoots the tolerance (small eigenvalues, whose
+# residuals the tolerance bounds only against θ_1, come out exact); the mixed one stops at it.
+GRAM_MIXED_MIN = 4096
 # Rows per block when projecting onto the random bases.
 _ROW_BLOCK = 8192
 # Rows per segment of the moments route: one product per segment in the vectors' precision (float32), segments added
@@ -98,8 +104,15 @@ class Fit:
     coef: torch.Tensor | None = None  # implicit: V Σ⁻¹, float64 [len(rows), r]
 
 
+def _float64_fit(sub: torch.Tensor, k: int, seed: int, tol: float, start: torch.Tensor | None) -> EigenFit:
+    """Block Krylov in float64 on a formed sub-block; past 3n products (~6 n³ operations) its full
+    eigendecomposition (~11 n³) is the cheaper way on."""
+    n = sub.shape[0]
+    return top_eigenpairs(lambda q: sub @ q, n, k, seed, tol, dense=lambda: sub, budget=3 * n, start=start, slow=True)
+
+
 def fit_cost(m: int, k: int) -> float:
-    """Rough float operations of the top-k eigenpairs of an m × m matrix, as :func:`top_eigenpairs` takes them."""
+    """Rough float operations of the top-k eigenpairs of an m × m matrix, as a float64 block Krylov takes them."""
     b = min(m, k + max(8, k // 2) + 1)
     return 11.0 * m**3 if m <= 16 * b else 30.0 * m * m * b  # a full eigh, or ~15 products of A with b columns
 
@@ -329,13 +342,12 @@ class SharedStatistics:
             sub = block[rows[:, None], rows]  # one gather (two chained ones copy the rows' whole width first)
             if float(torch.trace(sub)) <= 0:
                 return self._explicit(g) if required else None
-            # Past 3n products (~6 n³ operations) a full eigendecomposition (~11 n³) is the cheaper way on.
             n = rows.numel()
             if n <= GRAM_DENSE_MAX:
                 eig = dense_eigenpairs(sub, self.r_max)
             else:
-                eig = top_eigenpairs(lambda q: sub @ q, n, self.r_max, seed, GRAM_TOLERANCE, dense=lambda: sub,
-                                     budget=3 * n, start=self._warm_start(g, rows), slow=True)  # fmt: skip
+                solve = mixed_top_eigenpairs if n >= GRAM_MIXED_MIN else _float64_fit
+                eig = solve(sub, self.r_max, seed, GRAM_TOLERANCE, start=self._warm_start(g, rows))
             theta = eig.values[: self.r_max]
             if bool((theta <= theta[0] * 1e-20).any()):
                 # Fewer independent vectors than the rank: complete the basis as the exact route does.

@@ -179,6 +179,12 @@ ANGLE_TOLERANCE = 1e-6
 KRYLOV_BLOCKS = 12
 KRYLOV_CHECK_EVERY = 2
 KRYLOV_MAX_BYTES = 1 << 30
+# ``mixed_top_eigenpairs``: the float32 phase's target (its rounding floor lies near 5e-7 on the paper-scale
+# benchmark's 6,400-row flat-space fits; at 3e-7 it ran to its budget), and the float64 refinement's rounds. From
+# 1e-6, 8 rounds without conjugate directions certified none of those fits; 40 with them certified each in 350–380
+# products against 2,393–2,587 of the float64 iteration alone.
+MIXED_ROUGH_TOLERANCE = 1e-6
+MIXED_REFINE_ROUNDS = 40
 
 
 @dataclasses.dataclass(frozen=True)
@@ -255,6 +261,7 @@ def top_eigenpairs(
     fallback: bool = True,
     ritz_block: bool = False,
     slow: bool = False,
+    dtype: torch.dtype = torch.float64,
 ) -> EigenFit:
     """Leading ``k`` eigenpairs (and θ_{k+1}) of a symmetric PSD operator ``A`` on R^n.
 
@@ -283,9 +290,14 @@ def top_eigenpairs(
             Ritz pairs reached (``vectors`` [n, b], ``values`` and ``residuals`` [b]) without the final
             certificate pass; implies ``fallback=False``.
         slow: the larger Krylov space, kept at restarts and checked less often, for a flat spectrum.
+        dtype: the precision of the Krylov basis, its image and ``apply`` (which then takes and returns it); the
+            projected matrix and its eigendecomposition stay float64. float32 is for a rough start only (its
+            residuals stop near 1e-7 θ_1): it requires ``ritz_block``, whose vectors it returns in float64.
     """
     if not 1 <= k <= n:
         raise UserInputError(f"rank {k} is not feasible for an operator of size {n}")
+    if dtype != torch.float64 and not ritz_block:
+        raise ValueError("a Krylov basis below float64 is a rough start only: pass ritz_block=True")
     b = min(n, k + max(8, k // 2) + 1)
     m = min(n, k + 1)
 
@@ -296,9 +308,10 @@ def top_eigenpairs(
         """The Ritz pairs an unconverged iteration reached (``fallback=False``)."""
         if ritz_block:  # the leading b Ritz pairs of the current Krylov space (basis[:, :c], its image, its s)
             nb = min(b, c)
-            yb, ayb = basis[:, :c] @ s[:, :nb], image[:, :c] @ s[:, :nb]
-            rb = (ayb - yb * theta[:nb]).norm(dim=0)
-            return EigenFit(theta[:nb].clone(), yb, rb, "krylov", products)
+            sb = s[:, :nb].to(dtype)
+            yb, ayb = basis[:, :c] @ sb, image[:, :c] @ sb
+            rb = (ayb - yb * theta[:nb].to(dtype)).norm(dim=0).to(torch.float64)
+            return EigenFit(theta[:nb].clone(), yb.to(torch.float64), rb, "krylov", products)
         return EigenFit(theta[:m].clone(), y[:, :k].contiguous(), res[:k].clone(), "krylov", products,
                         float(res[k]) if m > k else 0.0)  # fmt: skip
 
@@ -310,14 +323,14 @@ def top_eigenpairs(
     keep = min(2 * b, cap - b) if slow else b  # Ritz vectors a restart keeps
     every = KRYLOV_CHECK_EVERY if slow else 1  # blocks added before the next Rayleigh–Ritz check
     history: list[tuple[int, float]] = []  # slow: (products, log10 max relative residual) at each check
-    basis = torch.empty(n, cap, dtype=torch.float64)
-    image = torch.empty(n, cap, dtype=torch.float64)
+    basis = torch.empty(n, cap, dtype=dtype)
+    image = torch.empty(n, cap, dtype=dtype)
     t = torch.empty(cap, cap, dtype=torch.float64)
     q = torch.randn(n, b, generator=gen, dtype=torch.float64)
     if start is not None:
         j = min(b, start.shape[1])
         q[:, :j] = start[:, :j]
-    q = _orthonormal(q)
+    q = _orthonormal(q).to(dtype)
     basis[:, :b], image[:, :b] = q, apply(q)
     t[:b, :b] = q.T @ image[:, :b]
     c, products = b, b
@@ -343,8 +356,9 @@ def top_eigenpairs(
             theta, s = theta.flip(0), s.flip(1)
             # θ_{k+1} only bounds the gap the certificate states (it may sit at the top of a dense bulk, where
             # it converges slowly): its residual need only be small against that gap.
-            y, ay = basis[:, :c] @ s[:, :m], image[:, :c] @ s[:, :m]
-            res = (ay - y * theta[:m]).norm(dim=0)
+            sm = s[:, :m].to(dtype)
+            y, ay = basis[:, :c] @ sm, image[:, :c] @ sm
+            res = (ay - y * theta[:m].to(dtype)).norm(dim=0).to(torch.float64)
             top = float(theta[0].clamp_min(0))
             nxt = float(res[k]) if m > k else 0.0
             # Enough for the gap: within a tenth of θ_k − θ_{k+1}, or 1e-3 of θ_{k+1} where that gap is tiny.
@@ -361,19 +375,22 @@ def top_eigenpairs(
                 return _eigh() if fallback and not ritz_block else _reached(theta, y, res, products)
             if slow:
                 history.append((products, math.log10(max(float(res[:k].max()) / top, 1e-300))))
+                if dtype != torch.float64 and _stalled(history):
+                    return _reached(theta, y, res, products)
                 every = _blocks_to_next_check(history, tol, b)
             if full:
                 break
         # Thick restart from the leading Ritz vectors (2b where c allows); A of them is known: A (K s) = (A K) s.
         kept = min(keep, c)
-        q, aq = basis[:, :c] @ s[:, :kept], image[:, :c] @ s[:, :kept]
+        sk = s[:, :kept].to(dtype)
+        q, aq = basis[:, :c] @ sk, image[:, :c] @ sk
         r = _orthonormalizer(q)
         q, aq = q @ r, aq @ r
         basis[:, :kept], image[:, :kept] = q, aq
         t[:kept, :kept] = q.T @ aq
         c = kept
     if ritz_block:  # the loop ended on a thick restart: basis[:, :b] holds the leading b Ritz vectors
-        q, aq = basis[:, :b].clone(), image[:, :b]
+        q, aq = basis[:, :b].to(torch.float64), image[:, :b].to(torch.float64)
         theta_b = (q * aq).sum(dim=0)
         return EigenFit(theta_b, q, (aq - q * theta_b).norm(dim=0), "krylov", products)
     return _eigh() if fallback else _reached(theta, y, res, products)
@@ -394,6 +411,13 @@ def _blocks_to_next_check(history: Sequence[tuple[int, float]], tol: float, b: i
         return KRYLOV_CHECK_EVERY
     need = (r1 - math.log10(tol)) / rate  # products, at the last rate
     return max(KRYLOV_CHECK_EVERY, int(0.5 * need / b))
+
+
+def _stalled(history: Sequence[tuple[int, float]]) -> bool:
+    """A lower-precision iteration at its rounding floor: below 1e-4 the last check gained under 0.02 decades (a
+    flat spectrum's fits gain ~0.5 decades between checks there; float32 stops near 5e-7 on the paper-scale
+    benchmark's 6,400-row fits)."""
+    return len(history) >= 2 and history[-1][1] < -4 and history[-1][1] > history[-2][1] - 0.02
 
 
 def _orthonormalizer(w: torch.Tensor) -> torch.Tensor:
@@ -521,24 +545,54 @@ def _dense_fast(x: torch.Tensor, k: int, seed: int, tol: float) -> tuple[torch.T
     return _fix_signs(u), theta.sqrt(), fit
 
 
+def mixed_top_eigenpairs(a: torch.Tensor, k: int, seed: int, tol: float = KRYLOV_TOLERANCE,
+                         start: torch.Tensor | None = None) -> EigenFit:  # fmt: skip
+    """:func:`top_eigenpairs` of a formed float64 PSD matrix ``a`` (a flat spectrum: ``slow``), most of it in float32.
+
+    A block Krylov whose basis, image and products are float32 (half the memory traffic of every step) runs to
+    ``MIXED_ROUGH_TOLERANCE`` or its rounding floor (:func:`_stalled`); from its leading k + 1 Ritz vectors
+    :func:`_refine` with conjugate directions reaches ``tol`` with two float64 products of them, and a float64
+    block Krylov from the same vectors takes over where it does not. The certificate is float64's. Where the
+    matrix is small against the block a full eigendecomposition is taken, as :func:`top_eigenpairs` does.
+    """
+    n = a.shape[0]
+    if not 1 <= k <= n:
+        raise UserInputError(f"rank {k} is not feasible for an operator of size {n}")
+    b = min(n, k + max(8, k // 2) + 1)
+    if n <= 16 * b:
+        return dense_eigenpairs(a, k)
+    a32 = a.to(torch.float32)
+    rough = top_eigenpairs(lambda q: a32 @ q, n, k, seed, MIXED_ROUGH_TOLERANCE, budget=3 * n, start=start,
+                           ritz_block=True, slow=True, dtype=torch.float32)  # fmt: skip
+    fine = _refine(lambda q: a @ q, lambda q: (a32 @ q.to(torch.float32)).to(torch.float64),
+                   rough.vectors[:, : min(n, k + 1)], k, tol, rounds=MIXED_REFINE_ROUNDS, conjugate=True)  # fmt: skip
+    if fine is None:
+        fine = top_eigenpairs(lambda q: a @ q, n, k, seed, tol, dense=lambda: a, budget=3 * n, start=rough.vectors,
+                              slow=True)  # fmt: skip
+    return dataclasses.replace(fine, products=fine.products + rough.products)
+
+
 def _two_precisions(apply: Callable[[torch.Tensor], torch.Tensor], apply32: Callable[[torch.Tensor], torch.Tensor] | None,
                     n: int, k: int, seed: int, tol: float) -> EigenFit:  # fmt: skip
     """Block Krylov first with float32 products (to 1e-5, about where their rounding stops it), then in float64 from
-    those Ritz vectors to ``tol``: most products avoid converting the data, and the certificate is float64's."""
+    those Ritz vectors to ``tol`` (:func:`_refine` with conjugate directions; on a 6,400 × 13,824 flat-space fit of
+    the paper-scale benchmark 2,479 products and 26.6 s against 3,460 and 48.1 s without them, where the refinement
+    gave up after 8 rounds and a float64 block Krylov took over): most products avoid converting the data, and the
+    certificate is float64's."""
     if apply32 is None:
         return top_eigenpairs(apply, n, k, seed, tol)
     # k pairs only: the (k+1)-th sits at the top of the bulk below the gap and converges slowly; the float64 phase
     # needs it only to bound the gap (to a tenth of it), and asking it of the float32 phase doubled that phase
     # (948 products against 453 at D = 10^5, bench/bench_geometry.py --only wide).
     rough = top_eigenpairs(apply32, n, k, seed, 1e-5, budget=40 * (k + max(8, k // 2) + 1), ritz_block=True)
-    fine = _refine(apply, apply32, rough.vectors[:, : min(n, k + 1)], k, tol)
+    fine = _refine(apply, apply32, rough.vectors[:, : min(n, k + 1)], k, tol, rounds=MIXED_REFINE_ROUNDS, conjugate=True)
     if fine is None:  # not certified within its iterations: the float64 block Krylov from the same start
         fine = top_eigenpairs(apply, n, k, seed, tol, start=rough.vectors)
     return dataclasses.replace(fine, products=fine.products + rough.products)
 
 
 def _refine(apply: Callable[[torch.Tensor], torch.Tensor], apply32: Callable[[torch.Tensor], torch.Tensor],
-            start: torch.Tensor, k: int, tol: float, rounds: int = 8) -> EigenFit | None:  # fmt: skip
+            start: torch.Tensor, k: int, tol: float, rounds: int = 8, conjugate: bool = False) -> EigenFit | None:  # fmt: skip
     """Refine the m = k + 1 Ritz pairs of a float32 iteration to ``tol`` with two float64 products in all.
 
     Rayleigh–Ritz on [Y, W], W the residuals' directions orthogonal to Y. A Y is taken once in float64; A W in
@@ -547,12 +601,15 @@ def _refine(apply: Callable[[torch.Tensor], torch.Tensor], apply32: Callable[[to
     the images of Y's part stay the float64 products' combinations. Once the residuals so computed meet ``tol``,
     A is applied in float64 to the Ritz vectors themselves: the certificate is that product's, and a refinement it
     does not certify goes on from it. Returns None where ``rounds`` do not certify it (the caller then iterates
-    in float64 alone).
+    in float64 alone). With ``conjugate`` each round's basis also holds the previous round's step outside the Ritz
+    vectors (its image a combination of known ones, no product), as in LOBPCG: on a flat spectrum this converges in
+    a few rounds where the residuals alone take dozens.
     """
     m = start.shape[1]
     y = _orthonormal(start)
     ay = apply(y)
     products = m
+    p = ap = None
     for _ in range(rounds):
         t = y.T @ ay
         theta, s = torch.linalg.eigh((t + t.T) / 2)
@@ -583,6 +640,15 @@ def _refine(apply: Callable[[torch.Tensor], torch.Tensor], apply32: Callable[[to
         w = _orthonormal(w)
         aw = apply32(w)
         products += w.shape[1]
+        if conjugate and p is not None:
+            p, ap = p[:, open_], ap[:, open_]
+            for _ in range(2):
+                cy, cw = y.T @ p, w.T @ p
+                p, ap = p - y @ cy - w @ cw, ap - ay @ cy - aw @ cw
+            chol, info = torch.linalg.cholesky_ex(p.T @ p)
+            if int(info) == 0 and float(chol.diagonal().min()) > 1e-6 * float(chol.diagonal().max()):
+                r_inv = torch.linalg.solve_triangular(chol.T, torch.eye(chol.shape[0], dtype=p.dtype), upper=True)
+                w, aw = torch.cat([w, p @ r_inv], dim=1), torch.cat([aw, ap @ r_inv], dim=1)
         big, abig = torch.cat([y, w], dim=1), torch.cat([ay, aw], dim=1)
         t = big.T @ abig
         # The cross block from the float64 side (Wᵀ A Y); A W's float32 rounding stays in the W × W block.
@@ -591,4 +657,5 @@ def _refine(apply: Callable[[torch.Tensor], torch.Tensor], apply32: Callable[[to
         theta2, s2 = torch.linalg.eigh((t + t.T) / 2)
         s2 = s2.flip(1)[:, :m]
         y, ay = big @ s2, abig @ s2
+        p, ap = w @ s2[m:], aw @ s2[m:]  # the step just taken, outside the previous Ritz vectors
     return None

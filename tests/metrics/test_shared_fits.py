@@ -365,6 +365,119 @@ def test_a_refinement_that_is_not_certified_falls_back_to_the_float64_iteration(
     assert abs(1 - float(((u_f.T @ u_e) ** 2).sum()) / 8) < 1e-10
 
 
+def _flat_spectrum(n: int = 2000, k: int = 6, seed: int = 5) -> tuple[torch.Tensor, torch.Tensor]:
+    """A PSD matrix whose top k + 1 eigenvalues lie in 10..9 and the rest in 8.95..0 (a small gap at k)."""
+    g = torch.Generator().manual_seed(seed)
+    q = torch.linalg.qr(torch.randn(n, n, generator=g, dtype=torch.float64))[0]
+    lam = torch.cat([torch.linspace(10.0, 9.0, k + 1, dtype=torch.float64),
+                     torch.linspace(8.95, 0.0, n - k - 1, dtype=torch.float64)])  # fmt: skip
+    return (q * lam) @ q.T, lam
+
+
+def test_a_mixed_precision_fit_reaches_the_float64_pairs_through_the_refinement(monkeypatch):
+    """Float32 block Krylov, then the float64 refinement with conjugate directions: the exact eigenvalues to the
+    tolerance, a certificate that float64 products of the returned vectors give, the refinement certifying it."""
+    a, lam = _flat_spectrum()
+    k = 6
+    refined = []
+    real = subspace._refine
+
+    def spy(*args, **kw):
+        refined.append(real(*args, **kw))
+        return refined[-1]
+
+    monkeypatch.setattr(subspace, "_refine", spy)
+    fit = subspace.mixed_top_eigenpairs(a, k, seed=0)
+    assert len(refined) == 1 and refined[0] is not None  # certified by the refinement, no float64 iteration
+    assert fit.route == "krylov" and fit.products > refined[0].products
+    torch.testing.assert_close(fit.values[:k], lam[:k], rtol=0, atol=1e-9)
+    y = fit.vectors
+    theta = (y * (a @ y)).sum(dim=0)
+    torch.testing.assert_close(fit.residuals, (a @ y - y * theta).norm(dim=0), rtol=1e-6, atol=1e-12)
+    assert float(fit.residuals.max()) <= KRYLOV_TOLERANCE * float(fit.values[0])
+    exact = torch.linalg.eigh(a)[1][:, -k:]
+    assert float(((exact.T @ y) ** 2).sum() / k) == pytest.approx(1.0, abs=1e-12)
+    # Where the refinement does not certify, the float64 iteration from the float32 Ritz vectors does.
+    monkeypatch.setattr(subspace, "_refine", lambda *args, **kw: None)
+    other = subspace.mixed_top_eigenpairs(a, k, seed=0)
+    torch.testing.assert_close(other.values[:k], lam[:k], rtol=0, atol=1e-9)
+    assert float(other.residuals.max()) <= KRYLOV_TOLERANCE * float(other.values[0])
+    # A matrix small against the block: its full eigendecomposition.
+    assert subspace.mixed_top_eigenpairs(a[:200, :200], k, seed=0).route == "eigh"
+    with pytest.raises(UserInputError, match="rank 0 is not feasible"):
+        subspace.mixed_top_eigenpairs(a, 0, seed=0)
+
+
+@pytest.mark.parametrize("space", ["channel", "flat"])
+def test_mixed_precision_gram_fits_give_the_exact_numbers_at_every_rank_they_certify(planted, space, monkeypatch):
+    """Every Gram sub-block through the float32 route: the ranks the certificate calls determined come out as the
+    exact route's (to 1e-12); a rank it calls ill-determined may differ, within the tolerance's reach."""
+    monkeypatch.setattr(shared_fits, "MOMENTS_MAX_BYTES", 0)
+    monkeypatch.setattr(shared_fits, "GRAM_DENSE_MAX", 0)
+    monkeypatch.setattr(shared_fits, "GRAM_MIXED_MIN", 0)
+    calls = []
+    real = shared_fits.mixed_top_eigenpairs
+    monkeypatch.setattr(shared_fits, "mixed_top_eigenpairs", lambda *a, **kw: calls.append(1) or real(*a, **kw))
+    cfg = dict(rank=3, ranks=(1, 2, 3, 4), n_splits=3, space=space)
+    exact = geometry(planted, "z", GeometryConfig(**cfg, solver="exact"))
+    fast = geometry(planted, "z", GeometryConfig(**cfg))
+    cert = fast["certificate"]
+    assert calls and cert["routes"].get("krylov", 0) > 0
+    for a, b in zip(exact["sweep"], fast["sweep"]):
+        if a["rank"] in cert["ill_determined_ranks"]:
+            assert _max_difference(a, b) < 1e-4
+        else:
+            assert _max_difference(a, b) < 1e-12, a["rank"]
+    assert 3 not in cert["ill_determined_ranks"]
+    assert _max_difference({k: v for k, v in exact.items() if k != "sweep"},
+                           {k: v for k, v in fast.items() if k != "sweep"}) < 1e-12  # fmt: skip
+
+
+def test_conjugate_directions_certify_a_flat_spectrum_where_the_residuals_alone_do_not():
+    from copper_probe.metrics.subspace import _refine
+
+    a, lam = _flat_spectrum()
+    n, k = a.shape[0], 6
+    a32 = a.float()
+    rough = top_eigenpairs(lambda q: a32 @ q, n, k, 0, 1e-4, ritz_block=True, slow=True, dtype=torch.float32)
+    assert rough.vectors.dtype == torch.float64  # the float32 basis comes back as a float64 start
+    start = rough.vectors[:, : k + 1]
+    apply, apply32 = (lambda q: a @ q), (lambda q: (a32 @ q.float()).double())
+    conj = _refine(apply, apply32, start, k, KRYLOV_TOLERANCE, rounds=40, conjugate=True)
+    plain = _refine(apply, apply32, start, k, KRYLOV_TOLERANCE, rounds=40)
+    assert conj is not None and plain is None
+    torch.testing.assert_close(conj.values[:k], lam[:k], rtol=0, atol=1e-9)
+
+
+def test_a_float32_krylov_basis_is_a_rough_start_only():
+    a, _ = _flat_spectrum(n=400)
+    with pytest.raises(ValueError, match="rough start only: pass ritz_block=True"):
+        top_eigenpairs(lambda q: a.float() @ q, 400, 4, 0, dtype=torch.float32)
+
+
+def test_a_float32_iteration_stops_at_its_rounding_floor():
+    """Products carrying 1e-5 of relative noise cannot reach 1e-9: the iteration stops where its residual stalls,
+    long before its budget, and returns the Ritz pairs reached."""
+    from copper_probe.metrics.subspace import _stalled
+
+    assert _stalled([(100, -5.0), (200, -5.01)]) and not _stalled([(100, -5.0), (200, -5.5)])
+    assert not _stalled([(100, -3.0), (200, -3.0)])  # above 1e-4: not a rounding floor
+    assert not _stalled([(200, -5.0)])
+    a, lam = _flat_spectrum(n=1500)
+    n, k = a.shape[0], 6
+    a32 = a.float()
+    g = torch.Generator().manual_seed(0)
+
+    def noisy(q):
+        out = a32 @ q
+        return out + 1e-5 * out.norm() / out.shape[0] ** 0.5 * torch.randn(out.shape, generator=g)
+
+    fit = top_eigenpairs(noisy, n, k, 0, 1e-9, budget=3 * n, ritz_block=True, slow=True, dtype=torch.float32)
+    assert fit.products < n
+    assert float(fit.residuals[:k].max()) > 1e-9 * float(fit.values[0])  # not converged, and not claimed to be
+    torch.testing.assert_close(fit.values[:k], lam[:k].to(fit.values.dtype), rtol=1e-4, atol=0)
+
+
 def test_the_moments_routes_memory_estimate_covers_the_sums_it_holds(planted):
     """route_for admits the moments route by ``moments_bytes``: it must count every D × D sum the route keeps."""
     cfg = GeometryConfig(rank=3, ranks=(1, 2, 3), n_splits=4, space="channel")
