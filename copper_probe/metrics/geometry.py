@@ -196,6 +196,10 @@ def change_vectors(table: RepresentationTable, rep: str, cfg: GeometryConfig) ->
     src, tokens = _token_rows(rep, clean, cfg)
     dst, _ = _token_rows(rep, pert.reps[rep], cfg)
     from_t, to_t, from_n = base, to_rows, pert.row
+
+    def token_index(rows: torch.Tensor) -> torch.Tensor:  # row r -> its tokens' rows r·T .. r·T + T - 1
+        return (rows[:, None] * tokens + torch.arange(tokens)).reshape(-1)
+
     if cfg.unit:
         # Only the rows that the changes use are normalised (and checked, in the order the changes meet them).
         used = torch.unique(torch.cat([base, to_rows, pert.row]))
@@ -204,14 +208,9 @@ def change_vectors(table: RepresentationTable, rep: str, cfg: GeometryConfig) ->
             _check_unit(table, rep, norms[rows], rows)
         p_norms = dst.norm(dim=-1, keepdim=True)
         _check_unit(table, rep, p_norms.reshape(-1, tokens), pert.row)
-        used_tokens = (used[:, None] * tokens + torch.arange(tokens)).reshape(-1)
-        src = src[used_tokens] / norms[used].reshape(-1, 1)
+        src = src[token_index(used)] / norms[used].reshape(-1, 1)
         dst = dst / p_norms
         from_t, to_t, from_n = (torch.searchsorted(used, r) for r in (base, to_rows, pert.row))
-
-    def token_index(rows: torch.Tensor) -> torch.Tensor:  # row r -> its tokens' rows r·T .. r·T + T - 1
-        return (rows[:, None] * tokens + torch.arange(tokens)).reshape(-1)
-
     spacing = table.frame[to_rows] - table.frame[base]
     return ChangeVectors(
         clean=src,

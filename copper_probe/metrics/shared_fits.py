@@ -41,6 +41,7 @@ from copper_probe.metrics.subspace import (
     KRYLOV_TOLERANCE,
     EigenFit,
     dense_eigenpairs,
+    krylov_block,
     mixed_top_eigenpairs,
     top_eigenpairs,
     top_singular_subspace,
@@ -113,7 +114,7 @@ def _float64_fit(sub: torch.Tensor, k: int, seed: int, tol: float, start: torch.
 
 def fit_cost(m: int, k: int) -> float:
     """Rough float operations of the top-k eigenpairs of an m × m matrix, as a float64 block Krylov takes them."""
-    b = min(m, k + max(8, k // 2) + 1)
+    b = krylov_block(m, k)
     return 11.0 * m**3 if m <= 16 * b else 30.0 * m * m * b  # a full eigh, or ~15 products of A with b columns
 
 

@@ -180,11 +180,16 @@ KRYLOV_BLOCKS = 12
 KRYLOV_CHECK_EVERY = 2
 KRYLOV_MAX_BYTES = 1 << 30
 # ``mixed_top_eigenpairs``: the float32 phase's target (its rounding floor lies near 5e-7 on the paper-scale
-# benchmark's 6,400-row flat-space fits; at 3e-7 it ran to its budget), and the float64 refinement's rounds. From
-# 1e-6, 8 rounds without conjugate directions certified none of those fits; 40 with them certified each in 350–380
-# products against 2,393–2,587 of the float64 iteration alone.
+# benchmark's 6,400-row flat-space fits; at 3e-7 it ran to its budget). ``_refine``: the float64 refinement's rounds.
+# From 1e-6, 8 rounds without conjugate directions certified none of those fits; 40 with them certified each in
+# 350–380 products against 2,393–2,587 of the float64 iteration alone.
 MIXED_ROUGH_TOLERANCE = 1e-6
-MIXED_REFINE_ROUNDS = 40
+REFINE_ROUNDS = 40
+
+
+def krylov_block(n: int, k: int) -> int:
+    """Columns per block of the block Krylov fits of k pairs on R^n: k + max(8, k/2) + 1 (at most n)."""
+    return min(n, k + max(8, k // 2) + 1)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -292,13 +297,13 @@ def top_eigenpairs(
         slow: the larger Krylov space, kept at restarts and checked less often, for a flat spectrum.
         dtype: the precision of the Krylov basis, its image and ``apply`` (which then takes and returns it); the
             projected matrix and its eigendecomposition stay float64. float32 is for a rough start only (its
-            residuals stop near 1e-7 θ_1): it requires ``ritz_block``, whose vectors it returns in float64.
+            residuals stop near 5e-7 θ_1): it requires ``ritz_block``, whose vectors it returns in float64.
     """
     if not 1 <= k <= n:
         raise UserInputError(f"rank {k} is not feasible for an operator of size {n}")
     if dtype != torch.float64 and not ritz_block:
         raise ValueError("a Krylov basis below float64 is a rough start only: pass ritz_block=True")
-    b = min(n, k + max(8, k // 2) + 1)
+    b = krylov_block(n, k)
     m = min(n, k + 1)
 
     def _eigh() -> EigenFit:
@@ -451,7 +456,7 @@ def fast_singular_subspace(x: torch.Tensor, k: int, seed: int = 0,
     n, d = x.shape
     if not 1 <= k <= min(n, d):
         raise UserInputError(f"rank {k} is not feasible for {n} change vectors of dimension {d} (max {min(n, d)})")
-    b = min(n, d, k + max(8, k // 2) + 1)
+    b = krylov_block(min(n, d), k)
     if 2 * min(n, d) <= 60 * b:
         # Forming XᵀX or X Xᵀ once (2 m·n·D operations, m = min(n, D)) costs less than ~15 implicit products
         # (4 n·D·b each): the exact route's matrix, its top eigenpairs taken as top_eigenpairs takes them.
@@ -558,14 +563,13 @@ def mixed_top_eigenpairs(a: torch.Tensor, k: int, seed: int, tol: float = KRYLOV
     n = a.shape[0]
     if not 1 <= k <= n:
         raise UserInputError(f"rank {k} is not feasible for an operator of size {n}")
-    b = min(n, k + max(8, k // 2) + 1)
-    if n <= 16 * b:
+    if n <= 16 * krylov_block(n, k):  # as top_eigenpairs decides, before a float32 basis is made
         return dense_eigenpairs(a, k)
     a32 = a.to(torch.float32)
     rough = top_eigenpairs(lambda q: a32 @ q, n, k, seed, MIXED_ROUGH_TOLERANCE, budget=3 * n, start=start,
                            ritz_block=True, slow=True, dtype=torch.float32)  # fmt: skip
     fine = _refine(lambda q: a @ q, lambda q: (a32 @ q.to(torch.float32)).to(torch.float64),
-                   rough.vectors[:, : min(n, k + 1)], k, tol, rounds=MIXED_REFINE_ROUNDS, conjugate=True)  # fmt: skip
+                   rough.vectors[:, : min(n, k + 1)], k, tol)  # fmt: skip
     if fine is None:
         fine = top_eigenpairs(lambda q: a @ q, n, k, seed, tol, dense=lambda: a, budget=3 * n, start=rough.vectors,
                               slow=True)  # fmt: skip
@@ -584,15 +588,16 @@ def _two_precisions(apply: Callable[[torch.Tensor], torch.Tensor], apply32: Call
     # k pairs only: the (k+1)-th sits at the top of the bulk below the gap and converges slowly; the float64 phase
     # needs it only to bound the gap (to a tenth of it), and asking it of the float32 phase doubled that phase
     # (948 products against 453 at D = 10^5, bench/bench_geometry.py --only wide).
-    rough = top_eigenpairs(apply32, n, k, seed, 1e-5, budget=40 * (k + max(8, k // 2) + 1), ritz_block=True)
-    fine = _refine(apply, apply32, rough.vectors[:, : min(n, k + 1)], k, tol, rounds=MIXED_REFINE_ROUNDS, conjugate=True)
+    rough = top_eigenpairs(apply32, n, k, seed, 1e-5, budget=40 * krylov_block(n, k), ritz_block=True)
+    fine = _refine(apply, apply32, rough.vectors[:, : min(n, k + 1)], k, tol)
     if fine is None:  # not certified within its iterations: the float64 block Krylov from the same start
         fine = top_eigenpairs(apply, n, k, seed, tol, start=rough.vectors)
     return dataclasses.replace(fine, products=fine.products + rough.products)
 
 
 def _refine(apply: Callable[[torch.Tensor], torch.Tensor], apply32: Callable[[torch.Tensor], torch.Tensor],
-            start: torch.Tensor, k: int, tol: float, rounds: int = 8, conjugate: bool = False) -> EigenFit | None:  # fmt: skip
+            start: torch.Tensor, k: int, tol: float, rounds: int = REFINE_ROUNDS,
+            conjugate: bool = True) -> EigenFit | None:  # fmt: skip
     """Refine the m = k + 1 Ritz pairs of a float32 iteration to ``tol`` with two float64 products in all.
 
     Rayleigh–Ritz on [Y, W], W the residuals' directions orthogonal to Y. A Y is taken once in float64; A W in
@@ -601,7 +606,7 @@ def _refine(apply: Callable[[torch.Tensor], torch.Tensor], apply32: Callable[[to
     the images of Y's part stay the float64 products' combinations. Once the residuals so computed meet ``tol``,
     A is applied in float64 to the Ritz vectors themselves: the certificate is that product's, and a refinement it
     does not certify goes on from it. Returns None where ``rounds`` do not certify it (the caller then iterates
-    in float64 alone). With ``conjugate`` each round's basis also holds the previous round's step outside the Ritz
+    in float64 alone). With ``conjugate`` (the default) each round's basis also holds the previous round's step outside the Ritz
     vectors (its image a combination of known ones, no product), as in LOBPCG: on a flat spectrum this converges in
     a few rounds where the residuals alone take dozens.
     """
@@ -645,6 +650,7 @@ def _refine(apply: Callable[[torch.Tensor], torch.Tensor], apply32: Callable[[to
             for _ in range(2):
                 cy, cw = y.T @ p, w.T @ p
                 p, ap = p - y @ cy - w @ cw, ap - ay @ cy - aw @ cw
+            # Not _orthonormalizer: a step nearly in span [Y, W] adds nothing, and is dropped rather than rebuilt by QR.
             chol, info = torch.linalg.cholesky_ex(p.T @ p)
             if int(info) == 0 and float(chol.diagonal().min()) > 1e-6 * float(chol.diagonal().max()):
                 r_inv = torch.linalg.solve_triangular(chol.T, torch.eye(chol.shape[0], dtype=p.dtype), upper=True)

@@ -444,7 +444,7 @@ def test_conjugate_directions_certify_a_flat_spectrum_where_the_residuals_alone_
     start = rough.vectors[:, : k + 1]
     apply, apply32 = (lambda q: a @ q), (lambda q: (a32 @ q.float()).double())
     conj = _refine(apply, apply32, start, k, KRYLOV_TOLERANCE, rounds=40, conjugate=True)
-    plain = _refine(apply, apply32, start, k, KRYLOV_TOLERANCE, rounds=40)
+    plain = _refine(apply, apply32, start, k, KRYLOV_TOLERANCE, rounds=40, conjugate=False)
     assert conj is not None and plain is None
     torch.testing.assert_close(conj.values[:k], lam[:k], rtol=0, atol=1e-9)
 
