@@ -16,11 +16,13 @@ kept in float64:
   is the total less the held-out one, and the unit sums Σ δδᵀ/||δ||² that energies
   read are formed for held-out groups only; a fit is the eigendecomposition of its
   group's sum (exact, D × D);
-* **Gram** (D large, the flat space): the inner products of every pair of change
-  vectors (δ_N and δ_T); a fit is the top of its rows' sub-block, found by block
-  Krylov, mostly in float32 (:func:`~copper_probe.metrics.subspace.mixed_top_eigenpairs`), and its basis
-  is never formed: U = Xᵀ V Σ⁻¹, so projections, overlaps and energies are products
-  of Gram blocks with V Σ⁻¹.
+* **Gram** (D large, the flat space): the inner products of every pair of δ_T and of
+  every pair of δ_N; a fit is the top of its rows' sub-block (fully eigendecomposed,
+  or by block Krylov, mostly in float32: :func:`~copper_probe.metrics.subspace.mixed_top_eigenpairs`),
+  and a δ_N basis is never formed: U = Xᵀ V Σ⁻¹, so projections, overlaps and energies
+  are products of Gram blocks with V Σ⁻¹. The U_T are fitted first and made explicit,
+  and every δ_N's coordinates on them taken in the δ_N pass, so no δ_N–δ_T inner
+  product is needed.
 
 The Haar-random baseline's projections of every δ_N are taken in the same pass,
 so each split's random energies are a mean over its held-out rows. Each fit keeps
@@ -42,6 +44,7 @@ from copper_probe.metrics.subspace import (
     EigenFit,
     dense_eigenpairs,
     krylov_block,
+    mixed_dense_eigenpairs,
     mixed_top_eigenpairs,
     top_eigenpairs,
     top_singular_subspace,
@@ -61,8 +64,11 @@ GRAM_MAX_BYTES = 3 << 30
 # too small for it, the certificate names the rank ill-determined.
 GRAM_TOLERANCE = KRYLOV_TOLERANCE
 # Sub-blocks up to this size are fully eigendecomposed (at 1,600 rows, ~1 s against ~3 s of block Krylov on a flat
-# spectrum, measured on the paper-scale benchmark).
+# spectrum, measured on the paper-scale benchmark); from GRAM_DENSE32_MIN rows in float32, refined in float64
+# (``mixed_dense_eigenpairs``: at 1,280 and 1,600 rows ~0.6× the float64 eigendecomposition's time; at 512–768
+# rows the refinement costs more than float32 saves).
 GRAM_DENSE_MAX = 2048
+GRAM_DENSE32_MIN = 1024
 # Sub-blocks from this size are fitted mostly in float32 (``mixed_top_eigenpairs``): on the paper-scale benchmark's
 # 6,400-row fits ~3 s each against ~6.4 s in float64 alone. Below it the products are a small part of the work, and
 # the float64 iteration, which checks after whole blocks, usually overshoots the tolerance (small eigenvalues, whose
@@ -103,6 +109,8 @@ class Fit:
     u: torch.Tensor | None = None  # explicit: float64 [D, r]
     rows: torch.Tensor | None = None  # implicit: the group's row indices in its space
     coef: torch.Tensor | None = None  # implicit: V Σ⁻¹, float64 [len(rows), r]
+    # A U_T of the Gram route: its first column in the δ_N's coordinates on every U_T (``SharedStatistics._p_t``).
+    p_col: int | None = None
 
 
 def _float64_fit(sub: torch.Tensor, k: int, seed: int, tol: float, start: torch.Tensor | None) -> EigenFit:
@@ -130,20 +138,21 @@ def route_for(dim: int, n_nuisance: int, n_temporal: int, splits: int, kinds: in
               test_fraction: float = 0.2) -> str:  # fmt: skip
     """"moments", "gram" or "per fit": the cheaper of the shared sums that fits in memory (else each subset alone).
 
-    Costs are float operations: forming the sums (D² or (nN + nT)² inner products of
-    every vector) plus the fits (13 per split: D × D for moments, each group's
-    Gram sub-block for the Gram).
+    Costs are float operations: forming the sums (D² per vector, or the nN² + nT²
+    inner products of the δ_N and of the δ_T pairs) plus the fits (13 per split: D × D
+    for moments, each group's Gram sub-block for the Gram).
     """
     fits = splits * (3 + 2 * kinds)
     n_all = n_nuisance + n_temporal
     costs: dict[str, float] = {}
     if moments_bytes(dim, splits, kinds) <= MOMENTS_MAX_BYTES:
         costs["moments"] = 2.0 * n_all * dim * dim + fits * fit_cost(dim, rank)
-    if n_all**2 * 8 <= GRAM_MAX_BYTES:
+    if (n_nuisance**2 + n_temporal**2) * 8 <= GRAM_MAX_BYTES:
         train, test = 1 - test_fraction, test_fraction
         sizes = [train * n_temporal, train * n_nuisance, test * n_nuisance]
         sizes += [train * n_nuisance / max(kinds, 1), test * n_nuisance / max(kinds, 1)] * kinds
-        costs["gram"] = 2.0 * n_all * n_all * dim + splits * sum(fit_cost(max(1, int(m)), rank) for m in sizes)
+        costs["gram"] = (2.0 * (n_nuisance**2 + n_temporal**2) * dim
+                         + splits * sum(fit_cost(max(1, int(m)), rank) for m in sizes))  # fmt: skip
     return min(costs, key=lambda r: costs[r]) if costs else "per fit"
 
 
@@ -162,7 +171,7 @@ class SharedStatistics:
         if route == "moments":
             self._moments(splits)
         else:
-            self._gram()
+            self._gram(splits)
 
     # ------------------------------------------------------------------ the one pass
     def _parts(self, splits: Sequence[Any]) -> dict[int, dict[int, str]]:
@@ -279,37 +288,71 @@ class SharedStatistics:
         else:
             acc += m
 
-    def _gram(self) -> None:
-        """Inner products of every pair of change vectors (δ_N first, then δ_T), symmetric: blocks I <= J only."""
+    def _gram(self, splits: Sequence[Any]) -> None:
+        """The inner products of every pair of δ_T; from them each split's U_T, made explicit (U = Xᵀ V Σ⁻¹, one
+        pass over the δ_T); then the inner products of every pair of δ_N, and each δ_N's coordinates on the random
+        bases and on every U_T. Symmetric: row blocks I <= J only. The δ_N–δ_T inner products are not formed: the
+        overlaps and energies against U_T read those coordinates (at the paper's scale 8,000 × 320 products in
+        place of 8,000 × 1,600)."""
         cv = self.cv
         n_n, n_t, d = cv.n_nuisance, cv.n_temporal, cv.dim
-        n_all = n_n + n_t
-        flat_r = self.randoms.permute(1, 0, 2).reshape(d, -1)  # (D, draws·r_max)
-        self._p_n = torch.empty(n_n, flat_r.shape[1], dtype=torch.float64)
-        gram = torch.empty(n_all, n_all, dtype=torch.float64)
         rows = max(1, min(_BLOCK_ELEMENTS // d, _GRAM_ROWS))
-        # Row blocks of δ_N, then of δ_T (none spans both, so none is a copy): (start in [δ_N; δ_T], its rows).
-        spans = [(i, min(i + rows, n_n)) for i in range(0, n_n, rows)]
-        spans += [(n_n + i, n_n + min(i + rows, n_t)) for i in range(0, n_t, rows)]
+        # Two workspaces, for the row block and the column block: forming a block allocates nothing (fresh 57 MB
+        # tensors for each of the 55 blocks of the paper-scale benchmark cost a page fault per 4 KiB).
+        work_i, work_j = Workspace(rows, d, cv.clean.dtype), Workspace(rows, d, cv.clean.dtype)
+        precision = _product_precision(cv.clean[:1]).dtype
 
-        def block(lo: int, hi: int) -> torch.Tensor:  # rows lo .. hi of [δ_N; δ_T], in the products' precision
-            rows = cv.nuisance_rows(slice(lo, hi)) if lo < n_n else cv.temporal_rows(slice(lo - n_n, hi - n_n))
-            return _product_precision(rows)
+        def temporal(lo: int, hi: int, work: Workspace) -> torch.Tensor:
+            return _product_precision(cv.temporal_rows(slice(lo, hi), out=work))
 
-        flat_r = flat_r.to(block(*spans[0]).dtype)  # the random bases in the products' precision, converted once
-        for a, (i, i_hi) in enumerate(spans):
-            bi = block(i, i_hi)
-            if i < n_n:
-                self._p_n[i:i_hi] = bi @ flat_r
-            for j, j_hi in spans[a:]:
-                bj = bi if j == i else block(j, j_hi)
-                g = bi @ bj.T
-                gram[i:i_hi, j:j_hi] = g
-                if j != i:
-                    gram[j:j_hi, i:i_hi] = g.T
-        self.g_nn = gram[:n_n, :n_n]
-        self.g_nt = gram[:n_n, n_n:]
-        self.g_tt = gram[n_n:, n_n:]
+        def nuisance(lo: int, hi: int, work: Workspace) -> torch.Tensor:
+            return _product_precision(cv.nuisance_rows(slice(lo, hi), out=work))
+
+        def gram_of(n: int, form: Any, each: Any = None) -> torch.Tensor:
+            """The [n, n] inner products of the rows ``form`` makes; ``each(lo, hi, block)`` sees every row block."""
+            out = torch.empty(n, n, dtype=torch.float64)
+            spans = [(i, min(i + rows, n)) for i in range(0, n, rows)]
+            for a, (i, i_hi) in enumerate(spans):
+                bi = form(i, i_hi, work_i)
+                if each is not None:
+                    each(i, i_hi, bi)
+                for j, j_hi in spans[a:]:
+                    bj = bi if j == i else form(j, j_hi, work_j)
+                    g = bi @ bj.T
+                    out[i:i_hi, j:j_hi] = g
+                    if j != i:
+                        out[j:j_hi, i:i_hi] = g.T
+            return out
+
+        self.g_tt = gram_of(n_t, temporal)
+        t_fits = [self.fit(Group("T", s.index, "train"), required=True) for s in splits]
+        r = self.r_max
+        u_t = torch.zeros(d, r * len(t_fits), dtype=torch.float64)
+        coef = torch.zeros(n_t, r * len(t_fits), dtype=torch.float64)
+        for c, f in enumerate(t_fits):
+            f.p_col = c * r
+            if f.u is not None:
+                u_t[:, c * r : (c + 1) * r] = f.u
+            else:
+                coef[f.rows, c * r : (c + 1) * r] = f.coef
+        if any(f.u is None for f in t_fits):
+            for i in range(0, n_t, rows):
+                blk = temporal(i, min(i + rows, n_t), work_i).to(torch.float64)
+                u_t.addmm_(blk.T, coef[i : i + blk.shape[0]])
+        self._t_fits = {f.group: f for f in t_fits}
+        # The random bases and every U_T side by side, in the products' precision: one product per δ_N block.
+        flat_r = self.randoms.permute(1, 0, 2).reshape(d, -1)  # (D, draws·r_max)
+        bases = torch.cat([flat_r, u_t], dim=1).to(precision)
+        n_r = flat_r.shape[1]
+        self._p_n = torch.empty(n_n, n_r, dtype=torch.float64)
+        self._p_t = torch.empty(n_n, u_t.shape[1], dtype=torch.float64)
+
+        def coordinates(lo: int, hi: int, block: torch.Tensor) -> None:
+            p = block @ bases
+            self._p_n[lo:hi] = p[:, :n_r]
+            self._p_t[lo:hi] = p[:, n_r:]
+
+        self.g_nn = gram_of(n_n, nuisance, coordinates)
         self.random_cum = torch.empty(n_n, self.randoms.shape[0], len(self.ranks), dtype=torch.float64)
         for i in range(0, n_n, _ROW_BLOCK):
             self.random_cum[i : i + _ROW_BLOCK] = self._cumulative(self._p_n[i : i + _ROW_BLOCK].clone())
@@ -330,6 +373,9 @@ class SharedStatistics:
     def fit(self, g: Group, required: bool = False) -> Fit | None:
         """The rank-r_max fit of ``g``; None when all its vectors are zero (no leading directions), unless
         ``required``: then the exact route's basis of those vectors (U_T always exists)."""
+        done = getattr(self, "_t_fits", {}).get(g)  # the Gram route's U_T, fitted in its pass
+        if done is not None:
+            return done
         seed = self.seed + len(self.fits)
         if self.route == "moments":
             m = self.sums.get(g)
@@ -345,7 +391,10 @@ class SharedStatistics:
                 return self._explicit(g) if required else None
             n = rows.numel()
             if n <= GRAM_DENSE_MAX:
-                eig = dense_eigenpairs(sub, self.r_max)
+                if n < GRAM_DENSE32_MIN:
+                    eig = dense_eigenpairs(sub, self.r_max)
+                else:
+                    eig = mixed_dense_eigenpairs(sub, self.r_max, GRAM_TOLERANCE)
             else:
                 solve = mixed_top_eigenpairs if n >= GRAM_MIXED_MIN else _float64_fit
                 eig = solve(sub, self.r_max, seed, GRAM_TOLERANCE, start=self._warm_start(g, rows))
@@ -375,19 +424,18 @@ class SharedStatistics:
         self.fits.append(out)
         return out
 
-    def _gram_block(self, a: str, b: str) -> torch.Tensor:
-        if a == "N":
-            return self.g_nn if b == "N" else self.g_nt
-        return self.g_nt.T if b == "N" else self.g_tt
-
     def _vectors(self, space: str, rows: torch.Tensor) -> torch.Tensor:
         return (self.cv.temporal_rows if space == "T" else self.cv.nuisance_rows)(rows).to(torch.float64)
 
     def project(self, space: str, rows: torch.Tensor, f: Fit) -> torch.Tensor:
         """The coordinates of change vectors ``rows`` of ``space`` on U of ``f``: float64 [len(rows), r]."""
+        if space == "N" and f.p_col is not None:  # a U_T: the δ_N's coordinates on it were taken in the pass
+            return self._p_t[rows, f.p_col : f.p_col + self.r_max]
         if f.u is not None:
             return self._vectors(space, rows) @ f.u
-        gram = self._gram_block(space, f.group.space)
+        if space != f.group.space:  # the Gram route holds no δ_N–δ_T inner products
+            raise ValueError(f"δ_{space} rows cannot be projected through the Gram onto a δ_{f.group.space} fit")
+        gram = self.g_tt if space == "T" else self.g_nn
         # G[rows, f.rows] V Σ⁻¹ as G [rows, :] C, C the coefficients scattered to f's rows (zeros elsewhere): no
         # copy of the [rows, f.rows] block; where ``rows`` are most of G's rows, all of G C and then its rows.
         coef = torch.zeros(gram.shape[1], f.coef.shape[1], dtype=f.coef.dtype)
@@ -474,6 +522,7 @@ class SharedStatistics:
         if self.route == "gram":
             out["tolerance"] = GRAM_TOLERANCE
             out["dense_up_to"] = GRAM_DENSE_MAX
+            out["dense_float32_from"] = GRAM_DENSE32_MIN
         return out
 
 

@@ -185,6 +185,16 @@ KRYLOV_MAX_BYTES = 1 << 30
 # 350–380 products against 2,393–2,587 of the float64 iteration alone.
 MIXED_ROUGH_TOLERANCE = 1e-6
 REFINE_ROUNDS = 40
+# ``mixed_dense_eigenpairs``: float32 eigenvectors refined beside the k + 1 wanted. On 1,280- and 1,600-row Gram
+# sub-blocks of the paper-scale benchmark (a flat spectrum, one thread) 16 took the refinement from 0.29 s and 0.26 s
+# to 0.18 s and 0.23 s, and the leading subspaces from within 4e-7 of float64's (Σ of the squared cosines at ranks
+# 1–64) to within 2.4e-8; the whole fit took 0.37 s and 0.57 s against 0.51 s and 1.33 s for dense_eigenpairs.
+DENSE_GUARD = 16
+# ``fast_singular_subspace``: products (per row of the operator) of the float32 iteration on the vectors before the
+# operator is formed instead (``_two_precisions``). Forming the min(n, D)² matrix costs about min(n, D) / 4 products
+# with the vectors, so a fit goes on past it only where it would have been formed cheaper; at 1/8 a gapped
+# spectrum's fit (582 products at 8,000 × 10^5) never forms it, and a flat one pays at most 1.5× the cheaper way.
+FORM_AFTER = 1 / 8
 
 
 def krylov_block(n: int, k: int) -> int:
@@ -199,8 +209,8 @@ class EigenFit:
     values: torch.Tensor  # float64 [m]: θ_1 >= ... >= θ_m, m = k + 1 where the matrix allows, else k
     vectors: torch.Tensor  # float64 [n, k], orthonormal columns
     residuals: torch.Tensor  # float64 [k]: ||A y_i − θ_i y_i||
-    route: str  # "eigh" (a full eigendecomposition) or "krylov"
-    products: int  # columns multiplied by A (0 for eigh)
+    route: str  # "eigh" (a full eigendecomposition), "eigh32" (one in float32, refined in float64) or "krylov"
+    products: int  # columns multiplied by A (0 for eigh; eigh32: the refinement's)
     # ||A y_{k+1} − θ_{k+1} y_{k+1}|| of the (k+1)-th Ritz pair: λ_{k+1} lies below θ_{k+1} + this, so the gap
     # at the fitted rank is stated with it (conservatively); 0 for a full eigendecomposition.
     next_residual: float = 0.0
@@ -252,6 +262,26 @@ def dense_eigenpairs(a: torch.Tensor, k: int) -> EigenFit:
     y = vecs[:, :k].contiguous()
     res = (sym @ y - y * vals[:k]).norm(dim=0)
     return EigenFit(vals[: min(n, k + 1)].clone(), y, res, "eigh", 0)
+
+
+def mixed_dense_eigenpairs(a: torch.Tensor, k: int, tol: float = KRYLOV_TOLERANCE) -> EigenFit:
+    """:func:`dense_eigenpairs`' leading pairs at about float32's cost: the full eigendecomposition of the exactly
+    symmetric float64 matrix ``a`` taken in float32 (its residuals near 1e-6 θ_1), its leading k + 1 vectors
+    refined in float64 to ``tol`` (:func:`_refine`); the float64 eigendecomposition where the refinement does not
+    certify them. Route "eigh32". The next ``DENSE_GUARD`` float32 vectors are refined with them (they come with
+    the eigendecomposition), so that the pairs at k and k + 1 are not at the edge of the refined block."""
+    n = a.shape[0]
+    if not 1 <= k <= n:
+        raise UserInputError(f"rank {k} is not feasible for a {n} × {n} matrix")
+    m = min(n, k + 1 + DENSE_GUARD)
+    if 2 * m > n:  # the refinement's basis would span most of R^n
+        return dense_eigenpairs(a, k)
+    a32 = a.to(torch.float32)
+    start = torch.linalg.eigh(a32)[1][:, n - m :].flip(1).to(torch.float64)
+    fine = _refine(lambda q: a @ q, lambda q: (a32 @ q.to(torch.float32)).to(torch.float64), start, k, tol)
+    if fine is None:
+        return dense_eigenpairs(a, k)
+    return dataclasses.replace(fine, values=fine.values[: k + 1].clone(), route="eigh32")
 
 
 def top_eigenpairs(
@@ -449,9 +479,12 @@ def fast_singular_subspace(x: torch.Tensor, k: int, seed: int = 0,
     The operator is the smaller of XᵀX (D <= n) and X Xᵀ (D > n), applied in row blocks
     of ``x`` without forming it (where forming it costs less, it is formed); a float32
     ``x`` is iterated first with float32 products (no conversion of the data) to 1e-5,
-    then in float64 from those Ritz vectors to ``tol``; for D > n the basis is mapped
-    back, U = Xᵀ V Σ⁻¹, in one more pass. Memory beyond ``x``: one float64 block and
-    the Krylov space (k + max(8, k/2) + 1 columns per block, at most 8 blocks).
+    then in float64 from those Ritz vectors to ``tol``; where the float32 iteration is
+    slow (a flat spectrum: ``FORM_AFTER``), the operator is formed in float32 and the
+    iteration goes on with it; for D > n the basis is mapped back, U = Xᵀ V Σ⁻¹, in one
+    more pass. Memory beyond ``x``: one float64 block, the Krylov space (k + max(8, k/2)
+    + 1 columns per block, at most 12 blocks) and, where formed, the float32 operator
+    (min(n, D)², at most the size of ``x``).
     """
     n, d = x.shape
     if not 1 <= k <= min(n, d):
@@ -473,7 +506,8 @@ def fast_singular_subspace(x: torch.Tensor, k: int, seed: int = 0,
         def apply32_t(q: torch.Tensor) -> torch.Tensor:  # the same in float32 products: no conversion of x
             return (x.T @ (x @ q.to(torch.float32))).to(torch.float64)
 
-        fit = _two_precisions(apply, apply32_t if x.dtype == torch.float32 else None, d, k, seed, tol)
+        fit = _two_precisions(apply, apply32_t if x.dtype == torch.float32 else None, d, k, seed, tol,
+                              form=lambda: _formed32(x, gram=False))  # fmt: skip
         u = fit.vectors
     else:
         rows = max(1, _BLOCK_ELEMENTS // d)
@@ -493,7 +527,8 @@ def fast_singular_subspace(x: torch.Tensor, k: int, seed: int = 0,
         def apply32(q: torch.Tensor) -> torch.Tensor:  # the same in float32 products: no conversion of x
             return (x @ (x.T @ q.to(torch.float32))).to(torch.float64)
 
-        fit = _two_precisions(apply, apply32 if x.dtype == torch.float32 else None, n, k, seed, tol)
+        fit = _two_precisions(apply, apply32 if x.dtype == torch.float32 else None, n, k, seed, tol,
+                              form=lambda: _formed32(x, gram=True))  # fmt: skip
         theta = fit.values[:k].clamp_min(0)
         if bool((theta <= theta[0] * 1e-20).any()):
             u, s = top_singular_subspace(x, k)  # rank-deficient: complete the basis as the exact route does
@@ -577,22 +612,59 @@ def mixed_top_eigenpairs(a: torch.Tensor, k: int, seed: int, tol: float = KRYLOV
 
 
 def _two_precisions(apply: Callable[[torch.Tensor], torch.Tensor], apply32: Callable[[torch.Tensor], torch.Tensor] | None,
-                    n: int, k: int, seed: int, tol: float) -> EigenFit:  # fmt: skip
+                    n: int, k: int, seed: int, tol: float,
+                    form: Callable[[], torch.Tensor] | None = None) -> EigenFit:  # fmt: skip
     """Block Krylov first with float32 products (to 1e-5, about where their rounding stops it), then in float64 from
     those Ritz vectors to ``tol`` (:func:`_refine` with conjugate directions; on a 6,400 × 13,824 flat-space fit of
     the paper-scale benchmark 2,479 products and 26.6 s against 3,460 and 48.1 s without them, where the refinement
     gave up after 8 rounds and a float64 block Krylov took over): most products avoid converting the data, and the
-    certificate is float64's."""
+    certificate is float64's.
+
+    ``form`` returns the operator as a float32 [n, n] matrix. Where the float32 iteration on the vectors has not
+    converged after ``FORM_AFTER`` · n products (about what forming the matrix costs: a spectrum without a gap near
+    k, which needs thousands), the matrix is formed and the iteration goes on with it from the Ritz vectors reached,
+    as :func:`mixed_top_eigenpairs` does, and the refinement's float32 products are the matrix's too: on a flat
+    spectrum a product with the formed matrix costs min(n, D) / (2 max(n, D)) of one with the vectors.
+    """
     if apply32 is None:
         return top_eigenpairs(apply, n, k, seed, tol)
+    b = krylov_block(n, k)
     # k pairs only: the (k+1)-th sits at the top of the bulk below the gap and converges slowly; the float64 phase
     # needs it only to bound the gap (to a tenth of it), and asking it of the float32 phase doubled that phase
     # (948 products against 453 at D = 10^5, bench/bench_geometry.py --only wide).
-    rough = top_eigenpairs(apply32, n, k, seed, 1e-5, budget=40 * krylov_block(n, k), ritz_block=True)
+    budget = 40 * b if form is None else min(40 * b, max(4 * b, int(FORM_AFTER * n)))
+    rough = top_eigenpairs(apply32, n, k, seed, 1e-5, budget=budget, ritz_block=True)
+    products = rough.products
+    top = float(rough.values[0].clamp_min(0))
+    if form is not None and float(rough.residuals[:k].max()) > 1e-5 * top:
+        a32 = form()
+        rough = top_eigenpairs(lambda q: a32 @ q, n, k, seed, MIXED_ROUGH_TOLERANCE, budget=3 * n, start=rough.vectors,
+                               ritz_block=True, slow=True, dtype=torch.float32)  # fmt: skip
+        products += rough.products
+
+        def apply32(q: torch.Tensor) -> torch.Tensor:
+            return (a32 @ q.to(torch.float32)).to(torch.float64)
+
     fine = _refine(apply, apply32, rough.vectors[:, : min(n, k + 1)], k, tol)
     if fine is None:  # not certified within its iterations: the float64 block Krylov from the same start
         fine = top_eigenpairs(apply, n, k, seed, tol, start=rough.vectors)
-    return dataclasses.replace(fine, products=fine.products + rough.products)
+    return dataclasses.replace(fine, products=fine.products + products)
+
+
+def _formed32(x: torch.Tensor, gram: bool, block: int = 1024) -> torch.Tensor:
+    """x xᵀ (``gram``) or xᵀ x of a float32 ``x`` as an exactly symmetric float32 matrix: the row blocks on and above
+    the diagonal are multiplied (each entry one float32 product over all of x's other axis), the rest is their
+    transpose. It is at most the size of ``x`` (min(n, D)² <= n · D)."""
+    y = x if gram else x.T  # the inner products of y's rows (a view: no copy of x)
+    m = y.shape[0]
+    out = torch.empty(m, m, dtype=x.dtype)
+    for i in range(0, m, block):
+        r = y[i : i + block] @ y[i:].T
+        j = min(block, m - i)
+        out[i : i + j, i:] = r
+        out[i:, i : i + j] = r.T
+        out[i : i + j, i : i + j] = (r[:, :j] + r[:, :j].T) / 2
+    return out
 
 
 def _refine(apply: Callable[[torch.Tensor], torch.Tensor], apply32: Callable[[torch.Tensor], torch.Tensor],

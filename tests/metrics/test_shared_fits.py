@@ -1,5 +1,6 @@
 """The geometry's fast route: shared statistics and block Krylov fits against the exact route, and their certificate."""
 
+import dataclasses
 import json
 import math
 
@@ -365,6 +366,44 @@ def test_a_refinement_that_is_not_certified_falls_back_to_the_float64_iteration(
     assert abs(1 - float(((u_f.T @ u_e) ** 2).sum()) / 8) < 1e-10
 
 
+@pytest.mark.parametrize("shape", [(700, 1500), (1500, 700)], ids=["gram", "moment"])
+def test_a_slow_float32_fit_forms_its_operator_and_gives_the_exact_singular_pairs(shape, monkeypatch):
+    """A flat bulk below four planted directions: the float32 iteration on the vectors does not reach 1e-5 within
+    FORM_AFTER · min(n, D) products, so the operator (X Xᵀ for D > n, XᵀX otherwise) is formed in float32 and the
+    fit goes on with it; the singular values and the planted subspace are the exact route's, and the certificate
+    is float64 products' of the returned basis."""
+    n, d = shape
+    k = 8
+    g = torch.Generator().manual_seed(11)
+    planted = torch.linalg.qr(torch.randn(d, 4, generator=g))[0].T
+    x = torch.randn(n, d, generator=g) + (torch.randn(n, 4, generator=g) * 3) @ planted
+    formed = []
+    real = subspace._formed32
+    monkeypatch.setattr(subspace, "_formed32", lambda *a, **kw: formed.append(kw["gram"]) or real(*a, **kw))
+    u, sv, fit = fast_singular_subspace(x, k)
+    assert formed == [d > n]
+    u_e, s_e = top_singular_subspace(x, k)
+    torch.testing.assert_close(sv, s_e, rtol=1e-8, atol=0)
+    assert float(((u_e[:, :4].T @ u[:, :4]) ** 2).sum()) == pytest.approx(4.0, abs=1e-12)  # the planted rank
+    assert fit.route == "krylov" and float(fit.residuals.max()) <= KRYLOV_TOLERANCE * float(fit.values[0])
+    x64 = x.double()
+    op = (lambda q: x64 @ (x64.T @ q)) if d > n else (lambda q: x64.T @ (x64 @ q))
+    y = fit.vectors
+    theta = (y * op(y)).sum(dim=0)
+    torch.testing.assert_close(fit.residuals, (op(y) - y * theta).norm(dim=0), rtol=1e-5, atol=1e-9)
+    a = real(x, gram=d > n)  # the formed operator: exactly symmetric, float32 products of the vectors
+    assert a.dtype == torch.float32 and torch.equal(a, a.T)
+    torch.testing.assert_close(a.double(), x64 @ x64.T if d > n else x64.T @ x64, rtol=0, atol=1e-5 * float(a.max()))
+
+
+def test_a_gapped_float32_fit_is_not_formed(monkeypatch):
+    """Four planted directions and little noise: the float32 iteration converges on the vectors themselves."""
+    monkeypatch.setattr(subspace, "_formed32", lambda *a, **kw: pytest.fail("formed a gapped fit's operator"))
+    x = _wide_planted(seed=6)
+    u, sv, fit = fast_singular_subspace(x, 8)
+    torch.testing.assert_close(sv, top_singular_subspace(x, 8)[1], rtol=1e-10, atol=0)
+
+
 def _flat_spectrum(n: int = 2000, k: int = 6, seed: int = 5) -> tuple[torch.Tensor, torch.Tensor]:
     """A PSD matrix whose top k + 1 eigenvalues lie in 10..9 and the rest in 8.95..0 (a small gap at k)."""
     g = torch.Generator().manual_seed(seed)
@@ -411,7 +450,7 @@ def test_a_mixed_precision_fit_reaches_the_float64_pairs_through_the_refinement(
 @pytest.mark.parametrize("space", ["channel", "flat"])
 def test_mixed_precision_gram_fits_give_the_exact_numbers_at_every_rank_they_certify(planted, space, monkeypatch):
     """Every Gram sub-block through the float32 route: the ranks the certificate calls determined come out as the
-    exact route's (to 1e-12); a rank it calls ill-determined may differ, within the tolerance's reach."""
+    exact route's (to 1e-10); a rank it calls ill-determined may differ, within the tolerance's reach."""
     monkeypatch.setattr(shared_fits, "MOMENTS_MAX_BYTES", 0)
     monkeypatch.setattr(shared_fits, "GRAM_DENSE_MAX", 0)
     monkeypatch.setattr(shared_fits, "GRAM_MIXED_MIN", 0)
@@ -427,10 +466,53 @@ def test_mixed_precision_gram_fits_give_the_exact_numbers_at_every_rank_they_cer
         if a["rank"] in cert["ill_determined_ranks"]:
             assert _max_difference(a, b) < 1e-4
         else:
-            assert _max_difference(a, b) < 1e-12, a["rank"]
+            assert _max_difference(a, b) < 1e-10, a["rank"]
     assert 3 not in cert["ill_determined_ranks"]
     assert _max_difference({k: v for k, v in exact.items() if k != "sweep"},
-                           {k: v for k, v in fast.items() if k != "sweep"}) < 1e-12  # fmt: skip
+                           {k: v for k, v in fast.items() if k != "sweep"}) < 1e-10  # fmt: skip
+
+
+def test_a_float32_eigendecomposition_refined_in_float64_gives_the_float64_pairs(monkeypatch):
+    """mixed_dense_eigenpairs: the exact eigenvalues and leading subspace to the tolerance, a certificate that
+    float64 products of the returned vectors give; the float64 eigendecomposition where the refinement does not
+    certify, and where the refinement's basis would span most of the space."""
+    a, lam = _flat_spectrum(n=600)
+    k = 6
+    fit = subspace.mixed_dense_eigenpairs(a, k)
+    assert fit.route == "eigh32" and fit.products > k and fit.values.numel() == k + 1
+    torch.testing.assert_close(fit.values[:k], lam[:k], rtol=0, atol=1e-9)
+    y = fit.vectors
+    theta = (y * (a @ y)).sum(dim=0)
+    torch.testing.assert_close(fit.residuals, (a @ y - y * theta).norm(dim=0), rtol=1e-6, atol=1e-12)
+    assert float(fit.residuals.max()) <= KRYLOV_TOLERANCE * float(fit.values[0])
+    exact = dense_eigenpairs(a, k)
+    for r in range(1, k + 1):  # every leading subspace: the spectrum's gaps (>= 1/6 of θ) leave them determined
+        assert float(((exact.vectors[:, :r].T @ y[:, :r]) ** 2).sum()) == pytest.approx(r, abs=1e-12)
+    # The gap is stated conservatively, with the (k+1)-th pair's residual: at most the exact one, and close to it.
+    assert exact.gap(k) * (1 - 1e-5) < fit.gap(k) <= exact.gap(k)
+    assert subspace.mixed_dense_eigenpairs(a[:10, :10], k).route == "eigh"  # 2(k + 1) > n
+    monkeypatch.setattr(subspace, "_refine", lambda *args, **kw: None)
+    other = subspace.mixed_dense_eigenpairs(a, k)
+    assert other.route == "eigh" and other.products == 0
+    torch.testing.assert_close(other.values, exact.values, rtol=0, atol=0)
+    with pytest.raises(UserInputError, match="rank 0 is not feasible for a 600 × 600 matrix"):
+        subspace.mixed_dense_eigenpairs(a, 0)
+
+
+@pytest.mark.parametrize("space", ["channel", "flat"])
+def test_float32_dense_gram_fits_give_the_exact_numbers(planted, space, monkeypatch):
+    """Every Gram sub-block through mixed_dense_eigenpairs (GRAM_DENSE32_MIN lowered to 0): the exact route's
+    numbers at every rank the certificate calls determined, and the route counted in the certificate."""
+    monkeypatch.setattr(shared_fits, "MOMENTS_MAX_BYTES", 0)
+    monkeypatch.setattr(shared_fits, "GRAM_DENSE32_MIN", 0)
+    cfg = dict(rank=3, ranks=(1, 2, 3, 4), n_splits=3, space=space)
+    exact = geometry(planted, "z", GeometryConfig(**cfg, solver="exact"))
+    fast = geometry(planted, "z", GeometryConfig(**cfg))
+    cert = fast["certificate"]
+    assert cert["statistics"] == "gram" and cert["routes"].get("eigh32", 0) > 0 and cert["dense_float32_from"] == 0
+    for a, b in zip(exact["sweep"], fast["sweep"]):
+        assert _max_difference(a, b) < (1e-4 if a["rank"] in cert["ill_determined_ranks"] else 1e-9), a["rank"]
+    assert 3 not in cert["ill_determined_ranks"]
 
 
 def test_conjugate_directions_certify_a_flat_spectrum_where_the_residuals_alone_do_not():
@@ -530,6 +612,36 @@ def test_change_vectors_formed_on_demand_are_the_differences_of_their_ends(plant
     t_idx = idx[idx < cv.n_temporal]
     assert torch.equal(cv.temporal_rows(t_idx, out=work), cv.temporal[t_idx])
     assert torch.equal(cv.temporal_rows(slice(3, 30)), cv.temporal[3:30])
+
+
+@pytest.mark.parametrize("frozen", [False, True], ids=["planted", "no temporal change"])
+def test_the_gram_route_takes_the_nuisance_coordinates_on_every_temporal_basis_in_its_pass(planted, frozen):
+    """No δ_N–δ_T inner products: each split's U_T is fitted from the δ_T Gram before the δ_N pass and the δ_N's
+    coordinates on it are taken there; they equal the δ_N times U_T formed explicitly (U = Xᵀ V Σ⁻¹), also where
+    the δ_T are all zero and U_T is the exact route's completed basis."""
+    table = planted
+    if frozen:  # every clean state the same: all δ_T zero, the δ_N unchanged in kind
+        z = planted.reps["z"]
+        table = validate_table(dataclasses.replace(planted, reps={"z": torch.zeros_like(z) + z[0]}))
+    cv = change_vectors(table, "z", GeometryConfig(space="flat"))
+    splits = episode_splits(episode_tasks(table.episode, table.task), 2, 0.2, 0)
+    stats = shared_fits.SharedStatistics(cv, splits, len(table.perturbed.names), haar_subspaces(cv.dim, 3, 2, 0),
+                                         [1, 3], 0, "gram")  # fmt: skip
+    assert not hasattr(stats, "g_nt") and stats.g_nn.shape[0] == cv.n_nuisance
+    assert [f.group.space for f in stats.fits[:2]] == ["T", "T"]  # fitted in the pass, before any δ_N fit
+    x_n = cv.nuisance.to(torch.float64)
+    for s in splits:
+        f = stats.fit(shared_fits.Group("T", s.index, "train"), required=True)
+        assert f is stats.fits[s.index] and f.p_col == 3 * s.index  # the pass's fit, not a second one
+        u = f.u if f.u is not None else cv.temporal.to(torch.float64)[f.rows].T @ f.coef
+        assert float((u.T @ u - torch.eye(3, dtype=torch.float64)).abs().max()) < 1e-10
+        rows = stats.rows(shared_fits.Group("N", s.index, "test"))
+        torch.testing.assert_close(stats.project("N", rows, f), x_n[rows] @ u, rtol=0, atol=1e-10)
+    assert (stats.fits[0].u is not None) == frozen  # all-zero δ_T: the explicit, completed basis
+    n_fit = stats.fit(shared_fits.Group("N", 0, "train"))
+    if n_fit.u is None:
+        with pytest.raises(ValueError, match="cannot be projected through the Gram onto a δ_N fit"):
+            stats.project("T", stats.rows(shared_fits.Group("T", 0, "train")), n_fit)
 
 
 def test_the_moments_route_never_stacks_the_change_vectors(planted):
