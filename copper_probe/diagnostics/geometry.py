@@ -30,7 +30,7 @@ from copper_probe.metrics.geometry import (
     GeometryConfig,
     geometry,
 )
-from copper_probe.metrics.shared_fits import GRAM_DENSE32_MIN, GRAM_DENSE_MAX, GRAM_TOLERANCE
+from copper_probe.metrics.shared_fits import GRAM_DENSE_MAX, GRAM_TOLERANCE
 from copper_probe.parsing import int_list, str_list
 
 NAME = "geometry"
@@ -94,8 +94,7 @@ def document(table: RepresentationTable, cfg: GeometryConfig, reps: Any = None, 
         "random_baseline": f"{cfg.random_draws} Haar-random subspaces seeded with {cfg.seed}, shared by all splits",
         "solver": ("fast: second moments (or inner products) summed once over the episodes and shared by every fit; "
                    "moments fully eigendecomposed (D × D), inner-product sub-blocks up to "
-                   f"{GRAM_DENSE_MAX} rows too (from {GRAM_DENSE32_MIN} rows in float32, refined in float64), "
-                   f"larger ones by block Krylov seeded with {cfg.seed} + the fit's index, "
+                   f"{GRAM_DENSE_MAX} rows too, larger ones by block Krylov seeded with {cfg.seed} + the fit's index, "
                    f"iterated until max ||A y − θ y|| <= {GRAM_TOLERANCE:g} θ_1 (also where neither sum fits in "
                    "memory and each fit reads its vectors); products in the vectors' precision (at least float32), "
                    "sums in float64" if cfg.solver == "fast" else

@@ -44,7 +44,6 @@ from copper_probe.metrics.subspace import (
     EigenFit,
     dense_eigenpairs,
     krylov_block,
-    mixed_dense_eigenpairs,
     mixed_top_eigenpairs,
     top_eigenpairs,
     top_singular_subspace,
@@ -64,11 +63,11 @@ GRAM_MAX_BYTES = 3 << 30
 # too small for it, the certificate names the rank ill-determined.
 GRAM_TOLERANCE = KRYLOV_TOLERANCE
 # Sub-blocks up to this size are fully eigendecomposed (at 1,600 rows, ~1 s against ~3 s of block Krylov on a flat
-# spectrum, measured on the paper-scale benchmark); from GRAM_DENSE32_MIN rows in float32, refined in float64
-# (``mixed_dense_eigenpairs``: at 1,280 and 1,600 rows ~0.6× the float64 eigendecomposition's time; at 512–768
-# rows the refinement costs more than float32 saves).
+# spectrum, measured on the paper-scale benchmark), in float64: a float32 eigendecomposition refined in float64 to the
+# tolerance took 0.37 s and 0.57 s against 0.51 s and 1.33 s at 1,280 and 1,600 rows, but its residuals, 1e-8 θ_1
+# where float64's are ~1e-15, left the certificate's angle bounds at ranks 2 and 4 at 6e-3 instead of ~1e-6 on the
+# paper-scale benchmark (its θ_1 is ~40 times the bulk), for ~5% of the run's time.
 GRAM_DENSE_MAX = 2048
-GRAM_DENSE32_MIN = 1024
 # Sub-blocks from this size are fitted mostly in float32 (``mixed_top_eigenpairs``): on the paper-scale benchmark's
 # 6,400-row fits ~3 s each against ~6.4 s in float64 alone. Below it the products are a small part of the work, and
 # the float64 iteration, which checks after whole blocks, usually overshoots the tolerance (small eigenvalues, whose
@@ -391,10 +390,7 @@ class SharedStatistics:
                 return self._explicit(g) if required else None
             n = rows.numel()
             if n <= GRAM_DENSE_MAX:
-                if n < GRAM_DENSE32_MIN:
-                    eig = dense_eigenpairs(sub, self.r_max)
-                else:
-                    eig = mixed_dense_eigenpairs(sub, self.r_max, GRAM_TOLERANCE)
+                eig = dense_eigenpairs(sub, self.r_max)
             else:
                 solve = mixed_top_eigenpairs if n >= GRAM_MIXED_MIN else _float64_fit
                 eig = solve(sub, self.r_max, seed, GRAM_TOLERANCE, start=self._warm_start(g, rows))
@@ -522,7 +518,6 @@ class SharedStatistics:
         if self.route == "gram":
             out["tolerance"] = GRAM_TOLERANCE
             out["dense_up_to"] = GRAM_DENSE_MAX
-            out["dense_float32_from"] = GRAM_DENSE32_MIN
         return out
 
 

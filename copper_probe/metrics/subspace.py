@@ -185,11 +185,6 @@ KRYLOV_MAX_BYTES = 1 << 30
 # 350–380 products against 2,393–2,587 of the float64 iteration alone.
 MIXED_ROUGH_TOLERANCE = 1e-6
 REFINE_ROUNDS = 40
-# ``mixed_dense_eigenpairs``: float32 eigenvectors refined beside the k + 1 wanted. On 1,280- and 1,600-row Gram
-# sub-blocks of the paper-scale benchmark (a flat spectrum, one thread) 16 took the refinement from 0.29 s and 0.26 s
-# to 0.18 s and 0.23 s, and the leading subspaces from within 4e-7 of float64's (Σ of the squared cosines at ranks
-# 1–64) to within 2.4e-8; the whole fit took 0.37 s and 0.57 s against 0.51 s and 1.33 s for dense_eigenpairs.
-DENSE_GUARD = 16
 # ``fast_singular_subspace``: products (per row of the operator) of the float32 iteration on the vectors before the
 # operator is formed instead (``_two_precisions``). Forming the min(n, D)² matrix costs about min(n, D) / 4 products
 # with the vectors, so a fit goes on past it only where it would have been formed cheaper; at 1/8 a gapped
@@ -209,8 +204,8 @@ class EigenFit:
     values: torch.Tensor  # float64 [m]: θ_1 >= ... >= θ_m, m = k + 1 where the matrix allows, else k
     vectors: torch.Tensor  # float64 [n, k], orthonormal columns
     residuals: torch.Tensor  # float64 [k]: ||A y_i − θ_i y_i||
-    route: str  # "eigh" (a full eigendecomposition), "eigh32" (one in float32, refined in float64) or "krylov"
-    products: int  # columns multiplied by A (0 for eigh; eigh32: the refinement's)
+    route: str  # "eigh" (a full eigendecomposition) or "krylov"
+    products: int  # columns multiplied by A (0 for eigh)
     # ||A y_{k+1} − θ_{k+1} y_{k+1}|| of the (k+1)-th Ritz pair: λ_{k+1} lies below θ_{k+1} + this, so the gap
     # at the fitted rank is stated with it (conservatively); 0 for a full eigendecomposition.
     next_residual: float = 0.0
@@ -262,26 +257,6 @@ def dense_eigenpairs(a: torch.Tensor, k: int) -> EigenFit:
     y = vecs[:, :k].contiguous()
     res = (sym @ y - y * vals[:k]).norm(dim=0)
     return EigenFit(vals[: min(n, k + 1)].clone(), y, res, "eigh", 0)
-
-
-def mixed_dense_eigenpairs(a: torch.Tensor, k: int, tol: float = KRYLOV_TOLERANCE) -> EigenFit:
-    """:func:`dense_eigenpairs`' leading pairs at about float32's cost: the full eigendecomposition of the exactly
-    symmetric float64 matrix ``a`` taken in float32 (its residuals near 1e-6 θ_1), its leading k + 1 vectors
-    refined in float64 to ``tol`` (:func:`_refine`); the float64 eigendecomposition where the refinement does not
-    certify them. Route "eigh32". The next ``DENSE_GUARD`` float32 vectors are refined with them (they come with
-    the eigendecomposition), so that the pairs at k and k + 1 are not at the edge of the refined block."""
-    n = a.shape[0]
-    if not 1 <= k <= n:
-        raise UserInputError(f"rank {k} is not feasible for a {n} × {n} matrix")
-    m = min(n, k + 1 + DENSE_GUARD)
-    if 2 * m > n:  # the refinement's basis would span most of R^n
-        return dense_eigenpairs(a, k)
-    a32 = a.to(torch.float32)
-    start = torch.linalg.eigh(a32)[1][:, n - m :].flip(1).to(torch.float64)
-    fine = _refine(lambda q: a @ q, lambda q: (a32 @ q.to(torch.float32)).to(torch.float64), start, k, tol)
-    if fine is None:
-        return dense_eigenpairs(a, k)
-    return dataclasses.replace(fine, values=fine.values[: k + 1].clone(), route="eigh32")
 
 
 def top_eigenpairs(

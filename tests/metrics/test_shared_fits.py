@@ -472,49 +472,6 @@ def test_mixed_precision_gram_fits_give_the_exact_numbers_at_every_rank_they_cer
                            {k: v for k, v in fast.items() if k != "sweep"}) < 1e-10  # fmt: skip
 
 
-def test_a_float32_eigendecomposition_refined_in_float64_gives_the_float64_pairs(monkeypatch):
-    """mixed_dense_eigenpairs: the exact eigenvalues and leading subspace to the tolerance, a certificate that
-    float64 products of the returned vectors give; the float64 eigendecomposition where the refinement does not
-    certify, and where the refinement's basis would span most of the space."""
-    a, lam = _flat_spectrum(n=600)
-    k = 6
-    fit = subspace.mixed_dense_eigenpairs(a, k)
-    assert fit.route == "eigh32" and fit.products > k and fit.values.numel() == k + 1
-    torch.testing.assert_close(fit.values[:k], lam[:k], rtol=0, atol=1e-9)
-    y = fit.vectors
-    theta = (y * (a @ y)).sum(dim=0)
-    torch.testing.assert_close(fit.residuals, (a @ y - y * theta).norm(dim=0), rtol=1e-6, atol=1e-12)
-    assert float(fit.residuals.max()) <= KRYLOV_TOLERANCE * float(fit.values[0])
-    exact = dense_eigenpairs(a, k)
-    for r in range(1, k + 1):  # every leading subspace: the spectrum's gaps (>= 1/6 of θ) leave them determined
-        assert float(((exact.vectors[:, :r].T @ y[:, :r]) ** 2).sum()) == pytest.approx(r, abs=1e-12)
-    # The gap is stated conservatively, with the (k+1)-th pair's residual: at most the exact one, and close to it.
-    assert exact.gap(k) * (1 - 1e-5) < fit.gap(k) <= exact.gap(k)
-    assert subspace.mixed_dense_eigenpairs(a[:10, :10], k).route == "eigh"  # 2(k + 1) > n
-    monkeypatch.setattr(subspace, "_refine", lambda *args, **kw: None)
-    other = subspace.mixed_dense_eigenpairs(a, k)
-    assert other.route == "eigh" and other.products == 0
-    torch.testing.assert_close(other.values, exact.values, rtol=0, atol=0)
-    with pytest.raises(UserInputError, match="rank 0 is not feasible for a 600 × 600 matrix"):
-        subspace.mixed_dense_eigenpairs(a, 0)
-
-
-@pytest.mark.parametrize("space", ["channel", "flat"])
-def test_float32_dense_gram_fits_give_the_exact_numbers(planted, space, monkeypatch):
-    """Every Gram sub-block through mixed_dense_eigenpairs (GRAM_DENSE32_MIN lowered to 0): the exact route's
-    numbers at every rank the certificate calls determined, and the route counted in the certificate."""
-    monkeypatch.setattr(shared_fits, "MOMENTS_MAX_BYTES", 0)
-    monkeypatch.setattr(shared_fits, "GRAM_DENSE32_MIN", 0)
-    cfg = dict(rank=3, ranks=(1, 2, 3, 4), n_splits=3, space=space)
-    exact = geometry(planted, "z", GeometryConfig(**cfg, solver="exact"))
-    fast = geometry(planted, "z", GeometryConfig(**cfg))
-    cert = fast["certificate"]
-    assert cert["statistics"] == "gram" and cert["routes"].get("eigh32", 0) > 0 and cert["dense_float32_from"] == 0
-    for a, b in zip(exact["sweep"], fast["sweep"]):
-        assert _max_difference(a, b) < (1e-4 if a["rank"] in cert["ill_determined_ranks"] else 1e-9), a["rank"]
-    assert 3 not in cert["ill_determined_ranks"]
-
-
 def test_conjugate_directions_certify_a_flat_spectrum_where_the_residuals_alone_do_not():
     from copper_probe.metrics.subspace import _refine
 
