@@ -167,6 +167,7 @@ class SharedStatistics:
         self._episode_part = self._parts(splits)
         self.fits: list[Fit] = []
         self._traces: dict[Group, torch.Tensor] = {}  # random_energies' traces per held-out group
+        self._t_fits: dict[Group, Fit] = {}  # the Gram route's U_T, fitted in its pass
         if route == "moments":
             self._moments(splits)
         else:
@@ -372,7 +373,7 @@ class SharedStatistics:
     def fit(self, g: Group, required: bool = False) -> Fit | None:
         """The rank-r_max fit of ``g``; None when all its vectors are zero (no leading directions), unless
         ``required``: then the exact route's basis of those vectors (U_T always exists)."""
-        done = getattr(self, "_t_fits", {}).get(g)  # the Gram route's U_T, fitted in its pass
+        done = self._t_fits.get(g)
         if done is not None:
             return done
         seed = self.seed + len(self.fits)
