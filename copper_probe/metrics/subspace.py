@@ -424,10 +424,15 @@ def _blocks_to_next_check(history: Sequence[tuple[int, float]], tol: float, b: i
 
 
 def _stalled(history: Sequence[tuple[int, float]]) -> bool:
-    """A lower-precision iteration at its rounding floor: below 1e-4 the last check gained under 0.02 decades (a
-    flat spectrum's fits gain ~0.5 decades between checks there; float32 stops near 5e-7 on the paper-scale
-    benchmark's 6,400-row fits)."""
-    return len(history) >= 2 and history[-1][1] < -4 and history[-1][1] > history[-2][1] - 0.02
+    """A lower-precision iteration at its rounding floor: below 1e-4 the last two checks each gained under 0.02
+    decades (a flat spectrum's fits gain ~0.5 decades between checks there; float32 stops near 5e-7 on the
+    paper-scale benchmark's 6,400-row fits). One check without gain is not enough: from a warm start the first
+    checks may gain nothing while the space grows. A 25,600 × 13,824 fit's formed phase, started from the vectors'
+    2.6e-5, checked 1.57e-5 and then 1.66e-5; stopped there, its refinement did not certify it in 40 rounds and the
+    float64 block Krylov on the vectors that took over cost ~190 s of the fit's 368 s. Going on, it reached 5.4e-7
+    after 1,358 products (17.7 s)."""
+    return (len(history) >= 3 and history[-1][1] < -4
+            and all(history[i][1] > history[i - 1][1] - 0.02 for i in (-1, -2)))  # fmt: skip
 
 
 def _orthonormalizer(w: torch.Tensor) -> torch.Tensor:

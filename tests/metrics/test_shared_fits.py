@@ -499,9 +499,13 @@ def test_a_float32_iteration_stops_at_its_rounding_floor():
     long before its budget, and returns the Ritz pairs reached."""
     from copper_probe.metrics.subspace import _stalled
 
-    assert _stalled([(100, -5.0), (200, -5.01)]) and not _stalled([(100, -5.0), (200, -5.5)])
-    assert not _stalled([(100, -3.0), (200, -3.0)])  # above 1e-4: not a rounding floor
+    assert _stalled([(100, -5.0), (200, -5.01), (300, -5.0)]) and not _stalled([(100, -5.0), (200, -5.5), (300, -5.6)])
+    assert not _stalled([(100, -3.0), (200, -3.0), (300, -3.0)])  # above 1e-4: not a rounding floor
     assert not _stalled([(200, -5.0)])
+    # One check without gain is not a floor: a warm-started iteration's first checks may gain nothing while its
+    # space grows (a 25,600 × 13,824 fit's formed phase, from the vectors' 2.6e-5, checked -4.80 and -4.78 decades,
+    # then -5.16).
+    assert not _stalled([(291, -4.80), (485, -4.78)]) and not _stalled([(291, -4.80), (485, -4.78), (679, -5.16)])
     a, lam = _flat_spectrum(n=1500)
     n, k = a.shape[0], 6
     a32 = a.float()
