@@ -190,6 +190,11 @@ REFINE_ROUNDS = 40
 # with the vectors, so a fit goes on past it only where it would have been formed cheaper; at 1/8 a gapped
 # spectrum's fit (582 products at 8,000 × 10^5) never forms it, and a flat one pays at most 1.5× the cheaper way.
 FORM_AFTER = 1 / 8
+# ``_two_precisions``: rounds of the refinement from the float32 iteration on the vectors (1e-5) before the operator is
+# formed after all. A gapped spectrum's fit certifies in a few (3 at 4,000 × 30,000, σ_64/σ_65 ≈ 5.4); on the flat
+# spectra of the 4x-episodes benchmark's 25,600 × 13,824 fits 40 did not, and the float64 block Krylov on the vectors
+# that took over cost minutes per fit.
+UNFORMED_REFINE_ROUNDS = 10
 
 
 def krylov_block(n: int, k: int) -> int:
@@ -604,7 +609,10 @@ def _two_precisions(apply: Callable[[torch.Tensor], torch.Tensor], apply32: Call
     converged after ``FORM_AFTER`` · n products (about what forming the matrix costs: a spectrum without a gap near
     k, which needs thousands), the matrix is formed and the iteration goes on with it from the Ritz vectors reached,
     as :func:`mixed_top_eigenpairs` does, and the refinement's float32 products are the matrix's too: on a flat
-    spectrum a product with the formed matrix costs min(n, D) / (2 max(n, D)) of one with the vectors.
+    spectrum a product with the formed matrix costs min(n, D) / (2 max(n, D)) of one with the vectors. Where the
+    iteration on the vectors did reach 1e-5 but the refinement does not certify the fit from there within
+    ``UNFORMED_REFINE_ROUNDS`` (a spectrum converging on the vectors, but too flat below k for the refinement), the
+    matrix is formed then, and the refinement starts again from the formed iteration.
     """
     if apply32 is None:
         return top_eigenpairs(apply, n, k, seed, tol)
@@ -615,17 +623,28 @@ def _two_precisions(apply: Callable[[torch.Tensor], torch.Tensor], apply32: Call
     budget = 40 * b if form is None else min(40 * b, max(4 * b, int(FORM_AFTER * n)))
     rough = top_eigenpairs(apply32, n, k, seed, 1e-5, budget=budget, ritz_block=True)
     products = rough.products
-    top = float(rough.values[0].clamp_min(0))
-    if form is not None and float(rough.residuals[:k].max()) > 1e-5 * top:
+
+    def formed(start: torch.Tensor) -> tuple[EigenFit, Callable[[torch.Tensor], torch.Tensor]]:
+        """The float32 iteration with the formed operator from ``start``, and that operator's product."""
+        assert form is not None
         a32 = form()
-        rough = top_eigenpairs(lambda q: a32 @ q, n, k, seed, MIXED_ROUGH_TOLERANCE, budget=3 * n, start=rough.vectors,
-                               ritz_block=True, slow=True, dtype=torch.float32)  # fmt: skip
+        fit = top_eigenpairs(lambda q: a32 @ q, n, k, seed, MIXED_ROUGH_TOLERANCE, budget=3 * n, start=start,
+                             ritz_block=True, slow=True, dtype=torch.float32)  # fmt: skip
+        return fit, lambda q: (a32 @ q.to(torch.float32)).to(torch.float64)
+
+    top = float(rough.values[0].clamp_min(0))
+    unformed = form is not None and float(rough.residuals[:k].max()) <= 1e-5 * top
+    if form is not None and not unformed:
+        rough, apply32 = formed(rough.vectors)
         products += rough.products
-
-        def apply32(q: torch.Tensor) -> torch.Tensor:
-            return (a32 @ q.to(torch.float32)).to(torch.float64)
-
-    fine = _refine(apply, apply32, rough.vectors[:, : min(n, k + 1)], k, tol)
+    fine = _refine(apply, apply32, rough.vectors[:, : min(n, k + 1)], k, tol,
+                   rounds=UNFORMED_REFINE_ROUNDS if unformed else REFINE_ROUNDS)  # fmt: skip
+    if fine is None and unformed:
+        # The iteration on the vectors reached 1e-5, but the spectrum is too flat for the refinement from there: the
+        # operator is formed after all, and the refinement starts again from the formed iteration's Ritz vectors.
+        rough, apply32 = formed(rough.vectors)
+        products += rough.products
+        fine = _refine(apply, apply32, rough.vectors[:, : min(n, k + 1)], k, tol)
     if fine is None:  # not certified within its iterations: the float64 block Krylov from the same start
         fine = top_eigenpairs(apply, n, k, seed, tol, start=rough.vectors)
     return dataclasses.replace(fine, products=fine.products + products)

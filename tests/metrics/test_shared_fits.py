@@ -404,6 +404,36 @@ def test_a_gapped_float32_fit_is_not_formed(monkeypatch):
     torch.testing.assert_close(sv, top_singular_subspace(x, 8)[1], rtol=1e-10, atol=0)
 
 
+def test_a_fit_the_refinement_cannot_certify_from_the_vectors_iteration_forms_its_operator(monkeypatch):
+    """The float32 iteration on the vectors reaches 1e-5 (a gapped fit, not formed), but the refinement from there
+    fails (here forced, within the few rounds it is given): the operator is formed then, the formed iteration goes
+    on from those Ritz vectors, and the refinement from it gives the exact singular pairs; the float64 block Krylov
+    on the vectors is not needed."""
+    x = _wide_planted(seed=6)
+    formed, rounds = [], []
+    real_form, real_refine = subspace._formed32, subspace._refine
+    monkeypatch.setattr(subspace, "_formed32", lambda *a, **kw: formed.append(kw["gram"]) or real_form(*a, **kw))
+
+    def refine(*a, **kw):
+        rounds.append(kw.get("rounds", subspace.REFINE_ROUNDS))
+        return None if len(rounds) == 1 else real_refine(*a, **kw)
+
+    monkeypatch.setattr(subspace, "_refine", refine)
+    real_top = subspace.top_eigenpairs
+
+    def top(apply, n, k, seed, tol=KRYLOV_TOLERANCE, **kw):
+        assert kw.get("ritz_block"), "the float64 block Krylov on the vectors took over"
+        return real_top(apply, n, k, seed, tol, **kw)
+
+    monkeypatch.setattr(subspace, "top_eigenpairs", top)
+    u, sv, fit = fast_singular_subspace(x, 8)
+    assert formed == [True] and rounds == [subspace.UNFORMED_REFINE_ROUNDS, subspace.REFINE_ROUNDS]
+    u_e, s_e = top_singular_subspace(x, 8)
+    torch.testing.assert_close(sv, s_e, rtol=1e-10, atol=0)
+    assert abs(1 - float(((u.T @ u_e) ** 2).sum()) / 8) < 1e-10
+    assert float(fit.residuals.max()) <= KRYLOV_TOLERANCE * float(fit.values[0])
+
+
 def _flat_spectrum(n: int = 2000, k: int = 6, seed: int = 5) -> tuple[torch.Tensor, torch.Tensor]:
     """A PSD matrix whose top k + 1 eigenvalues lie in 10..9 and the rest in 8.95..0 (a small gap at k)."""
     g = torch.Generator().manual_seed(seed)
